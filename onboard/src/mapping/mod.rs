@@ -1,0 +1,1 @@
+//! TSDF integration.

@@ -1,0 +1,18 @@
+//! The shared TSDF voxel map.
+//!
+//! Space is cut into cubic voxels of side `voxel_size_m`; voxel `g = (i, j, k)` (global integer
+//! index) covers `[g·s, (g+1)·s)` on each axis and has its centre at `(g + ½)·s`. Voxels are
+//! grouped into blocks of [`BLOCK_SIDE`]³ keyed by [`BlockKey`] (`g = key·8 + local`). Only
+//! blocks that something touched are stored. A voxel holds a truncated signed distance in metres
+//! (clamped to `±truncation_m`, positive in front of the surface), an integration weight (0 means
+//! never observed) and an RGB colour.
+//!
+//! Every change goes through [`VoxelMap::edit`], which advances the map's version and stamps each
+//! block it hands out with that version; this is the dirty tracking that map deltas are built on.
+
+mod storage;
+
+pub use storage::{
+    BLOCK_SIDE, BLOCK_VOXELS, Block, BlockKey, MAX_BLOCK_COORD, MapEdit, MapError, MapParams,
+    Voxel, VoxelMap,
+};
