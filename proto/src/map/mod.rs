@@ -9,9 +9,26 @@
 //!
 //! Every change goes through [`VoxelMap::edit`], which advances the map's version and stamps each
 //! block it hands out with that version; this is the dirty tracking that map deltas are built on.
+//!
+//! - storage: [`VoxelMap`], [`Block`], [`BlockKey`], [`MapParams`], versioned [`MapEdit`]s.
+//! - queries: [`VoxelMap::sdf_at`], [`VoxelMap::sample_at`], [`VoxelMap::ray_cast`],
+//!   [`VoxelMap::top_surface_height`], [`VoxelMap::occupancy_at`].
+//! - surface: [`VoxelMap::extract_mesh`] (marching cubes with a derived case table) and
+//!   [`Mesh::write_ply`].
+//! - link: [`VoxelMap::delta_since`], [`VoxelMap::snapshot`], [`VoxelMap::apply`],
+//!   [`VoxelMap::content_hash`]; the payload layout is documented in [`delta`].
 
+pub mod delta;
+mod mesh;
+mod query;
 mod storage;
 
+pub use delta::{
+    ApplyOutcome, DecodeLimits, DecodedDelta, Delta, DeltaError, QuantBlock, dequantise_tsdf,
+    dequantise_weight, quantise_tsdf, quantise_weight,
+};
+pub use mesh::{AMBIGUOUS_FACE_RULE, CaseTable, Mesh, case_table, corner_offset, edge_start};
+pub use query::{Occupancy, RayHit, SdfSample};
 pub use storage::{
     BLOCK_SIDE, BLOCK_VOXELS, Block, BlockKey, MAX_BLOCK_COORD, MapEdit, MapError, MapParams,
     Voxel, VoxelMap,

@@ -216,6 +216,8 @@ pub struct VoxelMap {
     blocks: Vec<Block>,
     changed_in: Vec<u64>,
     index: FxHashMap<BlockKey, u32>,
+    /// Smallest and largest block coordinates on each axis over all allocated blocks.
+    bounds: Option<(BlockKey, BlockKey)>,
 }
 
 impl VoxelMap {
@@ -228,6 +230,7 @@ impl VoxelMap {
             blocks: Vec::new(),
             changed_in: Vec::new(),
             index: FxHashMap::default(),
+            bounds: None,
         }
     }
 
@@ -283,6 +286,12 @@ impl VoxelMap {
         self.keys.iter().copied().zip(&self.blocks)
     }
 
+    /// The smallest and the largest block coordinate on each axis over all allocated blocks (the
+    /// corners of the block-aligned box that holds the whole map); `None` for an empty map.
+    pub fn block_bounds(&self) -> Option<(BlockKey, BlockKey)> {
+        self.bounds
+    }
+
     /// Keys of all allocated blocks, sorted (the order everything serialised uses).
     pub fn sorted_keys(&self) -> Vec<BlockKey> {
         let mut keys = self.keys.clone();
@@ -305,9 +314,45 @@ impl VoxelMap {
     }
 
     /// Sets the version without touching blocks. For a mirror that receives a map from a delta.
-    #[allow(dead_code)] // used by delta apply
     pub(crate) fn set_version(&mut self, version: u64) {
         self.version = version;
+    }
+
+    /// Inserts the block at `key`, or overwrites it if allocated, and stamps it `changed_in`.
+    /// The caller has checked `key.in_range()`. Returns the slot.
+    pub(crate) fn put_block(&mut self, key: BlockKey, block: Block, changed_in: u64) -> usize {
+        debug_assert!(key.in_range(), "put_block with out-of-range key {key:?}");
+        if let Some(slot) = self.slot(key) {
+            self.blocks[slot] = block;
+            self.changed_in[slot] = changed_in;
+            return slot;
+        }
+        self.push_block(key, block, changed_in)
+    }
+
+    /// Drops every block (the version stays), keeping the allocations for reuse.
+    pub(crate) fn clear_blocks(&mut self) {
+        self.keys.clear();
+        self.blocks.clear();
+        self.changed_in.clear();
+        self.index.clear();
+        self.bounds = None;
+    }
+
+    fn push_block(&mut self, key: BlockKey, block: Block, changed_in: u64) -> usize {
+        let slot = self.blocks.len();
+        self.keys.push(key);
+        self.blocks.push(block);
+        self.changed_in.push(changed_in);
+        self.index.insert(key, slot as u32);
+        self.bounds = Some(match self.bounds {
+            None => (key, key),
+            Some((lo, hi)) => (
+                BlockKey::new(lo.x.min(key.x), lo.y.min(key.y), lo.z.min(key.z)),
+                BlockKey::new(hi.x.max(key.x), hi.y.max(key.y), hi.z.max(key.z)),
+            ),
+        });
+        slot
     }
 }
 
@@ -337,14 +382,9 @@ impl MapEdit<'_> {
         if !key.in_range() {
             return Err(MapError::KeyOutOfRange { key });
         }
-        let slot = self.map.blocks.len();
-        self.map.keys.push(key);
-        self.map
-            .blocks
-            .push(Block::unobserved(self.map.params.truncation_m));
-        self.map.changed_in.push(self.map.version);
-        self.map.index.insert(key, slot as u32);
-        Ok(slot)
+        let block = Block::unobserved(self.map.params.truncation_m);
+        let version = self.map.version;
+        Ok(self.map.push_block(key, block, version))
     }
 
     /// The block in `slot`, mutably; it counts as changed.

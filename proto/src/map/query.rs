@@ -1,0 +1,641 @@
+//! Point and ray queries: interpolated signed distance, ray casting, the top surface under a
+//! point, and free / occupied / unknown.
+//!
+//! All positions are world points in metres (`f64`). Interpolation runs over voxel centres
+//! (`(g + ½)·s`), so a query point has eight surrounding centres that may lie in up to eight
+//! different blocks. A query that needs a voxel that is not allocated or not observed (weight 0)
+//! has no answer rather than a made-up one.
+
+use super::storage::{BLOCK_SIDE, Block, BlockKey, MAX_BLOCK_COORD, VoxelMap};
+
+/// What the map knows about a point (see [`VoxelMap::occupancy_at`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Occupancy {
+    /// The voxel holding the point is unallocated or was never observed.
+    Unknown,
+    /// Observed and in front of the surface (stored distance `> 0`).
+    Free,
+    /// Observed and at or behind the surface (stored distance `<= 0`).
+    Occupied,
+}
+
+/// The map's field at a point, trilinearly interpolated from the eight surrounding voxel centres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SdfSample {
+    /// Truncated signed distance, metres.
+    pub sdf: f32,
+    /// Gradient of the interpolated distance (metres per metre, so near the surface and inside
+    /// the truncation band about a unit vector pointing to the free side). Zero where the field
+    /// is flat, e.g. in the clamped `±truncation` plateaus.
+    pub gradient: [f32; 3],
+    /// Colour, interpolated per channel and rounded.
+    pub color: [u8; 3],
+}
+
+/// The first surface a ray meets (see [`VoxelMap::ray_cast`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RayHit {
+    /// Distance from the origin along the (normalised) direction, metres.
+    pub distance_m: f64,
+    /// The hit point, metres.
+    pub point: [f64; 3],
+    /// Unit surface normal pointing to the free side (the interpolated gradient at the hit);
+    /// zero if the gradient vanishes there.
+    pub normal: [f64; 3],
+    /// Surface colour at the hit.
+    pub color: [u8; 3],
+}
+
+/// Step, as a fraction of the known positive distance, that ray marching takes in free space.
+/// Below 1 so that a distance that overestimates the true one a little (projective TSDF) still
+/// does not jump over the zero crossing.
+const SAFE_STEP_FRACTION: f64 = 0.8;
+/// Regula falsi iterations that refine a bracketed zero crossing.
+const REFINE_ITERATIONS: usize = 4;
+
+/// Corner `c` of an interpolation cell sits at offset `(c & 1, (c >> 1) & 1, (c >> 2) & 1)`.
+struct Corners {
+    tsdf: [f32; 8],
+    color: [[u8; 3]; 8],
+}
+
+#[inline]
+fn observed(weight: f32) -> bool {
+    weight > 0.0
+}
+
+/// The cell of voxel centres around `p`: its lowest corner voxel and the fractional position in
+/// it (each in `[0, 1)`). `None` for non-finite or far out-of-range points.
+fn cell_of(voxel_size_m: f32, p: [f64; 3]) -> Option<([i32; 3], [f64; 3])> {
+    let s = f64::from(voxel_size_m);
+    let limit = f64::from(MAX_BLOCK_COORD) * BLOCK_SIDE as f64 - 2.0;
+    let mut g = [0i32; 3];
+    let mut f = [0f64; 3];
+    for axis in 0..3 {
+        let u = p[axis] / s - 0.5;
+        let fl = u.floor();
+        if !fl.is_finite() || fl.abs() >= limit {
+            return None;
+        }
+        g[axis] = fl as i32;
+        f[axis] = u - fl;
+    }
+    Some((g, f))
+}
+
+/// Trilinear weights of the eight corners at fractional position `f`.
+fn corner_weights(f: [f64; 3]) -> [f64; 8] {
+    let mut w = [0.0; 8];
+    for (c, wc) in w.iter_mut().enumerate() {
+        let wx = if c & 1 == 1 { f[0] } else { 1.0 - f[0] };
+        let wy = if c & 2 == 2 { f[1] } else { 1.0 - f[1] };
+        let wz = if c & 4 == 4 { f[2] } else { 1.0 - f[2] };
+        *wc = wx * wy * wz;
+    }
+    w
+}
+
+fn trilinear(v: &[f32; 8], f: [f64; 3]) -> f64 {
+    corner_weights(f)
+        .iter()
+        .zip(v)
+        .map(|(w, &x)| w * f64::from(x))
+        .sum()
+}
+
+/// Gradient (per voxel) of the trilinear interpolant of `v` at `f`.
+fn trilinear_gradient(v: &[f32; 8], f: [f64; 3]) -> [f64; 3] {
+    let mut grad = [0.0; 3];
+    for (axis, g) in grad.iter_mut().enumerate() {
+        let bit = 1 << axis;
+        for c in (0..8).filter(|c| c & bit == 0) {
+            // Weight of this edge: the product of the other two axes' weights.
+            let mut w = 1.0;
+            for other in (0..3).filter(|&o| o != axis) {
+                w *= if c & (1 << other) != 0 {
+                    f[other]
+                } else {
+                    1.0 - f[other]
+                };
+            }
+            *g += w * (f64::from(v[c | bit]) - f64::from(v[c]));
+        }
+    }
+    grad
+}
+
+fn normalised(v: [f64; 3]) -> Option<[f64; 3]> {
+    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+    (n.is_finite() && n > 0.0).then(|| v.map(|x| x / n))
+}
+
+impl VoxelMap {
+    /// The eight voxels of the cell whose lowest corner is `g0`, if all are observed.
+    fn corners(&self, g0: [i32; 3]) -> Option<Corners> {
+        let mut out = Corners {
+            tsdf: [0.0; 8],
+            color: [[0; 3]; 8],
+        };
+        let (key0, local0) = BlockKey::of_voxel(g0);
+        let [lx, ly, lz] = Block::coords(local0);
+        if lx + 1 < BLOCK_SIDE && ly + 1 < BLOCK_SIDE && lz + 1 < BLOCK_SIDE {
+            // The whole cell lies in one block.
+            let block = self.block(key0)?;
+            for c in 0..8 {
+                let i = Block::index(lx + (c & 1), ly + ((c >> 1) & 1), lz + (c >> 2));
+                if !observed(block.weight[i]) {
+                    return None;
+                }
+                out.tsdf[c] = block.tsdf[i];
+                out.color[c] = block.color[i];
+            }
+            return Some(out);
+        }
+        let mut cached: Option<(BlockKey, &Block)> = None;
+        for c in 0..8 {
+            let g = [
+                g0[0] + (c & 1) as i32,
+                g0[1] + ((c >> 1) & 1) as i32,
+                g0[2] + (c >> 2) as i32,
+            ];
+            let (key, i) = BlockKey::of_voxel(g);
+            let block = match cached {
+                Some((k, b)) if k == key => b,
+                _ => {
+                    let b = self.block(key)?;
+                    cached = Some((key, b));
+                    b
+                }
+            };
+            if !observed(block.weight[i]) {
+                return None;
+            }
+            out.tsdf[c] = block.tsdf[i];
+            out.color[c] = block.color[i];
+        }
+        Some(out)
+    }
+
+    /// Truncated signed distance at `p` (metres), trilinearly interpolated over the eight voxel
+    /// centres around `p` (across block borders). `None` if any of them is unallocated or
+    /// unobserved, or `p` is not finite. Exact for a field that is linear over the cell.
+    pub fn sdf_at(&self, p: [f64; 3]) -> Option<f32> {
+        let (g0, f) = cell_of(self.params().voxel_size_m, p)?;
+        let corners = self.corners(g0)?;
+        Some(trilinear(&corners.tsdf, f) as f32)
+    }
+
+    /// Distance, gradient and colour at `p`, all from the same eight voxels as
+    /// [`VoxelMap::sdf_at`] (and `None` in the same cases). For shading and rendering.
+    pub fn sample_at(&self, p: [f64; 3]) -> Option<SdfSample> {
+        let s = f64::from(self.params().voxel_size_m);
+        let (g0, f) = cell_of(self.params().voxel_size_m, p)?;
+        let corners = self.corners(g0)?;
+        let grad = trilinear_gradient(&corners.tsdf, f);
+        let w = corner_weights(f);
+        let mut color = [0u8; 3];
+        for (ch, out) in color.iter_mut().enumerate() {
+            let v: f64 = w
+                .iter()
+                .zip(&corners.color)
+                .map(|(wc, rgb)| wc * f64::from(rgb[ch]))
+                .sum();
+            *out = v.round().clamp(0.0, 255.0) as u8;
+        }
+        Some(SdfSample {
+            sdf: trilinear(&corners.tsdf, f) as f32,
+            gradient: grad.map(|g| (g / s) as f32),
+            color,
+        })
+    }
+
+    /// Whether the point is free, occupied or unknown, from the single voxel whose cell contains
+    /// `p` (no interpolation, so it answers wherever that voxel is observed). Threshold: the
+    /// stored distance `<= 0` (the voxel centre is on or behind the surface) is
+    /// [`Occupancy::Occupied`], `> 0` is [`Occupancy::Free`]; an unallocated or unobserved voxel
+    /// (weight 0), a non-finite or out-of-range `p`, is [`Occupancy::Unknown`]. Space further
+    /// behind a surface than the truncation band is normally never observed, so it is unknown.
+    pub fn occupancy_at(&self, p: [f64; 3]) -> Occupancy {
+        let Some(g) = self.params().voxel_of(p) else {
+            return Occupancy::Unknown;
+        };
+        match self.voxel(g) {
+            Some(v) if observed(v.weight) => {
+                if v.tsdf <= 0.0 {
+                    Occupancy::Occupied
+                } else {
+                    Occupancy::Free
+                }
+            }
+            _ => Occupancy::Unknown,
+        }
+    }
+
+    /// The first surface along the ray from `origin` in direction `dir` (need not be unit
+    /// length) within `max_distance_m`: the first zero crossing from positive (free) to
+    /// non-positive distance, located by linear interpolation between the two samples that
+    /// bracket it and refined by a few regula falsi steps on the interpolated field.
+    ///
+    /// Marching: in known free space the step is `max(voxel, 0.8·sdf)`, which never passes a
+    /// surface whose distance field the map holds (a crossing is always bracketed by two
+    /// samples at most one voxel apart near the surface, and no step exceeds
+    /// `0.8·truncation`); in unknown space (unobserved voxels) it is one voxel, and unallocated
+    /// blocks are skipped whole (nothing in them is known). Crossings from negative to positive
+    /// (leaving an object, e.g. when the origin is inside one) are not hits; neither is a
+    /// positive sample followed by unknown space.
+    ///
+    /// Returns `None` when nothing is hit, and for invalid input: a non-finite origin or
+    /// direction, a zero direction, or a `max_distance_m` that is not finite and positive.
+    pub fn ray_cast(&self, origin: [f64; 3], dir: [f64; 3], max_distance_m: f64) -> Option<RayHit> {
+        if !(origin.iter().all(|x| x.is_finite()) && max_distance_m.is_finite()) {
+            return None;
+        }
+        if max_distance_m <= 0.0 {
+            return None;
+        }
+        let dir = normalised(dir)?;
+        let s = f64::from(self.params().voxel_size_m);
+        let block_m = s * BLOCK_SIDE as f64;
+        let at = |t: f64| -> [f64; 3] {
+            [
+                origin[0] + t * dir[0],
+                origin[1] + t * dir[1],
+                origin[2] + t * dir[2],
+            ]
+        };
+
+        // Clip to the box of allocated blocks: nothing outside it is known.
+        let (lo, hi) = self.block_bounds()?;
+        let box_lo = [lo.x, lo.y, lo.z].map(|k| f64::from(k) * block_m);
+        let box_hi = [hi.x, hi.y, hi.z].map(|k| f64::from(k + 1) * block_m);
+        let (mut t_enter, mut t_exit) = (0.0f64, max_distance_m);
+        for axis in 0..3 {
+            if dir[axis] == 0.0 {
+                if origin[axis] < box_lo[axis] || origin[axis] > box_hi[axis] {
+                    return None;
+                }
+                continue;
+            }
+            let a = (box_lo[axis] - origin[axis]) / dir[axis];
+            let b = (box_hi[axis] - origin[axis]) / dir[axis];
+            t_enter = t_enter.max(a.min(b));
+            t_exit = t_exit.min(a.max(b));
+        }
+        if t_enter > t_exit {
+            return None;
+        }
+
+        let min_advance = 1e-3 * s;
+        let mut t = t_enter;
+        let mut prev: Option<(f64, f64)> = None;
+        loop {
+            let p = at(t);
+            let step = if let Some(d) = self.sdf_at(p) {
+                let d = f64::from(d);
+                if let Some((tp, dp)) = prev
+                    && dp > 0.0
+                    && d <= 0.0
+                {
+                    return Some(self.refine_hit(origin, dir, (tp, dp), (t, d)));
+                }
+                prev = Some((t, d));
+                s.max(SAFE_STEP_FRACTION * d.abs())
+            } else {
+                prev = None;
+                self.unallocated_exit(origin, dir, t).unwrap_or(s)
+            };
+            if t >= t_exit {
+                return None;
+            }
+            t = (t + step.max(min_advance)).min(t_exit);
+        }
+    }
+
+    /// If the point at `t` along the ray lies in an unallocated block (so nothing in that block
+    /// is known), the distance from `t` to just past where the ray leaves that block.
+    fn unallocated_exit(&self, origin: [f64; 3], dir: [f64; 3], t: f64) -> Option<f64> {
+        let p = [0, 1, 2].map(|k| origin[k] + t * dir[k]);
+        let (key, _) = BlockKey::of_voxel(self.params().voxel_of(p)?);
+        if self.block(key).is_some() {
+            return None;
+        }
+        let block_m = f64::from(self.params().block_size_m());
+        let k = [key.x, key.y, key.z];
+        let mut exit = f64::INFINITY;
+        for axis in 0..3 {
+            if dir[axis] != 0.0 {
+                let face = if dir[axis] > 0.0 {
+                    k[axis] + 1
+                } else {
+                    k[axis]
+                };
+                exit = exit.min((f64::from(face) * block_m - origin[axis]) / dir[axis]);
+            }
+        }
+        Some((exit - t).max(0.0) + 1e-3 * f64::from(self.params().voxel_size_m))
+    }
+
+    /// The zero crossing between `a` (positive) and `b` (non-positive), as a hit.
+    fn refine_hit(&self, origin: [f64; 3], dir: [f64; 3], a: (f64, f64), b: (f64, f64)) -> RayHit {
+        let at = |t: f64| -> [f64; 3] {
+            [
+                origin[0] + t * dir[0],
+                origin[1] + t * dir[1],
+                origin[2] + t * dir[2],
+            ]
+        };
+        let ((mut ta, mut da), (mut tb, mut db)) = (a, b);
+        let interpolate = |ta: f64, da: f64, tb: f64, db: f64| ta + da / (da - db) * (tb - ta);
+        let mut t = interpolate(ta, da, tb, db);
+        for _ in 0..REFINE_ITERATIONS {
+            let Some(d) = self.sdf_at(at(t)) else { break };
+            let d = f64::from(d);
+            if d == 0.0 {
+                break;
+            }
+            if d > 0.0 {
+                (ta, da) = (t, d);
+            } else {
+                (tb, db) = (t, d);
+            }
+            t = interpolate(ta, da, tb, db);
+        }
+        let point = at(t);
+        // Both bracket ends are known, the refined point normally is too; if not, take the
+        // surface attributes from the nearer known end.
+        let sample = self
+            .sample_at(point)
+            .or_else(|| self.sample_at(at(if t - ta < tb - t { ta } else { tb })));
+        let (normal, color) = sample.map_or(([0.0; 3], [0; 3]), |s| {
+            (
+                normalised(s.gradient.map(f64::from)).unwrap_or([0.0; 3]),
+                s.color,
+            )
+        });
+        RayHit {
+            distance_m: t,
+            point,
+            normal,
+            color,
+        }
+    }
+
+    /// Height (world z, metres) of the highest upward-facing surface at `(x, y)` strictly below
+    /// `z_max`: the first crossing from free above to occupied below met going down from
+    /// `z_max`, interpolated as in [`VoxelMap::ray_cast`]. If `z_max` is inside an object, the
+    /// top of that object (above `z_max`) does not count and the search goes on below it.
+    /// `None` if there is no such surface in the map, or for non-finite `x`, `y` or a NaN
+    /// `z_max` (`+∞` means the top of the map).
+    pub fn top_surface_height(&self, x: f64, y: f64, z_max: f64) -> Option<f64> {
+        if !(x.is_finite() && y.is_finite()) || z_max.is_nan() {
+            return None;
+        }
+        let (lo, hi) = self.block_bounds()?;
+        let block_m = f64::from(self.params().block_size_m());
+        let top = f64::from(hi.z + 1) * block_m;
+        let bottom = f64::from(lo.z) * block_m;
+        let start = z_max.min(top);
+        if start <= bottom {
+            return None;
+        }
+        let hit = self.ray_cast([x, y, start], [0.0, 0.0, -1.0], start - bottom)?;
+        Some(hit.point[2])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::{BLOCK_VOXELS, MapParams};
+
+    /// A map holding `sdf` (metres, clamped to the truncation) in every voxel of the blocks
+    /// `lo..=hi`; voxels where `observed` says no stay unobserved.
+    pub(crate) fn map_from_fn(
+        params: MapParams,
+        lo: [i32; 3],
+        hi: [i32; 3],
+        sdf: impl Fn([f64; 3]) -> f64,
+        observed: impl Fn([f64; 3]) -> bool,
+    ) -> VoxelMap {
+        let mut map = VoxelMap::new(params);
+        let trunc = params.truncation_m;
+        let mut edit = map.edit();
+        for bz in lo[2]..=hi[2] {
+            for by in lo[1]..=hi[1] {
+                for bx in lo[0]..=hi[0] {
+                    let key = BlockKey::new(bx, by, bz);
+                    let slot = edit.allocate(key).unwrap();
+                    let block = edit.block_mut(slot).unwrap();
+                    let o = key.origin_voxel();
+                    for i in 0..BLOCK_VOXELS {
+                        let [x, y, z] = Block::coords(i);
+                        let c = params.voxel_center([
+                            o[0] + x as i32,
+                            o[1] + y as i32,
+                            o[2] + z as i32,
+                        ]);
+                        if observed(c) {
+                            block.tsdf[i] = (sdf(c) as f32).clamp(-trunc, trunc);
+                            block.weight[i] = 1.0;
+                            block.color[i] = [200, 100, 50];
+                        }
+                    }
+                }
+            }
+        }
+        map
+    }
+
+    fn params() -> MapParams {
+        MapParams::new(0.05, 0.15).unwrap()
+    }
+
+    /// Floor at z = 0.1 (occupied below), observed everywhere in a 2×2×2-block map.
+    fn floor_map() -> VoxelMap {
+        map_from_fn(params(), [-1, -1, -1], [0, 0, 0], |p| p[2] - 0.1, |_| true)
+    }
+
+    #[test]
+    fn sdf_at_is_exact_on_a_plane_across_block_borders() {
+        let n = [0.3f64, -0.5, 0.8];
+        let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+        let n = n.map(|x| x / len);
+        let plane = move |p: [f64; 3]| n[0] * p[0] + n[1] * p[1] + n[2] * p[2] - 0.01;
+        let map = map_from_fn(params(), [-1, -1, -1], [0, 0, 0], plane, |_| true);
+        // Points near the plane (inside the band, so no clamping), on both sides of block borders.
+        for p in [
+            [0.0, 0.0, 0.01],
+            [-0.013, 0.021, 0.0],
+            [0.1, 0.1, 0.07],
+            [-0.2, -0.1, -0.05],
+        ] {
+            let d = map.sdf_at(p).unwrap();
+            assert!(
+                (f64::from(d) - plane(p)).abs() < 1e-5,
+                "{p:?}: {d} vs {}",
+                plane(p)
+            );
+            let g = map.sample_at(p).unwrap().gradient;
+            for axis in 0..3 {
+                assert!((f64::from(g[axis]) - n[axis]).abs() < 1e-4, "{g:?}");
+            }
+        }
+        // Outside the allocated blocks: no answer.
+        assert_eq!(map.sdf_at([0.5, 0.0, 0.0]), None);
+        assert_eq!(map.sdf_at([f64::NAN, 0.0, 0.0]), None);
+    }
+
+    #[test]
+    fn sdf_at_needs_all_eight_voxels_observed() {
+        let map = map_from_fn(
+            params(),
+            [0, 0, 0],
+            [0, 0, 0],
+            |p| p[2] - 0.2,
+            |c| c[0] > 0.1,
+        );
+        // Corners at x = 0.125 and 0.175: all observed.
+        assert!(map.sdf_at([0.15, 0.2, 0.2]).is_some());
+        // Corners at x = 0.075 (unobserved) and 0.125.
+        assert_eq!(map.sdf_at([0.1, 0.2, 0.2]), None);
+    }
+
+    #[test]
+    fn occupancy_front_behind_and_unknown() {
+        let map = floor_map();
+        assert_eq!(map.occupancy_at([0.0, 0.0, 0.2]), Occupancy::Free);
+        assert_eq!(map.occupancy_at([0.0, 0.0, 0.0]), Occupancy::Occupied);
+        assert_eq!(map.occupancy_at([-0.3, 0.1, -0.2]), Occupancy::Occupied);
+        // Outside the allocated blocks, and an allocated but unobserved voxel.
+        assert_eq!(map.occupancy_at([0.0, 0.0, 0.5]), Occupancy::Unknown);
+        assert_eq!(
+            map.occupancy_at([f64::INFINITY, 0.0, 0.0]),
+            Occupancy::Unknown
+        );
+        let partial = map_from_fn(params(), [0, 0, 0], [0, 0, 0], |p| p[2], |c| c[0] > 0.2);
+        assert_eq!(partial.occupancy_at([0.1, 0.1, 0.1]), Occupancy::Unknown);
+        assert_eq!(partial.occupancy_at([0.3, 0.1, 0.1]), Occupancy::Free);
+    }
+
+    #[test]
+    fn ray_cast_hits_a_plane_at_the_analytic_distance() {
+        let map = floor_map();
+        // Straight down from z = 0.35: the floor at 0.1 is 0.25 away.
+        let hit = map
+            .ray_cast([0.01, 0.02, 0.35], [0.0, 0.0, -2.0], 5.0)
+            .unwrap();
+        assert!((hit.distance_m - 0.25).abs() < 1e-6, "{hit:?}");
+        assert!((hit.point[2] - 0.1).abs() < 1e-6);
+        assert!((hit.normal[2] - 1.0).abs() < 1e-6, "{hit:?}");
+        assert_eq!(hit.color, [200, 100, 50]);
+        // Oblique, starting outside the map's box (it is entered first).
+        let dir = [0.6, 0.0, -0.8];
+        let o = [-0.8, -0.2, 0.8];
+        let hit = map.ray_cast(o, dir, 5.0).unwrap();
+        let expected = (o[2] - 0.1) / 0.8;
+        assert!(
+            (hit.distance_m - expected).abs() < 1e-6,
+            "{hit:?} vs {expected}"
+        );
+        // Too short, pointing away, starting inside, bad input.
+        assert_eq!(map.ray_cast([0.0, 0.0, 0.35], [0.0, 0.0, -1.0], 0.2), None);
+        assert_eq!(map.ray_cast([0.0, 0.0, 0.35], [0.0, 0.0, 1.0], 5.0), None);
+        assert_eq!(map.ray_cast([0.0, 0.0, 0.0], [0.0, 0.0, -1.0], 5.0), None);
+        assert_eq!(map.ray_cast([0.0, 0.0, 0.35], [0.0, 0.0, 0.0], 5.0), None);
+        assert_eq!(
+            map.ray_cast([0.0, 0.0, 0.35], [0.0, f64::NAN, -1.0], 5.0),
+            None
+        );
+        assert_eq!(
+            map.ray_cast([0.0, 0.0, 0.35], [0.0, 0.0, -1.0], f64::NAN),
+            None
+        );
+    }
+
+    #[test]
+    fn ray_cast_hits_a_sphere_within_a_millimetre() {
+        let p = MapParams::new(0.02, 0.06).unwrap();
+        let (c, r) = ([0.03, -0.02, 0.01], 0.4);
+        let sphere = move |q: [f64; 3]| {
+            ((q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2) + (q[2] - c[2]).powi(2)).sqrt() - r
+        };
+        let map = map_from_fn(p, [-4, -4, -4], [3, 3, 3], sphere, |q| sphere(q) > -0.1);
+        let mut worst = 0.0f64;
+        for i in 0..40 {
+            let a = f64::from(i) * 0.7;
+            let b = f64::from(i) * 0.31 - 6.0;
+            let dir = [a.cos() * b.cos(), a.sin() * b.cos(), b.sin()];
+            let o = [
+                c[0] - 0.55 * dir[0],
+                c[1] - 0.55 * dir[1],
+                c[2] - 0.55 * dir[2],
+            ];
+            // From 0.55 m out toward the centre: the sphere is 0.15 m away.
+            let hit = map.ray_cast(o, dir, 2.0).unwrap();
+            worst = worst.max((hit.distance_m - 0.15).abs());
+            let radial = normalised([
+                hit.point[0] - c[0],
+                hit.point[1] - c[1],
+                hit.point[2] - c[2],
+            ])
+            .unwrap();
+            let dot: f64 = (0..3).map(|k| radial[k] * hit.normal[k]).sum();
+            assert!(dot > 0.99, "normal {:?} vs radial {radial:?}", hit.normal);
+        }
+        assert!(worst < 1e-3, "worst distance error {worst} m");
+    }
+
+    #[test]
+    fn ray_cast_finds_a_thin_wall_seen_edge_on_in_the_band() {
+        // A slab 2 voxels thick with free space both sides: approached at a shallow angle the
+        // ray must not step over it.
+        let map = map_from_fn(
+            params(),
+            [-2, -2, -2],
+            [1, 1, 1],
+            |p| (p[2].abs() - 0.05).min(0.15),
+            |_| true,
+        );
+        for k in 1..20 {
+            let angle = f64::from(k) * 0.07;
+            let dir = [angle.cos(), 0.0, -angle.sin()];
+            let o = [-0.75, 0.0, 0.3];
+            if let Some(hit) = map.ray_cast(o, dir, 3.0) {
+                assert!((hit.point[2] - 0.05).abs() < 1e-3, "{hit:?}");
+            } else {
+                // Only rays that leave the map before reaching z = 0.05 may miss.
+                let reach = (0.3 - 0.05) / angle.sin();
+                assert!(o[0] + reach * angle.cos() > 0.8, "angle {angle} missed");
+            }
+        }
+    }
+
+    #[test]
+    fn top_surface_on_floor_and_table() {
+        // Floor at z = 0 (occupied below), a table top slab at z ∈ [0.7, 0.75] over x, y ∈
+        // [0.2, 0.6]; free elsewhere. Observed everywhere in the blocks.
+        let table = |p: [f64; 3]| {
+            let dx = (0.2 - p[0]).max(p[0] - 0.6);
+            let dy = (0.2 - p[1]).max(p[1] - 0.6);
+            let dz = (0.7 - p[2]).max(p[2] - 0.75);
+            let outside = [dx.max(0.0), dy.max(0.0), dz.max(0.0)];
+            let out = (outside[0].powi(2) + outside[1].powi(2) + outside[2].powi(2)).sqrt();
+            out + dx.max(dy).max(dz).min(0.0)
+        };
+        let scene = move |p: [f64; 3]| p[2].min(table(p));
+        let map = map_from_fn(params(), [-1, -1, -1], [2, 2, 2], scene, |_| true);
+        let h = |x, y, z| map.top_surface_height(x, y, z);
+        let close = |a: Option<f64>, b: f64| a.is_some_and(|a| (a - b).abs() < 2e-3);
+        assert!(close(h(0.4, 0.4, 1.2), 0.75), "{:?}", h(0.4, 0.4, 1.2));
+        assert!(close(h(0.4, 0.4, f64::INFINITY), 0.75));
+        assert!(close(h(0.9, 0.4, 1.2), 0.0), "{:?}", h(0.9, 0.4, 1.2));
+        // Below the table top: the floor.
+        assert!(close(h(0.4, 0.4, 0.6), 0.0), "{:?}", h(0.4, 0.4, 0.6));
+        // Starting inside the table top: its top is above, the floor counts.
+        assert!(close(h(0.4, 0.4, 0.72), 0.0), "{:?}", h(0.4, 0.4, 0.72));
+        // Below the floor / outside the map.
+        assert_eq!(h(0.4, 0.4, -0.1), None);
+        assert_eq!(h(5.0, 0.4, 1.0), None);
+        assert_eq!(h(f64::NAN, 0.4, 1.0), None);
+    }
+}
