@@ -1,0 +1,217 @@
+//! Scoring agents' trajectories against episode files (the `gta-sim metrics` command).
+//!
+//! Distances to the goal are geodesic on the scene's ground-truth grid (the scene must be a
+//! generated house, `scene_id` `gta:seed:N`, which is regenerated from its seed) or Euclidean.
+//! Geodesic distances are measured on the floor plane of the chosen vehicle's grid; heights are
+//! ignored. Path lengths and nDTW always use the Euclidean distance between recorded positions,
+//! as VLN-CE does.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use serde::{Deserialize, Serialize};
+
+use crate::episode::{EpisodeFile, GroundTruthFile, TrajectoryFile, habitat_to_world};
+use crate::metrics::{self, EpisodeMetrics, Euclidean, GoalDistance, Summary};
+use crate::truth::{DistanceField, NavGrid, Vehicle};
+use crate::world::{Scene, generate_house};
+
+/// How distances to the goal are measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DistanceMode {
+    /// Shortest paths on the ground-truth grid (VLN-CE's choice).
+    Geodesic,
+    /// Straight lines (open spaces, checking).
+    Euclidean,
+}
+
+/// Why a set of trajectories cannot be scored.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// Episodes without a trajectory.
+    #[error("no trajectory for episode(s) {0} in the trajectories file")]
+    MissingTrajectories(String),
+    /// An episode has no goal.
+    #[error("episode {0} has no goals")]
+    NoGoal(String),
+    /// The gt file lacks an episode.
+    #[error("the gt file has no entry for episode {0}")]
+    MissingGroundTruth(String),
+    /// Geodesic distances need a generated scene.
+    #[error(
+        "episode {episode} has scene_id {scene_id:?}: geodesic distances need a gta scene (scene_id gta:seed:N); score it with --distance euclidean"
+    )]
+    NotAGtaScene {
+        /// The episode.
+        episode: String,
+        /// Its scene id.
+        scene_id: String,
+    },
+    /// The goal is not on the navigable floor of the scene.
+    #[error(
+        "episode {episode}: the goal {goal:?} is not on the {vehicle} grid of {scene_id} (inside furniture or outside the house)"
+    )]
+    GoalOffGrid {
+        /// The episode.
+        episode: String,
+        /// Its scene id.
+        scene_id: String,
+        /// The grid's vehicle.
+        vehicle: &'static str,
+        /// The goal (episode coordinates).
+        goal: [f64; 3],
+    },
+    /// The metrics of an episode are undefined.
+    #[error("episode {episode}: {source}")]
+    Metric {
+        /// The episode.
+        episode: String,
+        /// The cause.
+        source: metrics::Error,
+    },
+}
+
+/// The metrics of one episode, with its ids.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeReport {
+    /// The episode id (as in the trajectories file).
+    pub episode_id: String,
+    /// The scene.
+    pub scene_id: String,
+    /// Its metrics.
+    #[serde(flatten)]
+    pub metrics: EpisodeMetrics,
+}
+
+/// The scores of a set of trajectories.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// How distances to the goal were measured.
+    pub distance: DistanceMode,
+    /// The vehicle whose grid gave geodesic distances.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vehicle: Option<Vehicle>,
+    /// Per episode, in the episode file's order.
+    pub episodes: Vec<EpisodeReport>,
+    /// Means over the episodes (absent when there are none).
+    pub mean: Option<Summary>,
+    /// Trajectories for episodes that are not in the episode file.
+    pub ignored_trajectories: Vec<String>,
+}
+
+/// The distance to a goal along the ground-truth grid; positions in Habitat coordinates.
+struct Geodesic<'a> {
+    field: DistanceField<'a>,
+}
+
+impl GoalDistance for Geodesic<'_> {
+    fn distance_to_goal(&self, p: [f64; 3]) -> Option<f64> {
+        let w = habitat_to_world(p);
+        self.field.distance_from([w[0], w[1]])
+    }
+}
+
+/// Scores `trajectories` against `episodes`; the dense reference paths come from `gt` when given,
+/// else from each episode's `reference_path`.
+pub fn evaluate(
+    episodes: &EpisodeFile,
+    gt: Option<&GroundTruthFile>,
+    trajectories: &TrajectoryFile,
+    mode: DistanceMode,
+    vehicle: Vehicle,
+) -> Result<Report, Error> {
+    let missing: Vec<String> = episodes
+        .episodes
+        .iter()
+        .map(|e| e.episode_id.to_string())
+        .filter(|id| !trajectories.contains_key(id))
+        .collect();
+    if !missing.is_empty() {
+        let mut shown = missing
+            .iter()
+            .take(10)
+            .cloned()
+            .collect::<Vec<_>>()
+            .join(", ");
+        if missing.len() > 10 {
+            let _ = write!(shown, " and {} more", missing.len() - 10);
+        }
+        return Err(Error::MissingTrajectories(shown));
+    }
+    // Scenes are regenerated once per seed.
+    let mut grids: BTreeMap<u64, (Scene, NavGrid)> = BTreeMap::new();
+    let mut reports = Vec::with_capacity(episodes.episodes.len());
+    for episode in &episodes.episodes {
+        let id = episode.episode_id.to_string();
+        let trajectory = trajectories
+            .get(&id)
+            .ok_or_else(|| Error::MissingTrajectories(id.clone()))?;
+        let goal = episode
+            .goals
+            .first()
+            .ok_or_else(|| Error::NoGoal(id.clone()))?
+            .position;
+        let reference: &[[f64; 3]] = match gt {
+            Some(gt) => {
+                &gt.get(&id)
+                    .ok_or_else(|| Error::MissingGroundTruth(id.clone()))?
+                    .locations
+            }
+            None => &episode.reference_path,
+        };
+        let metrics = match mode {
+            DistanceMode::Euclidean => metrics::score(trajectory, reference, &Euclidean { goal }),
+            DistanceMode::Geodesic => {
+                let seed = Scene::parse_seed_scene_id(&episode.scene_id).ok_or_else(|| {
+                    Error::NotAGtaScene {
+                        episode: id.clone(),
+                        scene_id: episode.scene_id.clone(),
+                    }
+                })?;
+                let (_, grid) = grids.entry(seed).or_insert_with(|| {
+                    let scene = generate_house(seed);
+                    let grid = NavGrid::new(&scene, vehicle);
+                    (scene, grid)
+                });
+                let w = habitat_to_world(goal);
+                let field =
+                    grid.distance_field([w[0], w[1]])
+                        .ok_or_else(|| Error::GoalOffGrid {
+                            episode: id.clone(),
+                            scene_id: episode.scene_id.clone(),
+                            vehicle: vehicle.name(),
+                            goal,
+                        })?;
+                metrics::score(trajectory, reference, &Geodesic { field })
+            }
+        }
+        .map_err(|source| Error::Metric {
+            episode: id.clone(),
+            source,
+        })?;
+        reports.push(EpisodeReport {
+            episode_id: id,
+            scene_id: episode.scene_id.clone(),
+            metrics,
+        });
+    }
+    let known: std::collections::BTreeSet<String> = episodes
+        .episodes
+        .iter()
+        .map(|e| e.episode_id.to_string())
+        .collect();
+    let ignored = trajectories
+        .keys()
+        .filter(|k| !known.contains(*k))
+        .cloned()
+        .collect();
+    let all: Vec<EpisodeMetrics> = reports.iter().map(|r| r.metrics.clone()).collect();
+    Ok(Report {
+        distance: mode,
+        vehicle: (mode == DistanceMode::Geodesic).then_some(vehicle),
+        mean: metrics::summarise(&all),
+        episodes: reports,
+        ignored_trajectories: ignored,
+    })
+}
