@@ -86,6 +86,16 @@ struct Args {
     /// Write per-frame timings and counters (first run) to this CSV file.
     #[arg(long)]
     per_frame_csv: Option<PathBuf>,
+    /// Voxel kernel build: `auto` picks AVX2 + FMA where the CPU has them, `portable` forces
+    /// the baseline build (both give bit-identical maps).
+    #[arg(long, value_enum, default_value_t = Kernel::Auto)]
+    kernel: Kernel,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Kernel {
+    Auto,
+    Portable,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -250,6 +260,7 @@ fn content_hash(map: &VoxelMap) -> u64 {
 
 struct RunResult {
     threads: usize,
+    wide_vectors: bool,
     ms: Vec<f64>,
     stats: Vec<IntegrationStats>,
     peak_rss_mb: Option<f64>,
@@ -287,6 +298,8 @@ fn run(args: &Args, meta: &Meta, frames: &[Frame], threads: usize) -> Result<Run
         ..IntegratorConfig::default()
     };
     let mut integrator = TsdfIntegrator::new(config)?;
+    integrator.set_wide_vectors(args.kernel == Kernel::Auto);
+    let wide_vectors = integrator.wide_vectors();
     let intrinsics = CameraIntrinsics {
         width: meta.width,
         height: meta.height,
@@ -333,6 +346,7 @@ fn run(args: &Args, meta: &Meta, frames: &[Frame], threads: usize) -> Result<Run
     let snapshot_bytes = Some(map.snapshot().context("encoding the snapshot")?.bytes.len() as u64);
     Ok(RunResult {
         threads: integrator.threads(),
+        wide_vectors,
         ms,
         stats,
         peak_rss_mb,
@@ -361,6 +375,7 @@ fn summary(args: &Args, r: &RunResult) -> Value {
     let block_bytes = std::mem::size_of::<gta_proto::map::Block>();
     json!({
         "threads": r.threads,
+        "kernel": if r.wide_vectors { "avx2+fma" } else { "portable" },
         "frames": r.ms.len(),
         "ms_per_frame_median": percentile(&sorted, 0.5),
         "ms_per_frame_p95": percentile(&sorted, 0.95),

@@ -431,8 +431,13 @@ fn room_frames() -> Vec<(CameraIntrinsics, Isometry3<f64>, Vec<f32>)> {
 }
 
 fn integrate_all(config: IntegratorConfig) -> VoxelMap {
+    integrate_all_with(config, true)
+}
+
+fn integrate_all_with(config: IntegratorConfig, wide_vectors: bool) -> VoxelMap {
     let mut m = map();
     let mut integ = integrator(config);
+    integ.set_wide_vectors(wide_vectors);
     for (k, pose, depth) in room_frames() {
         integ.integrate(&mut m, &frame(k, pose, &depth)).unwrap();
     }
@@ -446,6 +451,19 @@ fn result_does_not_depend_on_thread_count() {
         threads: 2,
         ..IntegratorConfig::default()
     });
+    assert_bit_identical(&one, &two);
+}
+
+#[test]
+fn wide_vector_kernel_gives_bit_identical_maps() {
+    // On a CPU without AVX2 both runs use the portable kernel and the test proves nothing more
+    // than determinism; CI machines here have AVX2.
+    let wide = integrate_all_with(one_thread(), true);
+    let portable = integrate_all_with(one_thread(), false);
+    assert_bit_identical(&wide, &portable);
+}
+
+fn assert_bit_identical(one: &VoxelMap, two: &VoxelMap) {
     assert_eq!(one.sorted_keys(), two.sorted_keys());
     assert!(one.block_count() > 50);
     for key in one.sorted_keys() {

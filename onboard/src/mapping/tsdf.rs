@@ -227,6 +227,20 @@ pub struct TsdfIntegrator {
     threads: usize,
     pool: Option<rayon::ThreadPool>,
     scratch: Scratch,
+    /// Use the AVX2 + FMA build of the voxel kernel.
+    avx2: bool,
+}
+
+/// Whether this CPU runs the AVX2 + FMA build of the voxel kernel.
+fn wide_vectors_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 /// Per-frame buffers kept between frames so integration does not allocate in steady state.
@@ -277,6 +291,7 @@ impl TsdfIntegrator {
             threads,
             pool,
             scratch: Scratch::default(),
+            avx2: wide_vectors_available(),
         })
     }
 
@@ -294,6 +309,18 @@ impl TsdfIntegrator {
     /// Worker threads in use (1 = the calling thread).
     pub fn threads(&self) -> usize {
         self.threads
+    }
+
+    /// Whether the voxel kernel runs its AVX2 + FMA build (chosen when the CPU has both).
+    pub fn wide_vectors(&self) -> bool {
+        self.avx2
+    }
+
+    /// Turns the AVX2 + FMA build of the voxel kernel off (`false`) or back on where the CPU
+    /// has it; both builds give bit-identical maps, so this only changes speed (for
+    /// benchmarks). Asking for it on a CPU without AVX2 leaves it off.
+    pub fn set_wide_vectors(&mut self, enabled: bool) {
+        self.avx2 = enabled && wide_vectors_available();
     }
 
     /// Integrates one frame: allocates the blocks its truncation band touches, then updates every
@@ -368,6 +395,7 @@ impl TsdfIntegrator {
             cy: geo.cy as f32,
             inv_fx: (1.0 / geo.fx) as f32,
             inv_fy: (1.0 / geo.fy) as f32,
+            avx2: self.avx2,
         };
         // Voxels updated per block of a run of blocks, with one scratch for the run.
         let run = |chunk: &mut [(BlockKey, &mut Block, u32)]| {
@@ -375,12 +403,10 @@ impl TsdfIntegrator {
             for (key, block, updated) in chunk {
                 let key = *key;
                 *updated = match (falling, along_ray) {
-                    (false, true) => kernel.integrate_block::<false, true>(key, block, &mut lanes),
-                    (true, true) => kernel.integrate_block::<true, true>(key, block, &mut lanes),
-                    (false, false) => {
-                        kernel.integrate_block::<false, false>(key, block, &mut lanes)
-                    }
-                    (true, false) => kernel.integrate_block::<true, false>(key, block, &mut lanes),
+                    (false, true) => kernel.dispatch::<false, true>(key, block, &mut lanes),
+                    (true, true) => kernel.dispatch::<true, true>(key, block, &mut lanes),
+                    (false, false) => kernel.dispatch::<false, false>(key, block, &mut lanes),
+                    (true, false) => kernel.dispatch::<true, false>(key, block, &mut lanes),
                 };
             }
         };
@@ -1322,6 +1348,8 @@ struct Kernel<'a, D> {
     inv_fy: f32,
     /// `offsets[r][n]`: `[U, V, Z]` component `r` of block voxel `n` relative to voxel 0.
     offsets: Box<[[f32; BLOCK_VOXELS]; 3]>,
+    /// Run the AVX2 + FMA build of the kernel (detected on this CPU, and allowed by config).
+    avx2: bool,
 }
 
 /// Per-voxel intermediate results of one block (kept between the kernel's passes).
@@ -1366,7 +1394,53 @@ impl<D: DepthSampler> Kernel<'_, D> {
     ///
     /// Works in passes over all 512 voxels so the arithmetic ones vectorise: project, gather
     /// depth (scalar), fuse the distance, fuse colour (scalar, near the surface only).
+    /// [`Kernel::integrate_block`] built for the widest vector unit this CPU has: the same
+    /// source compiled once for baseline x86-64 (or the target's default) and once with AVX2 +
+    /// FMA, chosen at run time. Only plain IEEE arithmetic is vectorised (no `mul_add`, no
+    /// reductions), so both builds give bit-identical blocks.
+    #[inline]
+    fn dispatch<const FALLING: bool, const RAY: bool>(
+        &self,
+        key: BlockKey,
+        block: &mut Block,
+        lanes: &mut Lanes<D::Raw>,
+    ) -> u32 {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            #[allow(unsafe_code)]
+            // SAFETY: `avx2` is set only when `is_x86_feature_detected!` found both AVX2 and
+            // FMA on this CPU, which is the one requirement of calling a function compiled with
+            // `#[target_feature(enable = "avx2,fma")]`.
+            return unsafe { self.integrate_block_avx2::<FALLING, RAY>(key, block, lanes) };
+        }
+        self.integrate_block_portable::<FALLING, RAY>(key, block, lanes)
+    }
+
     #[inline(never)]
+    fn integrate_block_portable<const FALLING: bool, const RAY: bool>(
+        &self,
+        key: BlockKey,
+        block: &mut Block,
+        lanes: &mut Lanes<D::Raw>,
+    ) -> u32 {
+        self.integrate_block::<FALLING, RAY>(key, block, lanes)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    #[inline(never)]
+    fn integrate_block_avx2<const FALLING: bool, const RAY: bool>(
+        &self,
+        key: BlockKey,
+        block: &mut Block,
+        lanes: &mut Lanes<D::Raw>,
+    ) -> u32 {
+        self.integrate_block::<FALLING, RAY>(key, block, lanes)
+    }
+
+    // Inlined into both builds above, so that each is compiled for its own target features.
+    #[allow(clippy::inline_always)]
+    #[inline(always)]
     fn integrate_block<const FALLING: bool, const RAY: bool>(
         &self,
         key: BlockKey,
