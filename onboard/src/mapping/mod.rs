@@ -38,10 +38,12 @@
 //! The whole frame is one [`gta_proto::map::VoxelMap::edit`]: the map version advances by one
 //! per frame and every visited block is stamped with it (dirty for the next map delta).
 //!
-//! Performance notes (x86-64 baseline, SSE2 only): the per-voxel work runs in passes over the
-//! 512 voxels of a block so that the arithmetic vectorises (rounding and pixel indices through
-//! float bit tricks, selects on bit masks, no integer multiplies); only the depth and colour
-//! gathers are scalar. `tsdf-bench` measures it on the shared dataset.
+//! Performance notes: the per-voxel work runs in passes over the 512 voxels of a block so that
+//! the arithmetic vectorises (rounding and pixel indices through float bit tricks, selects on
+//! bit masks, no integer multiplies); only the depth and colour gathers are scalar. The kernel
+//! is compiled for baseline x86-64 (SSE2) and again with AVX2 + FMA, picked at run time
+//! ([`TsdfIntegrator::wide_vectors`]); both give bit-identical maps. `tsdf-bench` measures it
+//! on the shared dataset (`--kernel portable` forces the baseline build).
 
 mod frame;
 mod tsdf;
