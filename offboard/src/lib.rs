@@ -2,5 +2,15 @@
 //!
 //! It mirrors each robot's map from the deltas of [`gta_proto`], renders what the multimodal model
 //! sees, builds the prompts, calls the model and turns its answer into a validated waypoint.
-//! It depends on `gta-proto` only and never on `gta-onboard`. The server itself is built by the
-//! offboard issue; so far the crate holds nothing but this contract.
+//! It depends on `gta-proto` only and never on `gta-onboard`.
+//!
+//! The reasoning interface, as a library (no server or model client yet):
+//! - [`columns`]: the map seen from above (surface height and ground class per voxel column).
+//! - [`raster`]: RGB8 images, drawing, the built-in digit font, PNG.
+//! - [`render`]: the bird's-eye view with its grid and overlays, imagined views by ray casting.
+//! - [`synth`]: synthetic rooms written straight into a map, for tests and benches.
+
+pub mod columns;
+pub mod raster;
+pub mod render;
+pub mod synth;

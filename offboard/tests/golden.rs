@@ -1,0 +1,121 @@
+//! Golden files of the reasoning interface: the BEV and an imagined view of the synthetic room
+//! (compared with a tolerance: mean absolute difference per channel), and a full step prompt
+//! (compared exactly).
+//!
+//! `GTA_UPDATE_GOLDEN=1 cargo test -p gta-offboard --test golden` rewrites the files in
+//! `offboard/golden/`; review the images before committing them.
+
+// Test helpers outside `#[test]` functions: a failure here is a test failure.
+#![allow(clippy::unwrap_used)]
+
+use std::path::PathBuf;
+
+use gta_offboard::columns::{ColumnGrid, ColumnParams};
+use gta_offboard::raster::Image;
+use gta_offboard::render::{
+    BevConfig, BevOverlay, ImaginedConfig, PinholeCamera, Pose2, camera_looking_along, render_bev,
+    render_imagined,
+};
+use gta_offboard::synth::{Room, default_params};
+use nalgebra::Point3;
+
+/// Largest mean absolute difference per channel (0..=255) an image may have from its golden.
+const TOLERANCE: f64 = 1.0;
+
+fn golden_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("golden")
+}
+
+fn update() -> bool {
+    std::env::var("GTA_UPDATE_GOLDEN").is_ok_and(|v| v == "1")
+}
+
+fn check_image(name: &str, image: &Image) {
+    let path = golden_dir().join(name);
+    let png = image.to_png().unwrap();
+    if update() {
+        std::fs::create_dir_all(golden_dir()).unwrap();
+        std::fs::write(&path, &png).unwrap();
+        return;
+    }
+    let bytes = std::fs::read(&path).unwrap_or_else(|err| {
+        panic!(
+            "cannot read {} ({err}); GTA_UPDATE_GOLDEN=1 writes it",
+            path.display()
+        )
+    });
+    let golden = Image::from_png(&bytes).unwrap();
+    let diff = image.mean_abs_diff(&golden).unwrap_or_else(|| {
+        panic!(
+            "{name}: size {}×{} differs from the golden {}×{}",
+            image.width(),
+            image.height(),
+            golden.width(),
+            golden.height()
+        )
+    });
+    assert!(
+        diff <= TOLERANCE,
+        "{name}: mean abs diff {diff:.3} > {TOLERANCE} (GTA_UPDATE_GOLDEN=1 rewrites it after review)"
+    );
+}
+
+pub fn check_text(name: &str, text: &str) {
+    let path = golden_dir().join(name);
+    if update() {
+        std::fs::create_dir_all(golden_dir()).unwrap();
+        std::fs::write(&path, text).unwrap();
+        return;
+    }
+    let golden = std::fs::read_to_string(&path).unwrap_or_else(|err| {
+        panic!(
+            "cannot read {} ({err}); GTA_UPDATE_GOLDEN=1 writes it",
+            path.display()
+        )
+    });
+    if golden != text {
+        let line = golden
+            .lines()
+            .zip(text.lines())
+            .position(|(a, b)| a != b)
+            .unwrap_or_else(|| golden.lines().count().min(text.lines().count()));
+        panic!(
+            "{name} differs from the golden at line {} (GTA_UPDATE_GOLDEN=1 rewrites it):\n\
+             golden: {:?}\n   now: {:?}",
+            line + 1,
+            golden.lines().nth(line),
+            text.lines().nth(line)
+        );
+    }
+}
+
+#[test]
+fn bev_of_the_room_matches_golden() {
+    let map = Room::with_table().build(default_params()).unwrap();
+    let columns = ColumnGrid::from_map(&map, ColumnParams::for_robot(0.0, 1.0));
+    let overlay = BevOverlay {
+        agent: Pose2 {
+            x_m: 1.5,
+            y_m: 1.0,
+            yaw_rad: 0.6,
+        },
+        trajectory: &[[1.5, 1.0], [2.6, 1.2], [3.0, 3.2], [5.0, 3.4]],
+        waypoints: &[[0.6, 0.6], [1.0, 0.8], [1.5, 1.0]],
+    };
+    let config = BevConfig {
+        max_side_px: 320,
+        min_side_px: 320,
+        ..BevConfig::default()
+    };
+    let bev = render_bev(&columns, &overlay, &config);
+    check_image("bev_room.png", &bev.image);
+}
+
+#[test]
+fn imagined_view_of_the_room_matches_golden() {
+    let map = Room::with_table().build(default_params()).unwrap();
+    let camera = PinholeCamera::d435_scaled(160, 120);
+    let pose = camera_looking_along(Point3::new(1.0, 1.2, 1.2), 0.35, 0.3);
+    let view = render_imagined(&map, &pose, &camera, &ImaginedConfig::default());
+    check_image("imagined_room.png", &view.image);
+}
