@@ -1,10 +1,16 @@
 //! The companion-computer runtime of gta.
 //!
 //! - [`hal`]: the clock (and, later, the hardware traits) the logic takes its inputs from.
+//! - [`config`]: the TOML configuration.
+//! - [`geofence`]: the area and ceiling the robot must stay in.
+//! - [`safety`]: the safety supervisor, a pure state machine.
 //! - [`mapping`]: projective TSDF integration of depth frames into the shared
 //!   [`gta_proto::map::VoxelMap`].
 //!
 //! It depends on `gta-proto` and never on `gta-offboard`.
 
+pub mod config;
+pub mod geofence;
 pub mod hal;
 pub mod mapping;
+pub mod safety;
