@@ -4,6 +4,7 @@
 //! - [`config`]: the TOML configuration.
 //! - [`geofence`]: the area and ceiling the robot must stay in.
 //! - [`safety`]: the safety supervisor, a pure state machine.
+//! - [`topo`]: the paper's topological graph (visit counts, loop alert, vertical awareness).
 //! - [`mapping`]: projective TSDF integration of depth frames into the shared
 //!   [`gta_proto::map::VoxelMap`].
 //!
@@ -14,3 +15,4 @@ pub mod geofence;
 pub mod hal;
 pub mod mapping;
 pub mod safety;
+pub mod topo;
