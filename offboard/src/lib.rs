@@ -5,12 +5,16 @@
 //! It depends on `gta-proto` only and never on `gta-onboard`.
 //!
 //! The reasoning interface, as a library (no server or model client yet):
+//! - [`answer`]: parsing the model's replies, with errors meant to be sent back to it.
 //! - [`columns`]: the map seen from above (surface height and ground class per voxel column).
 //! - [`raster`]: RGB8 images, drawing, the built-in digit font, PNG.
 //! - [`render`]: the bird's-eye view with its grid and overlays, imagined views by ray casting.
 //! - [`synth`]: synthetic rooms written straight into a map, for tests and benches.
+//! - [`views`]: the four ego views of a step (the paper's selection rule) and their grid overlay.
 
+pub mod answer;
 pub mod columns;
 pub mod raster;
 pub mod render;
 pub mod synth;
+pub mod views;
