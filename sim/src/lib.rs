@@ -15,6 +15,7 @@
 //! Still to come: vehicles (drone behind a `MAVLink` flight controller, rover behind Nav2),
 //! cameras and rendering, the simulation clock, episode generation, and a second storey.
 
+pub mod camera;
 pub mod episode;
 pub mod eval;
 pub mod metrics;

@@ -104,6 +104,17 @@ impl Physics {
     pub fn model(&self) -> &MjModel {
         &self.model
     }
+
+    /// The simulation state, for the parts of the simulator that need more than this wrapper
+    /// offers (cameras read it to render and ray-cast).
+    pub fn data(&self) -> &MjData<Arc<MjModel>> {
+        &self.data
+    }
+
+    /// The simulation state, mutably: `MuJoCo`'s scene update and ray casts take it mutably.
+    pub fn data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
+        &mut self.data
+    }
 }
 
 #[cfg(test)]
