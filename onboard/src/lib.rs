@@ -3,6 +3,8 @@
 //! - [`hal`]: the clock (and, later, the hardware traits) the logic takes its inputs from.
 //! - [`config`]: the TOML configuration.
 //! - [`geofence`]: the area and ceiling the robot must stay in.
+//! - [`pose`]: the pose buffer (SE(3) interpolation to capture times), NED → z-up world
+//!   conversions, camera extrinsics with the servo angle.
 //! - [`safety`]: the safety supervisor, a pure state machine.
 //! - [`topo`]: the paper's topological graph (visit counts, loop alert, vertical awareness).
 //! - [`mapping`]: projective TSDF integration of depth frames into the shared
@@ -14,5 +16,6 @@ pub mod config;
 pub mod geofence;
 pub mod hal;
 pub mod mapping;
+pub mod pose;
 pub mod safety;
 pub mod topo;
