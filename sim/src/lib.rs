@@ -16,10 +16,12 @@
 //! cameras and rendering, the simulation clock, episode generation, and a second storey.
 
 pub mod camera;
+pub mod clock;
 pub mod episode;
 pub mod eval;
 pub mod metrics;
 pub mod physics;
 pub mod rng;
 pub mod truth;
+pub mod vehicle;
 pub mod world;
