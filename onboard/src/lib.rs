@@ -7,6 +7,7 @@
 //!   conversions, camera extrinsics with the servo angle.
 //! - [`safety`]: the safety supervisor, a pure state machine.
 //! - [`topo`]: the paper's topological graph (visit counts, loop alert, vertical awareness).
+//! - [`keyframe`]: which frames become keyframes for the server.
 //! - [`mapping`]: projective TSDF integration of depth frames into the shared
 //!   [`gta_proto::map::VoxelMap`].
 //!
@@ -15,6 +16,7 @@
 pub mod config;
 pub mod geofence;
 pub mod hal;
+pub mod keyframe;
 pub mod mapping;
 pub mod pose;
 pub mod safety;
