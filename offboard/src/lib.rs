@@ -7,6 +7,7 @@
 //! The reasoning interface, as a library (no server or model client yet):
 //! - [`answer`]: parsing the model's replies, with errors meant to be sent back to it.
 //! - [`columns`]: the map seen from above (surface height and ground class per voxel column).
+//! - [`prompt`]: the versioned prompt templates (`prompts/`) and what fills them.
 //! - [`raster`]: RGB8 images, drawing, the built-in digit font, PNG.
 //! - [`render`]: the bird's-eye view with its grid and overlays, imagined views by ray casting.
 //! - [`synth`]: synthetic rooms written straight into a map, for tests and benches.
@@ -14,6 +15,7 @@
 
 pub mod answer;
 pub mod columns;
+pub mod prompt;
 pub mod raster;
 pub mod render;
 pub mod synth;

@@ -60,7 +60,7 @@ fn check_image(name: &str, image: &Image) {
     );
 }
 
-pub fn check_text(name: &str, text: &str) {
+fn check_text(name: &str, text: &str) {
     let path = golden_dir().join(name);
     if update() {
         std::fs::create_dir_all(golden_dir()).unwrap();
@@ -118,4 +118,110 @@ fn imagined_view_of_the_room_matches_golden() {
     let pose = camera_looking_along(Point3::new(1.0, 1.2, 1.2), 0.35, 0.3);
     let view = render_imagined(&map, &pose, &camera, &ImaginedConfig::default());
     check_image("imagined_room.png", &view.image);
+}
+
+#[test]
+fn step_prompt_matches_golden() {
+    use gta_offboard::answer::{ChecklistItem, ViewRef};
+    use gta_offboard::prompt::{
+        Alerts, HistoryEntry, ImageList, StepInputs, TopoState, checklist_prompt, step_prompt,
+    };
+    use gta_proto::wire;
+
+    let graph = wire::TopoGraph {
+        nodes: vec![
+            wire::TopoNode {
+                node_id: 0,
+                x_m: 0.0,
+                y_m: 0.0,
+                visit_count: 2,
+            },
+            wire::TopoNode {
+                node_id: 1,
+                x_m: 1.2,
+                y_m: 0.3,
+                visit_count: 4,
+            },
+            wire::TopoNode {
+                node_id: 2,
+                x_m: 2.5,
+                y_m: 1.0,
+                visit_count: 1,
+            },
+        ],
+        edges: vec![],
+        current_node_id: Some(1),
+        vertical_status: wire::VerticalStatus::Upstairs as i32,
+    };
+    let topo = TopoState::from_graph(&graph, 0.42);
+    let robot_alerts = [
+        wire::Alert {
+            kind: wire::AlertKind::ActionFailed as i32,
+            text: "the path to (2.10, 0.80) is blocked".into(),
+            ..Default::default()
+        },
+        wire::Alert {
+            kind: wire::AlertKind::Battery as i32,
+            text: "battery at 25%".into(),
+            ..Default::default()
+        },
+    ];
+    let alerts = Alerts::collect(&topo, 3, &robot_alerts);
+    let history: Vec<HistoryEntry> = (1..=6)
+        .map(|i| HistoryEntry {
+            step: i,
+            thought: format!("Step {i}: the hallway continues to the left, the stairs are ahead."),
+            view: Some(if i % 2 == 0 {
+                ViewRef::Bev
+            } else {
+                ViewRef::Ego(1)
+            }),
+            action: format!(
+                "move to ({}, 400) in view {}",
+                100 * i,
+                if i % 2 == 0 { "bev" } else { "1" }
+            ),
+            outcome: if i == 6 {
+                "failed: blocked".to_owned()
+            } else {
+                "reached".to_owned()
+            },
+        })
+        .collect();
+    let checklist = [
+        ChecklistItem {
+            done: true,
+            text: "Leave the bedroom".into(),
+        },
+        ChecklistItem {
+            done: true,
+            text: "Go up the stairs".into(),
+        },
+        ChecklistItem {
+            done: false,
+            text: "Stop next to the plant".into(),
+        },
+    ];
+    let images = ImageList {
+        bev_side_m: 7.3,
+        ego_view_ids: vec![0, 1, 2, 3],
+        ego_fallback_m: Some(0.8),
+    };
+    let prompt = step_prompt(&StepInputs {
+        robot_kind: "ground robot",
+        instruction: "Leave the bedroom, go up the stairs and stop next to the plant.",
+        checklist: &checklist,
+        topo: &topo,
+        alerts: &alerts,
+        history: &history,
+        history_window: 5,
+        images: &images,
+        d_max_m: 3.0,
+    })
+    .unwrap();
+    check_text("step_prompt_v1.txt", &prompt);
+    let prompt =
+        checklist_prompt("Leave the bedroom, go up the stairs and stop next to the plant.")
+            .unwrap();
+    check_text("checklist_prompt_v1.txt", &prompt);
 }
