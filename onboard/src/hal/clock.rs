@@ -131,7 +131,11 @@ mod tests {
         assert_eq!(clock.now().ns, 100);
         assert_eq!(other.advance(Duration::from_nanos(50)).ns, 150);
         assert_eq!(clock.now().ns, 150);
-        assert_eq!(clock.set(Timestamp::from_ns(120)).ns, 150, "never backwards");
+        assert_eq!(
+            clock.set(Timestamp::from_ns(120)).ns,
+            150,
+            "never backwards"
+        );
         assert_eq!(clock.set(Timestamp::from_ns(1_000)).ns, 1_000);
         assert_eq!(other.now().ns, 1_000);
         assert_eq!(clock.advance(Duration::MAX).ns, i64::MAX, "saturates");
@@ -157,6 +161,9 @@ mod tests {
             duration_between(t, Timestamp::from_ns(3_500)),
             Duration::from_nanos(2_500)
         );
-        assert_eq!(duration_between(Timestamp::from_ns(3_500), t), Duration::ZERO);
+        assert_eq!(
+            duration_between(Timestamp::from_ns(3_500), t),
+            Duration::ZERO
+        );
     }
 }
