@@ -11,9 +11,11 @@
 //!   labelled furniture with named colours), their description and their MJCF.
 //! - [`truth`]: per-vehicle navigability grids, geodesic distances and shortest paths.
 //! - [`metrics`], [`episode`], [`eval`]: the VLN-CE metrics, R2R-CE episode files and scoring.
+//! - [`camera`]: headless RGB-D cameras (EGL + `MuJoCo`'s renderer), exact z-depth, a
+//!   RealSense-like depth model, `CameraInfo` intrinsics, ray-cast ground truth.
 //!
 //! Still to come: vehicles (drone behind a `MAVLink` flight controller, rover behind Nav2),
-//! cameras and rendering, the simulation clock, episode generation, and a second storey.
+//! the simulation clock, episode generation, and a second storey.
 
 pub mod camera;
 pub mod clock;

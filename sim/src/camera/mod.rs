@@ -82,7 +82,7 @@ pub struct Intrinsics {
 
 impl Intrinsics {
     /// A RealSense D435-like colour-aligned depth camera at 640×480: `fx = fy = 385`, principal
-    /// point at the image centre (vertical field of view ≈ 63.9°).
+    /// point at the image centre (vertical field of view ≈ 63.88°).
     pub fn d435() -> Self {
         Self::d435_at(640, 480)
     }
@@ -274,6 +274,42 @@ impl RgbdFrame {
     }
 }
 
+/// When frames fall due at a fixed rate of simulation time: the first call is due, then one frame
+/// per period on a fixed schedule from it (a late call takes the slot it is in, and slots that
+/// passed without a call are skipped, so the rate never drifts).
+#[derive(Debug, Clone)]
+pub struct FrameSchedule {
+    period_ns: i64,
+    next_due_ns: Option<i64>,
+}
+
+impl FrameSchedule {
+    /// A schedule at `rate_hz` frames per second (the period rounded to the nanosecond).
+    pub fn new(rate_hz: f64) -> Self {
+        Self {
+            period_ns: (1e9 / rate_hz).round().max(1.0) as i64,
+            next_due_ns: None,
+        }
+    }
+
+    /// Whether a frame is due at `stamp_ns`; if it is, its slot is taken.
+    pub fn due(&mut self, stamp_ns: i64) -> bool {
+        match self.next_due_ns {
+            None => {
+                self.next_due_ns = Some(stamp_ns.saturating_add(self.period_ns));
+                true
+            }
+            Some(next) if stamp_ns >= next => {
+                let missed = (stamp_ns - next) / self.period_ns;
+                self.next_due_ns =
+                    Some(next.saturating_add((missed + 1).saturating_mul(self.period_ns)));
+                true
+            }
+            Some(_) => false,
+        }
+    }
+}
+
 /// An RGB-D camera drawing a `MuJoCo` model headless.
 pub struct RgbdCamera {
     config: CameraConfig,
@@ -285,7 +321,7 @@ pub struct RgbdCamera {
     rgb_raw: Vec<u8>,
     z_raw: Vec<f32>,
     sequence: u64,
-    next_due_ns: Option<i64>,
+    schedule: FrameSchedule,
 }
 
 impl std::fmt::Debug for RgbdCamera {
@@ -340,6 +376,7 @@ impl RgbdCamera {
             }
         }
         let pixels = config.intrinsics.pixel_count();
+        let schedule = FrameSchedule::new(config.rate_hz);
         Ok(Self {
             config,
             scene,
@@ -349,7 +386,7 @@ impl RgbdCamera {
             rgb_raw: vec![0; 3 * pixels],
             z_raw: vec![0.0; pixels],
             sequence: 0,
-            next_due_ns: None,
+            schedule,
         })
     }
 
@@ -385,23 +422,10 @@ impl RgbdCamera {
         self.config.intrinsics.camera_info(&self.config.frame_id)
     }
 
-    /// Whether a frame is due at simulation time `stamp_ns` by the camera's rate; if it is, the
-    /// slot is taken (the next one is a period later on a fixed schedule from the first frame,
-    /// skipping slots that passed).
+    /// Whether a frame is due at simulation time `stamp_ns` by the camera's rate (see
+    /// [`FrameSchedule`]); if it is, the slot is taken.
     pub fn due(&mut self, stamp_ns: i64) -> bool {
-        let period_ns = (1e9 / self.config.rate_hz).round().max(1.0) as i64;
-        match self.next_due_ns {
-            None => {
-                self.next_due_ns = Some(stamp_ns.saturating_add(period_ns));
-                true
-            }
-            Some(next) if stamp_ns >= next => {
-                let missed = (stamp_ns - next) / period_ns;
-                self.next_due_ns = Some(next.saturating_add((missed + 1) * period_ns));
-                true
-            }
-            Some(_) => false,
-        }
+        self.schedule.due(stamp_ns)
     }
 
     /// Renders a frame of `physics`'s current state from `world_from_camera` (the optical frame),
@@ -597,4 +621,110 @@ pub fn ray_cast_depth(
         })
         .collect();
     RayCastImage { depth_m, geom }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn d435_intrinsics_are_centred_with_square_pixels() {
+        let k = Intrinsics::d435();
+        assert_eq!(
+            (k.width, k.height, k.fx, k.fy, k.cx, k.cy),
+            (640, 480, 385.0, 385.0, 319.5, 239.5)
+        );
+        assert!((k.vertical_fov_rad().to_degrees() - 63.877).abs() < 0.001);
+        let half = Intrinsics::d435_at(320, 240);
+        assert_eq!((half.fx, half.cx, half.cy), (192.5, 159.5, 119.5));
+        assert!((half.vertical_fov_rad() - k.vertical_fov_rad()).abs() < 1e-12);
+        let fov = Intrinsics::from_vertical_fov(640, 480, k.vertical_fov_rad());
+        assert!((fov.fy - 385.0).abs() < 1e-9 && fov.fx == fov.fy);
+    }
+
+    #[test]
+    fn projection_and_back_projection_are_inverse() {
+        let k = Intrinsics {
+            width: 320,
+            height: 240,
+            fx: 200.0,
+            fy: 210.0,
+            cx: 150.0,
+            cy: 130.0,
+        };
+        let p = Point3::new(0.3, -0.2, 2.5);
+        let [u, v] = k.project(&p).unwrap();
+        assert!((u - (200.0 * 0.3 / 2.5 + 150.0)).abs() < 1e-12);
+        let q = k.back_project(u, v, 2.5);
+        assert!((p - q).norm() < 1e-12);
+        assert!(k.project(&Point3::new(0.0, 0.0, -1.0)).is_none());
+    }
+
+    #[test]
+    fn camera_info_has_ros_layout() {
+        let info = Intrinsics::d435().camera_info("cam");
+        assert_eq!(info.distortion_model, "plumb_bob");
+        assert_eq!(info.d, vec![0.0; 5]);
+        assert_eq!(
+            info.k,
+            [385.0, 0.0, 319.5, 0.0, 385.0, 239.5, 0.0, 0.0, 1.0]
+        );
+        assert_eq!(info.p[..4], [385.0, 0.0, 319.5, 0.0]);
+        assert_eq!(
+            (info.width, info.height, info.frame_id.as_str()),
+            (640, 480, "cam")
+        );
+        let json = serde_json::to_value(&info).unwrap();
+        assert_eq!(json["k"][2], 319.5);
+    }
+
+    #[test]
+    fn depth_is_linearised_from_the_reversed_z_buffer() {
+        let (n, f) = (0.05, 20.0);
+        assert!((f64::from(linear_depth(1.0, n, f)) - n).abs() < 1e-9);
+        assert_eq!(linear_depth(0.0, n, f), 0.0, "cleared buffer: no surface");
+        for d in [0.1, 0.5, 1.0, 3.7, 10.0, 19.0] {
+            // what the reversed-z projection writes for depth d
+            let z = (n * (f - d) / (d * (f - n))) as f32;
+            let got = f64::from(linear_depth(z, n, f));
+            assert!((got - d).abs() < 1e-5 * d * d, "{d}: {got}");
+        }
+    }
+
+    #[test]
+    fn frames_fall_due_at_the_rate_on_a_fixed_schedule() {
+        let mut schedule = FrameSchedule::new(15.0);
+        let period = 66_666_667; // 15 Hz, rounded to the nanosecond
+        let ms = 1_000_000;
+        let fired: Vec<i64> = (0..=400)
+            .map(|i| i * 2 * ms)
+            .filter(|&t| schedule.due(t))
+            .collect();
+        // physics steps every 2 ms: frame k falls on the first step at or after k periods
+        let expected: Vec<i64> = (0..12i64)
+            .map(|k: i64| (k * period).unsigned_abs().div_ceil(2 * ms as u64) as i64 * 2 * ms)
+            .collect();
+        assert_eq!(fired, expected);
+        // a jump over several periods gives one frame, then the schedule goes on
+        let mut schedule = FrameSchedule::new(10.0);
+        assert!(schedule.due(0));
+        assert!(schedule.due(350 * ms));
+        assert!(!schedule.due(399 * ms));
+        assert!(schedule.due(400 * ms));
+        assert!(!schedule.due(400 * ms), "one frame per slot");
+    }
+
+    #[test]
+    fn the_optical_frame_looks_along_the_body_x_axis() {
+        let body = Isometry3::from_parts(
+            Translation3::new(1.0, 2.0, 3.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2),
+        );
+        let optical = world_from_optical(&body);
+        // body yawed 90°: forward is world +y, right is world +x, down is world -z
+        assert!((optical.rotation * Vector3::z() - Vector3::y()).norm() < 1e-12);
+        assert!((optical.rotation * Vector3::x() - Vector3::x()).norm() < 1e-12);
+        assert!((optical.rotation * Vector3::y() + Vector3::z()).norm() < 1e-12);
+        assert_eq!(optical.translation, body.translation);
+    }
 }

@@ -75,30 +75,84 @@ impl DepthNoise {
             self.edge_jump_m,
             self.edge_jump_ratio,
         );
+        let normals = normal_table();
         let mut rng = Rng::stream(self.seed, sequence);
-        let mut spare: Option<f64> = None;
+        let (mut bits, mut left) = (0u64, 0u32);
         for (d, edge) in depth_m.iter_mut().zip(edges) {
             let z = f64::from(*d);
             if edge || z < self.min_range_m || z > self.max_range_m {
                 *d = 0.0;
                 continue;
             }
-            let n = spare.take().unwrap_or_else(|| {
-                let (a, b) = gaussian_pair(&mut rng);
-                spare = Some(b);
-                a
-            });
+            if left == 0 {
+                (bits, left) = (rng.next_u64(), 4);
+            }
+            let n = f64::from(normals[(bits & 0xFFFF) as usize]);
+            (bits, left) = (bits >> 16, left - 1);
             *d = (z + self.sigma_m(z) * n).max(0.0) as f32;
         }
     }
 }
 
-/// Two independent standard normal numbers (Box–Muller).
-fn gaussian_pair(rng: &mut Rng) -> (f64, f64) {
-    // 1 - unit() is in (0, 1], so the logarithm is finite.
-    let r = (-2.0 * (1.0 - rng.unit()).ln()).sqrt();
-    let (s, c) = (std::f64::consts::TAU * rng.unit()).sin_cos();
-    (r * c, r * s)
+/// The standard normal distribution's quantiles at the centres of 65536 equal-probability
+/// bins: indexing it with 16 uniform random bits draws a normal number (to within its bin,
+/// tails beyond ±4.3σ cut), four per 64-bit draw, far cheaper than Box–Muller per pixel.
+fn normal_table() -> &'static [f32] {
+    static TABLE: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        (0..1u32 << 16)
+            .map(|i| inverse_normal_cdf((f64::from(i) + 0.5) / 65536.0) as f32)
+            .collect()
+    })
+}
+
+/// The standard normal quantile function (Acklam's rational approximation, relative error
+/// below 1.2e-9), for `p` in (0, 1).
+fn inverse_normal_cdf(p: f64) -> f64 {
+    const A: [f64; 6] = [
+        -3.969_683_028_665_376e1,
+        2.209_460_984_245_205e2,
+        -2.759_285_104_469_687e2,
+        1.383_577_518_672_69e2,
+        -3.066_479_806_614_716e1,
+        2.506_628_277_459_239,
+    ];
+    const B: [f64; 5] = [
+        -5.447_609_879_822_406e1,
+        1.615_858_368_580_409e2,
+        -1.556_989_798_598_866e2,
+        6.680_131_188_771_972e1,
+        -1.328_068_155_288_572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784_894_002_430_293e-3,
+        -3.223_964_580_411_365e-1,
+        -2.400_758_277_161_838,
+        -2.549_732_539_343_734,
+        4.374_664_141_464_968,
+        2.938_163_982_698_783,
+    ];
+    const D: [f64; 4] = [
+        7.784_695_709_041_462e-3,
+        3.224_671_290_700_398e-1,
+        2.445_134_137_142_996,
+        3.754_408_661_907_416,
+    ];
+    let tail = |q: f64| {
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    };
+    const LOW: f64 = 0.024_25;
+    if p < LOW {
+        tail((-2.0 * p.ln()).sqrt())
+    } else if p > 1.0 - LOW {
+        -tail((-2.0 * (1.0 - p).ln()).sqrt())
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    }
 }
 
 /// Marks the depth edges of a row-major `width × height` depth image (0 = no surface): pixels
@@ -168,6 +222,22 @@ mod tests {
                 assert_eq!(e[v * w + u], expected, "pixel ({u}, {v})");
             }
         }
+    }
+
+    #[test]
+    fn the_normal_table_is_the_standard_normal() {
+        assert!(inverse_normal_cdf(0.5).abs() < 1e-12);
+        assert!((inverse_normal_cdf(0.975) - 1.959_963_984_540_054).abs() < 1e-8);
+        assert!((inverse_normal_cdf(0.001) + 3.090_232_306_167_813).abs() < 1e-8);
+        let t = normal_table();
+        let n = t.len() as f64;
+        let mean = t.iter().map(|&x| f64::from(x)).sum::<f64>() / n;
+        let var = t.iter().map(|&x| f64::from(x).powi(2)).sum::<f64>() / n;
+        assert!(
+            mean.abs() < 1e-6 && (var - 1.0).abs() < 1e-3,
+            "{mean} {var}"
+        );
+        assert!(t.windows(2).all(|w| w[0] < w[1]));
     }
 
     #[test]
