@@ -7,6 +7,8 @@
 //! The reasoning interface, as a library (no server or model client yet):
 //! - [`answer`]: parsing the model's replies, with errors meant to be sent back to it.
 //! - [`columns`]: the map seen from above (surface height and ground class per voxel column).
+//! - [`decode`]: a move `(view, u, v)` to a validated waypoint (ray cast, snap, `d_max`, A*).
+//! - [`nav`]: the traversability grid, A* with clearance, counterfactual rollouts.
 //! - [`prompt`]: the versioned prompt templates (`prompts/`) and what fills them.
 //! - [`raster`]: RGB8 images, drawing, the built-in digit font, PNG.
 //! - [`render`]: the bird's-eye view with its grid and overlays, imagined views by ray casting.
@@ -15,6 +17,8 @@
 
 pub mod answer;
 pub mod columns;
+pub mod decode;
+pub mod nav;
 pub mod prompt;
 pub mod raster;
 pub mod render;

@@ -194,6 +194,23 @@ impl Room {
     }
 }
 
+/// Four walls, `thickness_m` thick and 2.5 m high, closing the square `[lo, hi]²` in x and y
+/// (a closet with no door: its floor is observed but cannot be reached).
+pub fn closet(lo: f64, hi: f64, thickness_m: f64) -> [SolidBox; 4] {
+    let wall = |min: [f64; 3], max: [f64; 3]| SolidBox {
+        min,
+        max,
+        color: [90, 90, 90],
+    };
+    let t = thickness_m;
+    [
+        wall([lo, lo, 0.0], [hi, lo + t, 2.5]),
+        wall([lo, hi - t, 0.0], [hi, hi, 2.5]),
+        wall([lo, lo, 0.0], [lo + t, hi, 2.5]),
+        wall([hi - t, lo, 0.0], [hi, hi, 2.5]),
+    ]
+}
+
 /// The standard map resolution (DESIGN §5): 5 cm voxels, 15 cm truncation.
 pub fn default_params() -> MapParams {
     MapParams {

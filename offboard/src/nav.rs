@@ -1,0 +1,419 @@
+//! The traversability grid of the mirrored map, A* on it, and counterfactual rollouts.
+//!
+//! A cell (one voxel column) is traversable when its column is floor ([`ColumnClass::Floor`]:
+//! a surface within a step of the robot's floor and nothing else below the cut, which sits at
+//! robot height plus a margin) and no known non-floor column (obstacle, drop, void) lies within
+//! the robot's radius. Unknown columns are never traversable, and do not inflate (else every
+//! frontier would be unreachable). A* is 8-connected with integer costs (10 straight, 14
+//! diagonal), never cuts a corner, and breaks ties in a fixed order, so paths are deterministic.
+//!
+//! Build the grid once per reasoning step ([`NavGrid::from_map`]) and run every decode and
+//! rollout of that step on it.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
+use gta_proto::map::VoxelMap;
+
+use crate::columns::{ColumnClass, ColumnGrid, ColumnParams};
+
+/// The robot's shape and what it can climb.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NavConfig {
+    /// Clearance radius, metres.
+    pub robot_radius_m: f64,
+    /// Height of the robot, metres (the column cut is this plus 0.3 m above the floor).
+    pub robot_height_m: f64,
+    /// Largest step up or down that is still floor, metres.
+    pub step_m: f64,
+}
+
+impl Default for NavConfig {
+    fn default() -> Self {
+        Self {
+            robot_radius_m: 0.2,
+            robot_height_m: 0.5,
+            step_m: 0.1,
+        }
+    }
+}
+
+/// Traversable cells over a [`ColumnGrid`].
+#[derive(Debug, Clone)]
+pub struct NavGrid {
+    columns: ColumnGrid,
+    free: Vec<bool>,
+}
+
+/// A grid cell `(i, j)` (`i` along x).
+pub type Cell = (usize, usize);
+
+impl NavGrid {
+    /// The grid of `map` for a robot standing on the floor at `floor_z_m`.
+    pub fn from_map(map: &VoxelMap, floor_z_m: f64, config: &NavConfig) -> Self {
+        let params = ColumnParams {
+            step_m: config.step_m,
+            ..ColumnParams::for_robot(floor_z_m, config.robot_height_m)
+        };
+        Self::from_columns(ColumnGrid::from_map(map, params), config.robot_radius_m)
+    }
+
+    /// The grid over already computed columns (the BEV's, when the parameters agree).
+    pub fn from_columns(columns: ColumnGrid, robot_radius_m: f64) -> Self {
+        let (nx, ny) = (columns.nx, columns.ny);
+        let mut free = vec![false; nx * ny];
+        for j in 0..ny {
+            for i in 0..nx {
+                free[j * nx + i] = columns
+                    .cell(i, j)
+                    .is_some_and(|c| c.class == ColumnClass::Floor);
+            }
+        }
+        let r = (robot_radius_m / columns.cell_m).max(0.0);
+        let ri = r.ceil() as i64;
+        let mut disk = Vec::new();
+        for dj in -ri..=ri {
+            for di in -ri..=ri {
+                if ((di * di + dj * dj) as f64) <= r * r {
+                    disk.push((di, dj));
+                }
+            }
+        }
+        let mut inflated = free.clone();
+        for j in 0..ny {
+            for i in 0..nx {
+                let blocking = columns.cell(i, j).is_some_and(|c| {
+                    matches!(
+                        c.class,
+                        ColumnClass::Obstacle | ColumnClass::Below | ColumnClass::Void
+                    )
+                });
+                if !blocking {
+                    continue;
+                }
+                for &(di, dj) in &disk {
+                    let (a, b) = (i as i64 + di, j as i64 + dj);
+                    if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
+                        inflated[b as usize * nx + a as usize] = false;
+                    }
+                }
+            }
+        }
+        free = inflated;
+        Self { columns, free }
+    }
+
+    /// The columns under the grid.
+    pub fn columns(&self) -> &ColumnGrid {
+        &self.columns
+    }
+
+    /// Whether cell `c` is traversable.
+    pub fn traversable(&self, c: Cell) -> bool {
+        c.0 < self.columns.nx && c.1 < self.columns.ny && self.free[c.1 * self.columns.nx + c.0]
+    }
+
+    /// World `(x, y, z)` of cell `c`: its centre on the column's surface.
+    pub fn point(&self, c: Cell) -> [f64; 3] {
+        let [x, y] = self.columns.center(c.0, c.1);
+        let z = self
+            .columns
+            .cell(c.0, c.1)
+            .map_or(f64::NAN, |col| f64::from(col.height_m));
+        [x, y, z]
+    }
+
+    /// The traversable cell nearest to world `(x, y)` within `radius_m` (ties: lower `j`, then
+    /// lower `i`).
+    pub fn nearest_traversable(&self, x: f64, y: f64, radius_m: f64) -> Option<Cell> {
+        let s = self.columns.cell_m;
+        let ci = (x / s).floor() - f64::from(self.columns.ix0);
+        let cj = (y / s).floor() - f64::from(self.columns.iy0);
+        if !(ci.is_finite() && cj.is_finite()) {
+            return None;
+        }
+        let r = (radius_m / s).ceil() as i64;
+        let (ci, cj) = (ci as i64, cj as i64);
+        let mut best: Option<(f64, Cell)> = None;
+        for j in (cj - r).max(0)..=(cj + r).min(self.columns.ny as i64 - 1) {
+            for i in (ci - r).max(0)..=(ci + r).min(self.columns.nx as i64 - 1) {
+                let c = (i as usize, j as usize);
+                if !self.traversable(c) {
+                    continue;
+                }
+                let [px, py] = self.columns.center(c.0, c.1);
+                let d2 = (px - x).powi(2) + (py - y).powi(2);
+                if d2 <= radius_m * radius_m && best.is_none_or(|(bd, _)| d2 < bd) {
+                    best = Some((d2, c));
+                }
+            }
+        }
+        best.map(|(_, c)| c)
+    }
+
+    /// The shortest traversable path from `start` to `goal` (both included), or `None`.
+    pub fn astar(&self, start: Cell, goal: Cell) -> Option<Vec<Cell>> {
+        if !(self.traversable(start) && self.traversable(goal)) {
+            return None;
+        }
+        let nx = self.columns.nx;
+        let idx = |c: Cell| c.1 * nx + c.0;
+        let h = |c: Cell| -> u32 {
+            let dx = c.0.abs_diff(goal.0) as u32;
+            let dy = c.1.abs_diff(goal.1) as u32;
+            10 * dx.max(dy) + 4 * dx.min(dy)
+        };
+        let n = self.free.len();
+        let mut g = vec![u32::MAX; n];
+        let mut parent = vec![usize::MAX; n];
+        let mut closed = vec![false; n];
+        let mut open = BinaryHeap::new();
+        g[idx(start)] = 0;
+        open.push(Reverse((h(start), 0u32, idx(start))));
+        while let Some(Reverse((_, gc, i))) = open.pop() {
+            if closed[i] {
+                continue;
+            }
+            closed[i] = true;
+            let c = (i % nx, i / nx);
+            if c == goal {
+                let mut path = vec![c];
+                let mut k = i;
+                while parent[k] != usize::MAX {
+                    k = parent[k];
+                    path.push((k % nx, k / nx));
+                }
+                path.reverse();
+                return Some(path);
+            }
+            for (di, dj) in [
+                (1i64, 0i64),
+                (-1, 0),
+                (0, 1),
+                (0, -1),
+                (1, 1),
+                (1, -1),
+                (-1, 1),
+                (-1, -1),
+            ] {
+                let (a, b) = (c.0 as i64 + di, c.1 as i64 + dj);
+                if a < 0 || b < 0 {
+                    continue;
+                }
+                let nb = (a as usize, b as usize);
+                if !self.traversable(nb) {
+                    continue;
+                }
+                let diagonal = di != 0 && dj != 0;
+                if diagonal
+                    && !(self.traversable((a as usize, c.1)) && self.traversable((c.0, b as usize)))
+                {
+                    continue;
+                }
+                let ng = gc + if diagonal { 14 } else { 10 };
+                let k = idx(nb);
+                if ng < g[k] {
+                    g[k] = ng;
+                    parent[k] = i;
+                    open.push(Reverse((ng + h(nb), ng, k)));
+                }
+            }
+        }
+        None
+    }
+
+    /// Length of a cell path, metres.
+    pub fn path_length_m(&self, path: &[Cell]) -> f64 {
+        path.windows(2)
+            .map(|w| {
+                let a = self.columns.center(w[0].0, w[0].1);
+                let b = self.columns.center(w[1].0, w[1].1);
+                (a[0] - b[0]).hypot(a[1] - b[1])
+            })
+            .sum()
+    }
+
+    /// Fraction of the columns within `radius_m` of world `(x, y)` that are unknown (columns
+    /// outside the grid count as unknown).
+    pub fn unknown_fraction_around(&self, x: f64, y: f64, radius_m: f64) -> f64 {
+        let s = self.columns.cell_m;
+        let r = (radius_m / s).ceil() as i64;
+        let (mut total, mut unknown) = (0usize, 0usize);
+        for dj in -r..=r {
+            for di in -r..=r {
+                let px = x + di as f64 * s;
+                let py = y + dj as f64 * s;
+                if (px - x).powi(2) + (py - y).powi(2) > radius_m * radius_m {
+                    continue;
+                }
+                total += 1;
+                if self.columns.at(px, py).class == ColumnClass::Unknown {
+                    unknown += 1;
+                }
+            }
+        }
+        if total == 0 {
+            0.0
+        } else {
+            unknown as f64 / total as f64
+        }
+    }
+}
+
+/// Radius around a rollout's end over which unknown space is measured, metres.
+pub const ROLLOUT_UNKNOWN_RADIUS_M: f64 = 1.5;
+/// How far from the requested points a rollout looks for traversable cells, metres.
+pub const ROLLOUT_SNAP_RADIUS_M: f64 = 0.75;
+
+/// What going from one point to another would mean (a counterfactual rollout).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rollout {
+    /// A traversable path exists.
+    pub reachable: bool,
+    /// Its length, metres (`None` when unreachable).
+    pub path_length_m: Option<f64>,
+    /// The path, world points on the floor, with collinear points dropped (empty when
+    /// unreachable).
+    pub path: Vec<[f64; 3]>,
+    /// Where it ends: the traversable point nearest to the requested end (the requested end
+    /// itself when there is none nearby).
+    pub end: [f64; 3],
+    /// Fraction of unknown columns within [`ROLLOUT_UNKNOWN_RADIUS_M`] of the end.
+    pub unknown_fraction_around_end: f64,
+    /// Floor height at the end minus floor height at the start, metres (0 if either is
+    /// unknown).
+    pub height_change_m: f64,
+}
+
+/// Rolls a move from `from` to `to` (world points) out on `grid`.
+pub fn rollout(grid: &NavGrid, from: [f64; 3], to: [f64; 3]) -> Rollout {
+    let start = grid.nearest_traversable(from[0], from[1], ROLLOUT_SNAP_RADIUS_M);
+    let goal = grid.nearest_traversable(to[0], to[1], ROLLOUT_SNAP_RADIUS_M);
+    let end = goal.map_or(to, |g| grid.point(g));
+    let path = match (start, goal) {
+        (Some(s), Some(g)) => grid.astar(s, g),
+        _ => None,
+    };
+    let height_change_m = match (start, goal) {
+        (Some(s), Some(g)) => {
+            let d = grid.point(g)[2] - grid.point(s)[2];
+            if d.is_finite() { d } else { 0.0 }
+        }
+        _ => 0.0,
+    };
+    let unknown_fraction_around_end =
+        grid.unknown_fraction_around(end[0], end[1], ROLLOUT_UNKNOWN_RADIUS_M);
+    match path {
+        Some(cells) => Rollout {
+            reachable: true,
+            path_length_m: Some(grid.path_length_m(&cells)),
+            path: simplify(&cells)
+                .into_iter()
+                .map(|c| grid.point(c))
+                .collect(),
+            end,
+            unknown_fraction_around_end,
+            height_change_m,
+        },
+        None => Rollout {
+            reachable: false,
+            path_length_m: None,
+            path: Vec::new(),
+            end,
+            unknown_fraction_around_end,
+            height_change_m,
+        },
+    }
+}
+
+/// Drops the cells where the path goes straight on.
+fn simplify(cells: &[Cell]) -> Vec<Cell> {
+    if cells.len() <= 2 {
+        return cells.to_vec();
+    }
+    let dir = |a: Cell, b: Cell| (b.0 as i64 - a.0 as i64, b.1 as i64 - a.1 as i64);
+    let mut out = vec![cells[0]];
+    for w in cells.windows(3) {
+        if dir(w[0], w[1]) != dir(w[1], w[2]) {
+            out.push(w[1]);
+        }
+    }
+    out.push(cells[cells.len() - 1]);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::{Room, closet, default_params};
+
+    fn room_grid(room: &Room) -> NavGrid {
+        let map = room.build(default_params()).unwrap();
+        NavGrid::from_map(&map, 0.0, &NavConfig::default())
+    }
+
+    #[test]
+    fn floor_is_traversable_with_clearance_from_walls_and_the_table() {
+        let grid = room_grid(&Room::with_table());
+        let c = |x, y| grid.columns().cell_of(x, y).unwrap();
+        assert!(grid.traversable(c(1.0, 1.0)));
+        // On the table, beside it within the radius, next to a wall: not.
+        assert!(!grid.traversable(c(4.0, 2.0)));
+        assert!(!grid.traversable(c(3.3, 2.0)));
+        assert!(!grid.traversable(c(0.1, 2.0)));
+        assert!(grid.traversable(c(3.1, 2.0)));
+        // Unknown corner.
+        assert!(!grid.traversable(c(5.8, 3.6)));
+        let near = grid.nearest_traversable(4.0, 2.0, 1.0).unwrap();
+        let p = grid.point(near);
+        assert!(p[2].abs() < 0.01);
+        let d = (p[0] - 4.0).hypot(p[1] - 2.0);
+        assert!((0.55..0.75).contains(&d), "{p:?} {d}");
+    }
+
+    #[test]
+    fn astar_goes_around_the_table_and_is_deterministic() {
+        let grid = room_grid(&Room::with_table());
+        let r = rollout(&grid, [2.5, 2.0, 0.0], [5.3, 2.0, 0.0]);
+        assert!(r.reachable);
+        let len = r.path_length_m.unwrap();
+        // Straight would be 2.8 m; around the table (±0.4 m + clearance) is longer.
+        assert!(len > 2.9 && len < 4.5, "{len}");
+        for p in &r.path {
+            // Distance to the table's footprint ≥ the radius, less half a cell.
+            let dx = (3.4 - p[0]).max(p[0] - 4.6).max(0.0);
+            let dy = (1.6 - p[1]).max(p[1] - 2.4).max(0.0);
+            assert!(
+                dx.hypot(dy) >= 0.175,
+                "path point {p:?} too close to the table"
+            );
+        }
+        assert_eq!(r, rollout(&grid, [2.5, 2.0, 0.0], [5.3, 2.0, 0.0]));
+        assert!(r.height_change_m.abs() < 0.01);
+    }
+
+    #[test]
+    fn a_closed_room_is_unreachable_and_the_unknown_corner_is_unknown() {
+        let mut room = Room::with_table();
+        // A closet of thin walls around [0.8, 1.8]².
+        room.boxes.extend(closet(0.8, 1.8, 0.1));
+        let grid = room_grid(&room);
+        let r = rollout(&grid, [3.0, 3.0, 0.0], [1.3, 1.3, 0.0]);
+        assert!(!r.reachable);
+        assert_eq!(r.path_length_m, None);
+        let open = rollout(&grid, [3.0, 3.0, 0.0], [2.5, 0.5, 0.0]);
+        assert!(open.reachable);
+        let towards_unknown = rollout(&grid, [3.0, 3.0, 0.0], [5.0, 3.3, 0.0]);
+        assert!(
+            towards_unknown.unknown_fraction_around_end > 0.1,
+            "{towards_unknown:?}"
+        );
+        assert!(open.unknown_fraction_around_end < towards_unknown.unknown_fraction_around_end);
+    }
+
+    #[test]
+    fn simplify_keeps_corners_only() {
+        let cells = [(0, 0), (1, 0), (2, 0), (3, 1), (4, 2), (4, 3)];
+        assert_eq!(simplify(&cells), vec![(0, 0), (2, 0), (4, 2), (4, 3)]);
+    }
+}
