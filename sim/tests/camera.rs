@@ -5,6 +5,9 @@
 //! These need headless EGL (`libegl1 libegl-mesa0 libgl1-mesa-dri` on Debian; `.ci/run` installs
 //! them) and fail, saying so, without it.
 
+// Pixel loops index several images of the same size at once.
+#![allow(clippy::needless_range_loop)]
+
 use gta_sim::camera::{
     CameraConfig, DepthNoise, Intrinsics, RgbdCamera, RgbdFrame, depth_edges, model_camera_pose,
     ray_cast_depth, world_from_optical,
@@ -196,7 +199,7 @@ fn colours_are_the_mjcf_colours_under_grey_light() {
         let (w, h) = (k.width as usize, k.height as usize);
         let truth = ray_cast_depth(&mut physics, &k, &pose, 20.0);
         let edges = edge_mask(&truth.depth_m, w, h);
-        let mut per_geom: std::collections::BTreeMap<usize, Vec<f64>> = Default::default();
+        let mut per_geom = std::collections::BTreeMap::<usize, Vec<f64>>::new();
         for i in 0..w * h {
             let Some(g) = truth.geom[i] else { continue };
             if edges[i] {

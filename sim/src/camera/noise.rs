@@ -138,11 +138,11 @@ fn inverse_normal_cdf(p: f64) -> f64 {
         2.445_134_137_142_996,
         3.754_408_661_907_416,
     ];
+    const LOW: f64 = 0.024_25;
     let tail = |q: f64| {
         (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
             / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
     };
-    const LOW: f64 = 0.024_25;
     if p < LOW {
         tail((-2.0 * p.ln()).sqrt())
     } else if p > 1.0 - LOW {
