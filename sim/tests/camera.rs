@@ -9,15 +9,16 @@
 #![allow(clippy::needless_range_loop)]
 
 use gta_sim::camera::{
-    CameraConfig, DepthNoise, Intrinsics, RgbdCamera, RgbdFrame, depth_edges, model_camera_pose,
-    ray_cast_depth, world_from_optical,
+    CameraConfig, DEFAULT_GEOM_GROUPS, DepthNoise, Intrinsics, RgbdCamera, RgbdFrame, depth_edges,
+    model_camera_pose, ray_cast_depth, world_from_optical,
 };
 use gta_sim::physics::Physics;
 use gta_sim::world::{generate_house, mjcf::write_mjcf};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 /// A 6 × 5 × 2.5 m box room (inner faces at x = ±3, y = ±2.5, z = 0 and 2.5) with a red box
-/// (0.6 × 0.6 × 1 m, centre (1.5, 0, 0.5)) and a model camera; only the headlight, so a surface's
+/// (0.6 × 0.6 × 1 m, centre (1.5, 0, 0.5)), a thin "shell" in geom group 3 (hidden by default)
+/// and a model camera; only the headlight, so a surface's
 /// colour is its rgba times a grey factor.
 const ROOM: &str = r#"<mujoco>
   <visual>
@@ -31,6 +32,7 @@ const ROOM: &str = r#"<mujoco>
     <geom name="wall_south" type="box" pos="0 -2.55 1.25" size="3.1 0.05 1.25" rgba="0.7 0.4 0.1 1"/>
     <geom name="ceiling" type="box" pos="0 0 2.55" size="3.1 2.6 0.05" rgba="0.9 0.9 0.9 1"/>
     <geom name="red_box" type="box" pos="1.5 0 0.5" size="0.3 0.3 0.5" rgba="0.85 0.1 0.1 1"/>
+    <geom name="shell" group="3" type="box" pos="-2 0 0.8" size="0.05 0.2 0.2" rgba="1 1 1 1"/>
     <camera name="corner" pos="-2.5 -2 1.5" xyaxes="0.6 -0.8 0 0.3 0.225 0.927" fovy="50"/>
   </worldbody>
 </mujoco>"#;
@@ -85,7 +87,13 @@ fn edge_mask(depth: &[f32], w: usize, h: usize) -> Vec<bool> {
 fn compare_with_rays(physics: &mut Physics, frame: &RgbdFrame) -> (f64, f64, usize) {
     let k = frame.intrinsics;
     let (w, h) = (k.width as usize, k.height as usize);
-    let truth = ray_cast_depth(physics, &k, &frame.world_from_camera, 20.0);
+    let truth = ray_cast_depth(
+        physics,
+        &k,
+        &frame.world_from_camera,
+        DEFAULT_GEOM_GROUPS,
+        20.0,
+    );
     let edges = edge_mask(&truth.depth_m, w, h);
     let mut errors = Vec::new();
     for i in 0..w * h {
@@ -197,7 +205,7 @@ fn colours_are_the_mjcf_colours_under_grey_light() {
         let frame = cam.render(&mut physics, &pose, 0).unwrap();
         let k = frame.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
-        let truth = ray_cast_depth(&mut physics, &k, &pose, 20.0);
+        let truth = cam.ray_cast(&mut physics, &pose);
         let edges = edge_mask(&truth.depth_m, w, h);
         let mut per_geom = std::collections::BTreeMap::<usize, Vec<f64>>::new();
         for i in 0..w * h {
@@ -407,5 +415,42 @@ fn the_depth_model_on_rendered_frames_is_seeded_and_switchable() {
         mm.iter()
             .zip(&a0.depth_m)
             .all(|(&m, &d)| (f64::from(m) - f64::from(d) * 1000.0).abs() <= 0.5 + 1e-3)
+    );
+}
+
+#[test]
+fn cameras_see_only_their_geom_groups() {
+    let mut physics = physics(ROOM);
+    let pose = optical_pose([-2.5, 0.0, 0.8], 0.0, 0.0, 0.0);
+    let k = Intrinsics::d435_at(160, 120);
+    let mut default = camera(&physics, config(k));
+    let mut all = camera(
+        &physics,
+        CameraConfig {
+            geom_groups: [true; 6],
+            ..config(k)
+        },
+    );
+    let (u, v) = (80, 60);
+    // the red box's face at x = 1.2 is 3.7 m ahead; the shell's at x = -2.05 is 0.45 m
+    let seen = |frame: &RgbdFrame| f64::from(frame.depth_at(u, v));
+    let d = seen(&default.render(&mut physics, &pose, 0).unwrap());
+    assert!((d - 3.7).abs() < 1e-3, "{d}");
+    let d = seen(&all.render(&mut physics, &pose, 0).unwrap());
+    assert!((d - 0.45).abs() < 1e-3, "{d}");
+    let i = v as usize * 160 + u as usize;
+    assert!((f64::from(default.ray_cast(&mut physics, &pose).depth_m[i]) - 3.7).abs() < 1e-3);
+    assert!((f64::from(all.ray_cast(&mut physics, &pose).depth_m[i]) - 0.45).abs() < 1e-3);
+}
+
+#[test]
+fn a_missing_egl_is_reported_with_the_packages_to_install() {
+    let err = gta_sim::camera::CameraError::EglUnavailable {
+        detail: "no EGL library".into(),
+    };
+    let message = err.to_string();
+    assert!(
+        message.contains("apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"),
+        "{message}"
     );
 }

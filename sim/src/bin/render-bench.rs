@@ -18,7 +18,8 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Parser;
 use gta_sim::camera::{
-    CameraConfig, DepthNoise, Intrinsics, RgbdCamera, ray_cast_depth, world_from_optical,
+    CameraConfig, DEFAULT_GEOM_GROUPS, DepthNoise, Intrinsics, RgbdCamera, ray_cast_depth,
+    world_from_optical,
 };
 use gta_sim::physics::Physics;
 use gta_sim::world::{generate_house, mjcf::write_mjcf};
@@ -115,7 +116,7 @@ fn main() -> Result<()> {
     let mut samples = Vec::new();
     for i in 0..10.min(args.frames) {
         let pose = &poses[i % poses.len()];
-        let (_, ms) = time_ms(|| ray_cast_depth(&mut physics, &k, pose, 20.0));
+        let (_, ms) = time_ms(|| ray_cast_depth(&mut physics, &k, pose, DEFAULT_GEOM_GROUPS, 20.0));
         samples.push(ms);
     }
     let (median, p95) = stats(samples);

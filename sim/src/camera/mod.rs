@@ -209,6 +209,9 @@ pub struct CameraConfig {
     pub frame_id: String,
     /// The RealSense-like depth error model; `None` gives ideal depth.
     pub noise: Option<DepthNoise>,
+    /// Which geom groups (0–5) the camera sees, `MuJoCo`'s default 0–2: a vehicle can put its
+    /// own visuals in group 3 or above to keep them out of its camera's view.
+    pub geom_groups: [bool; 6],
 }
 
 impl Default for CameraConfig {
@@ -221,9 +224,13 @@ impl Default for CameraConfig {
             far_m: 20.0,
             frame_id: "camera_color_optical_frame".to_owned(),
             noise: None,
+            geom_groups: DEFAULT_GEOM_GROUPS,
         }
     }
 }
+
+/// The geom groups a camera sees by default (`MuJoCo`'s visualiser default: 0, 1 and 2).
+pub const DEFAULT_GEOM_GROUPS: [bool; 6] = [true, true, true, false, false, false];
 
 /// One rendered RGB-D frame.
 #[derive(Debug, Clone)]
@@ -377,11 +384,15 @@ impl RgbdCamera {
         }
         let pixels = config.intrinsics.pixel_count();
         let schedule = FrameSchedule::new(config.rate_hz);
+        let option = MjvOption {
+            geomgroup: config.geom_groups.map(u8::from),
+            ..MjvOption::default()
+        };
         Ok(Self {
             config,
             scene,
             gl,
-            option: MjvOption::default(),
+            option,
             user_camera: MjvCamera::new_user(),
             rgb_raw: vec![0; 3 * pixels],
             z_raw: vec![0.0; pixels],
@@ -426,6 +437,36 @@ impl RgbdCamera {
     /// [`FrameSchedule`]); if it is, the slot is taken.
     pub fn due(&mut self, stamp_ns: i64) -> bool {
         self.schedule.due(stamp_ns)
+    }
+
+    /// Ray-cast ground truth for this camera's view from `world_from_camera`: its intrinsics, the
+    /// geom groups it draws, rays up to its far plane (see [`ray_cast_depth`]).
+    pub fn ray_cast(
+        &self,
+        physics: &mut Physics,
+        world_from_camera: &Isometry3<f64>,
+    ) -> RayCastImage {
+        let k = &self.config.intrinsics;
+        let (w, h) = (f64::from(k.width) - 0.5, f64::from(k.height) - 0.5);
+        let longest_ray = [(-0.5, -0.5), (w, -0.5), (-0.5, h), (w, h)]
+            .iter()
+            .map(|&(u, v)| k.ray(u, v).norm())
+            .fold(1.0, f64::max);
+        let far = self.config.far_m;
+        let mut image = ray_cast_depth(
+            physics,
+            k,
+            world_from_camera,
+            self.config.geom_groups,
+            far * longest_ray,
+        );
+        // as rendered: nothing at or beyond the far plane
+        for d in &mut image.depth_m {
+            if f64::from(*d) >= far {
+                *d = 0.0;
+            }
+        }
+        image
     }
 
     /// Renders a frame of `physics`'s current state from `world_from_camera` (the optical frame),
@@ -579,14 +620,16 @@ pub struct RayCastImage {
 }
 
 /// Casts one ray through each pixel centre of `intrinsics` from `world_from_camera` against the
-/// geoms the camera draws (groups 0–2), up to `max_range_m` along the ray.
+/// geoms in `geom_groups` (a camera's [`CameraConfig::geom_groups`] for what it draws), up to
+/// `max_range_m` along the ray.
 pub fn ray_cast_depth(
     physics: &mut Physics,
     intrinsics: &Intrinsics,
     world_from_camera: &Isometry3<f64>,
+    geom_groups: [bool; 6],
     max_range_m: f64,
 ) -> RayCastImage {
-    let option = MjvOption::default();
+    let groups = geom_groups.map(u8::from);
     let (w, h) = (intrinsics.width, intrinsics.height);
     let mut directions = Vec::with_capacity(intrinsics.pixel_count());
     let mut scale = Vec::with_capacity(intrinsics.pixel_count());
@@ -603,7 +646,7 @@ pub fn ray_cast_depth(
     let (geom, distance) = physics.data_mut().multi_ray(
         &[origin.x, origin.y, origin.z],
         &directions,
-        Some(&option.geomgroup),
+        Some(&groups),
         true,
         None,
         max_range_m,
