@@ -225,13 +225,15 @@ impl Image {
         self.text(x, y, text, scale, fg);
     }
 
-    /// Encodes the image as an 8-bit RGB PNG (deterministic bytes).
+    /// Encodes the image as an 8-bit RGB PNG (deterministic bytes; the fast deflate mode,
+    /// since images are encoded on every reasoning step).
     pub fn to_png(&self) -> Result<Vec<u8>, Error> {
         let mut out = Vec::new();
         {
             let mut enc = png::Encoder::new(&mut out, self.width, self.height);
             enc.set_color(png::ColorType::Rgb);
             enc.set_depth(png::BitDepth::Eight);
+            enc.set_compression(png::Compression::Fast);
             let mut writer = enc.write_header()?;
             writer.write_image_data(&self.data)?;
             writer.finish()?;

@@ -11,7 +11,7 @@
 //! Image axes: `u` grows to the right with world `x`, `v` grows downward with world `−y`
 //! (north up, for a world whose `y` points left of `x`).
 
-use crate::columns::{ColumnClass, ColumnGrid};
+use crate::columns::{Column, ColumnClass, ColumnGrid};
 use crate::raster::{Image, text_size};
 
 /// Maps between world `(x, y)`, BEV pixels and the normalised grid `(u, v) ∈ [0, 1000]²`.
@@ -192,13 +192,40 @@ pub fn render_bev(columns: &ColumnGrid, overlay: &BevOverlay<'_>, config: &BevCo
     let mut classes = vec![ColumnClass::Unknown; side * side];
     let p = &columns.params;
     let span = (p.cut_z_m - p.floor_z_m).max(1e-3);
-    for py in 0..side {
-        for px in 0..side {
-            let [x, y] = transform.pixel_to_world(
+    // x depends on the pixel column only and y on the row only: look the grid indices up once.
+    let index = |w: f64, origin: i32, n: usize| -> Option<usize> {
+        let i = (w / columns.cell_m).floor() - f64::from(origin);
+        (i >= 0.0 && i < n as f64).then_some(i as usize)
+    };
+    let cols_i: Vec<Option<usize>> = (0..side)
+        .map(|px| {
+            let [x, _] = transform.pixel_to_world(
                 f64::from(transform.left_px) + px as f64 + 0.5,
+                f64::from(transform.top_px),
+            );
+            index(x, columns.ix0, columns.nx)
+        })
+        .collect();
+    let rows_j: Vec<Option<usize>> = (0..side)
+        .map(|py| {
+            let [_, y] = transform.pixel_to_world(
+                f64::from(transform.left_px),
                 f64::from(transform.top_px) + py as f64 + 0.5,
             );
-            let col = columns.at(x, y);
+            index(y, columns.iy0, columns.ny)
+        })
+        .collect();
+    let unknown = Column {
+        class: ColumnClass::Unknown,
+        height_m: f32::NAN,
+        color: [0; 3],
+    };
+    for py in 0..side {
+        for px in 0..side {
+            let col = match (cols_i[px], rows_j[py]) {
+                (Some(i), Some(j)) => columns.cell(i, j).copied().unwrap_or(unknown),
+                _ => unknown,
+            };
             classes[py * side + px] = col.class;
             let h = f64::from(col.height_m) - p.floor_z_m;
             let color = match col.class {
