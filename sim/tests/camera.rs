@@ -112,12 +112,12 @@ fn compare_with_rays(physics: &mut Physics, frame: &RgbdFrame) -> (f64, f64, usi
     errors.sort_by(f64::total_cmp);
     let median = errors[errors.len() / 2];
     let within = errors.iter().filter(|e| **e <= 0.03).count() as f64 / errors.len() as f64;
-    // what was compared is surfaces, not empty space
+    // what was compared is mostly surfaces, not empty space (houses have no ceiling)
     let with_depth = (0..w * h)
         .filter(|&i| !edges[i] && truth.depth_m[i] > 0.3)
         .count();
     assert!(
-        with_depth * 10 >= errors.len() * 9,
+        with_depth * 2 >= errors.len(),
         "{with_depth} of {} pixels see a surface",
         errors.len()
     );
@@ -453,4 +453,45 @@ fn a_missing_egl_is_reported_with_the_packages_to_install() {
         message.contains("apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri"),
         "{message}"
     );
+}
+
+#[test]
+fn the_drones_forward_camera_sees_the_house_and_not_the_drone() {
+    use gta_sim::vehicle::drone;
+    let scene = generate_house(3);
+    let [x, y] = scene.rooms[0].interior.centre();
+    let start = drone::StartPose::on_ground(x, y, 0.0, 0.5);
+    let mjcf = drone::insert_into_mjcf(&write_mjcf(&scene), &start).unwrap();
+    let mut physics = physics(&mjcf);
+    let mut cam = RgbdCamera::from_model_camera(
+        physics.model(),
+        drone::CAMERA,
+        320,
+        240,
+        CameraConfig::default(),
+    )
+    .unwrap_or_else(|err| panic!("{err}"));
+    let pose = model_camera_pose(physics.data(), drone::CAMERA).unwrap();
+    // looking along the body's +x (heading 0.5 rad), image x to the body's right (the MJCF
+    // writes the start quaternion to five decimals)
+    let forward = pose.rotation * Vector3::z();
+    assert!((forward - Vector3::new(0.5f64.cos(), 0.5f64.sin(), 0.0)).norm() < 1e-4);
+    assert!(
+        (pose.rotation * Vector3::x() - Vector3::new(0.5f64.sin(), -0.5f64.cos(), 0.0)).norm()
+            < 1e-4
+    );
+    let frame = cam.render(&mut physics, &pose, 0).unwrap();
+    let truth = cam.ray_cast(&mut physics, &pose);
+    let own = truth
+        .geom
+        .iter()
+        .flatten()
+        .filter(|&&g| physics.geom_name(g).is_some_and(|n| n.starts_with("drone")))
+        .count();
+    assert_eq!(
+        own, 0,
+        "the drone's own geoms fill {own} pixels of its camera"
+    );
+    let (median, within, _) = compare_with_rays(&mut physics, &frame);
+    assert!(median < 0.01 && within >= 0.99, "{median} {within}");
 }
