@@ -1,5 +1,6 @@
 //! A small RGB8 raster with the drawing the renders need (lines, dots, triangles, boxes, a
-//! built-in bitmap font for digits and a few capitals) and PNG encode / decode.
+//! built-in bitmap font for digits and a few capitals), PNG encode / decode and JPEG decode
+//! (keyframes).
 //!
 //! Everything is integer or plain `f64` arithmetic in a fixed order, so the same calls give
 //! the same bytes on every machine.
@@ -23,6 +24,9 @@ pub enum Error {
         /// Its bit depth.
         depth: png::BitDepth,
     },
+    /// The bytes are not a JPEG this module reads, or it is larger than allowed.
+    #[error("JPEG decoding failed: {0}")]
+    Jpeg(String),
     /// Pixel data whose length does not match `width · height · 3`.
     #[error("RGB8 data of {len} bytes does not fit {width}×{height}")]
     BadSize {
@@ -262,6 +266,27 @@ impl Image {
         Self::from_rgb8(info.width, info.height, data)
     }
 
+    /// Decodes a JPEG (a keyframe's colour image) to RGB8, refusing images wider or higher
+    /// than `max_side_px`.
+    pub fn from_jpeg(bytes: &[u8], max_side_px: usize) -> Result<Self, Error> {
+        use zune_jpeg::JpegDecoder;
+        use zune_jpeg::zune_core::bytestream::ZCursor;
+        use zune_jpeg::zune_core::colorspace::ColorSpace;
+        use zune_jpeg::zune_core::options::DecoderOptions;
+        let options = DecoderOptions::default()
+            .jpeg_set_out_colorspace(ColorSpace::RGB)
+            .set_max_width(max_side_px)
+            .set_max_height(max_side_px);
+        let mut decoder = JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+        let data = decoder
+            .decode()
+            .map_err(|e| Error::Jpeg(format!("{e:?}")))?;
+        let info = decoder
+            .info()
+            .ok_or_else(|| Error::Jpeg("no image header".to_owned()))?;
+        Self::from_rgb8(u32::from(info.width), u32::from(info.height), data)
+    }
+
     /// Mean absolute difference per channel between two images of the same size (0..=255);
     /// `None` if the sizes differ. For golden-image tests with a tolerance.
     pub fn mean_abs_diff(&self, other: &Self) -> Option<f64> {
@@ -363,6 +388,33 @@ mod tests {
         img.disc([5.0, 5.0], 1.0, [7; 3]);
         assert_eq!(img.get(5, 5), Some([7; 3]));
         assert_eq!(img.get(7, 5), Some([0; 3]));
+    }
+
+    #[test]
+    fn jpeg_keyframes_decode_to_rgb() {
+        let bytes = include_bytes!("../tests/fixtures/split_32x16.jpg");
+        let img = Image::from_jpeg(bytes, 4096).unwrap();
+        assert_eq!((img.width(), img.height()), (32, 16));
+        let close = |a: [u8; 3], b: [u8; 3]| (0..3).all(|k| a[k].abs_diff(b[k]) < 12);
+        assert!(
+            close(img.get(4, 8).unwrap(), [220, 30, 30]),
+            "{:?}",
+            img.get(4, 8)
+        );
+        assert!(
+            close(img.get(28, 8).unwrap(), [30, 30, 220]),
+            "{:?}",
+            img.get(28, 8)
+        );
+        assert!(matches!(Image::from_jpeg(bytes, 16), Err(Error::Jpeg(_))));
+        assert!(matches!(
+            Image::from_jpeg(&bytes[..100], 4096),
+            Err(Error::Jpeg(_))
+        ));
+        assert!(matches!(
+            Image::from_jpeg(b"nope", 4096),
+            Err(Error::Jpeg(_))
+        ));
     }
 
     #[test]

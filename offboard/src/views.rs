@@ -209,6 +209,46 @@ pub fn overlay_ego_grid(image: &mut Image, view_id: u8) {
     image.label(w - tw - 2 * s, 2 * s, &id, s, [255; 3], palette::AGENT);
 }
 
+/// Why an ego image could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum EgoImageError {
+    /// The keyframe's JPEG does not decode.
+    #[error("keyframe image: {0}")]
+    Decode(#[from] crate::raster::Error),
+    /// The JPEG's size is not the one its intrinsics describe (so `(u, v)` would decode to the
+    /// wrong ray).
+    #[error("keyframe image is {width}×{height} but its intrinsics say {iw}×{ih}")]
+    SizeMismatch {
+        /// JPEG width.
+        width: u32,
+        /// JPEG height.
+        height: u32,
+        /// Intrinsics width.
+        iw: u32,
+        /// Intrinsics height.
+        ih: u32,
+    },
+}
+
+/// Largest keyframe image side accepted, pixels.
+pub const MAX_KEYFRAME_SIDE_PX: usize = 4096;
+
+/// The ego image of a view: the keyframe's JPEG decoded, checked against its intrinsics, with
+/// the grid and the view id drawn on it.
+pub fn ego_image(jpeg: &[u8], camera: &PinholeCamera, view_id: u8) -> Result<Image, EgoImageError> {
+    let mut image = Image::from_jpeg(jpeg, MAX_KEYFRAME_SIDE_PX)?;
+    if (image.width(), image.height()) != (camera.width_px, camera.height_px) {
+        return Err(EgoImageError::SizeMismatch {
+            width: image.width(),
+            height: image.height(),
+            iw: camera.width_px,
+            ih: camera.height_px,
+        });
+    }
+    overlay_ego_grid(&mut image, view_id);
+    Ok(image)
+}
+
 /// Normalised `(u, v)` to a continuous pixel position of an image of `width × height`.
 pub fn uv_to_pixel(u: f64, v: f64, width_px: u32, height_px: u32) -> [f64; 2] {
     [
@@ -299,6 +339,23 @@ mod tests {
             select_ego_views(&kfs, Vector3::new(f64::NAN, 0.0, 0.0), 0.0, 0.5),
             Err(Error::NonFinitePose)
         );
+    }
+
+    #[test]
+    fn ego_image_decodes_the_keyframe_and_checks_its_size() {
+        let jpeg = include_bytes!("../tests/fixtures/split_32x16.jpg");
+        let cam = PinholeCamera::d435_scaled(32, 16);
+        let img = ego_image(jpeg, &cam, 1).unwrap();
+        assert_eq!((img.width(), img.height()), (32, 16));
+        let wrong = PinholeCamera::d435_scaled(64, 48);
+        assert!(matches!(
+            ego_image(jpeg, &wrong, 1),
+            Err(EgoImageError::SizeMismatch { width: 32, .. })
+        ));
+        assert!(matches!(
+            ego_image(b"x", &cam, 1),
+            Err(EgoImageError::Decode(_))
+        ));
     }
 
     #[test]
