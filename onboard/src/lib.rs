@@ -8,6 +8,7 @@
 //! - [`safety`]: the safety supervisor, a pure state machine.
 //! - [`topo`]: the paper's topological graph (visit counts, loop alert, vertical awareness).
 //! - [`keyframe`]: which frames become keyframes for the server.
+//! - [`validate`]: `GoTo` validation on the local TSDF (geofence, `d_max`, surface, path).
 //! - [`mapping`]: projective TSDF integration of depth frames into the shared
 //!   [`gta_proto::map::VoxelMap`].
 //!
@@ -21,3 +22,4 @@ pub mod mapping;
 pub mod pose;
 pub mod safety;
 pub mod topo;
+pub mod validate;
