@@ -85,7 +85,7 @@ fn main() -> Result<()> {
         for noise in [false, true] {
             let config = CameraConfig {
                 intrinsics: Intrinsics::d435_at(w, h),
-                noise: noise.then(|| DepthNoise::d435(7)),
+                noise: noise.then(|| DepthNoise::d435_at(7, w)),
                 ..CameraConfig::default()
             };
             let mut camera = RgbdCamera::new(physics.model(), config)?;

@@ -43,6 +43,16 @@ impl DepthNoise {
         }
     }
 
+    /// The D435-like model for an image `width_px` wide with the same field of view: a stereo
+    /// camera's error is a fixed fraction of a pixel of disparity, so `a` grows as the pixels get
+    /// larger (`a = 0.0015 · 640 / width`; 0.003 at 320×240).
+    pub fn d435_at(seed: u64, width_px: u32) -> Self {
+        Self {
+            sigma_coeff_per_m: 0.0015 * 640.0 / f64::from(width_px.max(1)),
+            ..Self::d435(seed)
+        }
+    }
+
     /// The standard deviation of the error at depth `z_m`.
     pub fn sigma_m(&self, z_m: f64) -> f64 {
         self.sigma_coeff_per_m * z_m * z_m
@@ -238,6 +248,13 @@ mod tests {
             "{mean} {var}"
         );
         assert!(t.windows(2).all(|w| w[0] < w[1]));
+    }
+
+    #[test]
+    fn the_d435_error_scales_with_the_pixel_size() {
+        assert_eq!(DepthNoise::d435_at(1, 640), DepthNoise::d435(1));
+        let half = DepthNoise::d435_at(1, 320);
+        assert!((half.sigma_m(2.0) - 2.0 * DepthNoise::d435(1).sigma_m(2.0)).abs() < 1e-15);
     }
 
     #[test]
