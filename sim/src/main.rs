@@ -69,6 +69,62 @@ enum Command {
         #[arg(long, value_enum, default_value_t = VehicleArg::Rover)]
         vehicle: VehicleArg,
     },
+    /// Run the simulator by itself: a vehicle in a scene behind its real interfaces (the drone:
+    /// an emulated flight controller speaking MAVLink 2 over UDP) until Ctrl-C.
+    Serve(ServeArgs),
+    /// Time the drone simulation (physics + flight controller, no camera, no UDP) hovering and
+    /// flying as fast as possible; prints JSON.
+    DroneBench {
+        /// The scene: a seed (3, gta:seed:3) or "empty".
+        #[arg(long, default_value = "3")]
+        scene: String,
+        /// Simulated seconds to run.
+        #[arg(long, default_value_t = 60.0)]
+        sim_s: f64,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct ServeArgs {
+    /// The scene: a seed (3, gta:seed:3) or "empty" (a bare floor).
+    #[arg(long)]
+    scene: String,
+    /// The vehicle.
+    #[arg(long, value_enum)]
+    vehicle: VehicleArg,
+    /// Whose flight-controller behaviour the drone plays.
+    #[arg(long, value_enum, default_value_t = AutopilotArg::Px4)]
+    autopilot: AutopilotArg,
+    /// Where the flight controller streams MAVLink (it also answers whoever sends to it).
+    #[arg(long, default_value = "udp:127.0.0.1:14540")]
+    mavlink: String,
+    /// Where the flight controller listens (port 0: any free port; printed at start).
+    #[arg(long, default_value = "udp:127.0.0.1:14580")]
+    mavlink_listen: String,
+    /// Simulation speed: 1 is real time, 5 five times faster; "inf" as fast as possible.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Stop after this much simulation time (default: run until Ctrl-C).
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// PX4-like offboard-loss failsafe action.
+    #[arg(long, value_enum, default_value_t = OffboardLossArg::Land)]
+    offboard_loss: OffboardLossArg,
+    /// Write the run report (start pose, true trajectory at 10 Hz) as JSON here on exit.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum AutopilotArg {
+    Px4,
+    Ardupilot,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum OffboardLossArg {
+    Land,
+    Hold,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -232,5 +288,130 @@ fn main() -> Result<()> {
             distance,
             vehicle,
         } => metrics(&episodes, gt.as_deref(), &trajectories, distance, vehicle),
+        Command::Serve(args) => serve(&args),
+        Command::DroneBench { scene, sim_s } => drone_bench(&scene, sim_s),
     }
+}
+
+/// `udp:HOST:PORT` (or `HOST:PORT`) on loopback.
+fn udp_addr(text: &str) -> Result<std::net::SocketAddr> {
+    let addr: std::net::SocketAddr = text
+        .strip_prefix("udp:")
+        .unwrap_or(text)
+        .parse()
+        .with_context(|| format!("{text:?} is not udp:HOST:PORT"))?;
+    anyhow::ensure!(
+        addr.ip().is_loopback(),
+        "{text}: the simulator only talks on loopback (127.0.0.1)"
+    );
+    Ok(addr)
+}
+
+fn serve(args: &ServeArgs) -> Result<()> {
+    use gta_sim::clock::{Pacer, Pacing};
+    use gta_sim::serve::{DroneSim, MavlinkUdp, SceneSpec, Server};
+    use gta_sim::vehicle::fc::{Autopilot, OffboardLossAction};
+
+    if matches!(args.vehicle, VehicleArg::Rover) {
+        anyhow::bail!(
+            "gta-sim serve --vehicle rover is not implemented yet (the rover behind Nav2 over ROS 2 is still to come); use --vehicle drone"
+        );
+    }
+    let autopilot = match args.autopilot {
+        AutopilotArg::Px4 => Autopilot::Px4,
+        AutopilotArg::Ardupilot => Autopilot::ArduPilot,
+    };
+    let scene: SceneSpec = args.scene.parse()?;
+    let target = udp_addr(&args.mavlink)?;
+    let listen = udp_addr(&args.mavlink_listen)?;
+    let mut sim = DroneSim::new(&scene, autopilot).context("building the drone's world")?;
+    sim.fc_mut().set_offboard_loss_action(match args.offboard_loss {
+        OffboardLossArg::Land => OffboardLossAction::Land,
+        OffboardLossArg::Hold => OffboardLossAction::Hold,
+    });
+    let link = MavlinkUdp::bind(listen, Some(target), autopilot)
+        .with_context(|| format!("binding the MAVLink socket at {listen}"))?;
+    let local = link.local_addr()?;
+    let start = *sim.start();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let stop = std::sync::Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, std::sync::atomic::Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let pacing = Pacing::from_speed(args.speed);
+    let [x, y, z] = start.position;
+    write_stdout(&format!(
+        "gta-sim serve: scene {} vehicle drone autopilot {} speed {} physics {} Hz\n\
+         mavlink listening udp:{local} streaming to udp:{target}\n\
+         start pose world x {x:.3} y {y:.3} z {z:.3} yaw {:.3} rad (local NED origin; north = +x, east = -y, down = -z)\n",
+        sim.scene_id(),
+        match autopilot {
+            Autopilot::Px4 => "px4",
+            Autopilot::ArduPilot => "ardupilot",
+        },
+        args.speed,
+        (1.0 / sim.clock().step_s()).round(),
+        start.yaw_rad,
+    ))?;
+    let mut server = Server::new(sim, link);
+    let report = server
+        .run(&mut Pacer::new(pacing), &stop, args.duration_s)
+        .context("running the simulator")?;
+    eprintln!(
+        "gta-sim serve: stopped at {:.3} s simulation time after {} steps; {} MAVLink messages in, {} out; {} collisions",
+        report.sim_s, report.steps, report.messages_received, report.messages_sent, report.collisions
+    );
+    if let Some(path) = &args.report {
+        episode::save(path, &report).context("writing the run report")?;
+    }
+    Ok(())
+}
+
+fn drone_bench(scene: &str, sim_s: f64) -> Result<()> {
+    use gta_sim::serve::{DroneSim, SceneSpec};
+    use gta_sim::vehicle::fc::{Autopilot, Mode, Setpoint};
+
+    let spec: SceneSpec = scene.parse()?;
+    let mut sim = DroneSim::new(&spec, Autopilot::Px4).context("building the drone's world")?;
+    let start = sim.start().position;
+    let steps = (sim_s / sim.clock().step_s()).round() as u64;
+    let setpoint_every = (0.05 / sim.clock().step_s()).round() as u64;
+    // Hover 1.5 m above the start, sweeping ±0.5 m in x every 4 s (stays inside a room).
+    let setpoint = |t: f64| Setpoint {
+        position: [
+            Some(start[0] + if ((t / 4.0) as u64).is_multiple_of(2) { 0.5 } else { -0.5 }),
+            Some(start[1]),
+            Some(start[2] + 1.5),
+        ],
+        yaw_rad: Some(0.0),
+        ..Setpoint::default()
+    };
+    let t0 = now();
+    for k in 0..steps {
+        let t = sim.clock().now_s();
+        if k % setpoint_every == 0 {
+            let (fc, s) = sim.fc_and_state();
+            fc.position_target(setpoint(t), &s);
+            if k > 0 && fc.mode() != Mode::Offboard && t > 0.6 {
+                let _ = fc.set_mode(Mode::Offboard, &s);
+                let _ = fc.arm();
+            }
+        }
+        sim.step();
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let sim_done = sim.clock().now_s();
+    let report = serde_json::json!({
+        "bench": "drone",
+        "scene": sim.scene_id(),
+        "physics_hz": (1.0 / sim.clock().step_s()).round(),
+        "sim_s": sim_done,
+        "wall_s": wall,
+        "real_time_factor": sim_done / wall,
+        "us_per_step": wall * 1e6 / steps as f64,
+        "armed_at_end": sim.fc().armed(),
+        "collisions": sim.fc().collisions(),
+    });
+    write_stdout(&(report.to_string() + "\n"))
 }

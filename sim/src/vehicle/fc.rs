@@ -637,7 +637,7 @@ impl FlightController {
             (Autopilot::Px4, Mode::Offboard) => {
                 if !self.setpoints_streaming() {
                     return Err(Refusal::Denied(format!(
-                        "Switching to OFFBOARD denied: no setpoint stream (need ≥ {OFFBOARD_MIN_RATE_HZ} Hz)"
+                        "OFFBOARD denied: no setpoint stream (>= {OFFBOARD_MIN_RATE_HZ} Hz)"
                     )));
                 }
                 self.mode = Mode::Offboard;

@@ -1,0 +1,528 @@
+//! The drone simulator standing alone: a scene with the drone in it, its flight controller,
+//! the simulation clock, and the `MAVLink` 2 link over UDP on 127.0.0.1.
+//!
+//! In process:
+//! ```no_run
+//! use std::sync::atomic::AtomicBool;
+//! use gta_sim::clock::{Pacer, Pacing};
+//! use gta_sim::serve::{DroneSim, MavlinkUdp, SceneSpec, Server};
+//! use gta_sim::vehicle::fc::Autopilot;
+//!
+//! let sim = DroneSim::new(&SceneSpec::Seed(3), Autopilot::Px4)?;
+//! let link = MavlinkUdp::bind(
+//!     "127.0.0.1:0".parse()?,            // where the FC listens
+//!     Some("127.0.0.1:14540".parse()?),  // where it streams to
+//!     Autopilot::Px4,
+//! )?;
+//! let mut server = Server::new(sim, link);
+//! let stop = AtomicBool::new(false);
+//! server.run(&mut Pacer::new(Pacing::RealTime { speed: 1.0 }), &stop, Some(60.0))?;
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//! [`DroneSim`] alone (no UDP) steps the physics and the FC by hand: [`DroneSim::step`],
+//! [`DroneSim::state`], [`DroneSim::fc_mut`] for commands.
+//!
+//! Like PX4 SITL on its companion port, the FC sends its stream to the configured target and
+//! also to every address that has sent it a message (so a client that talks first is answered
+//! without configuration).
+
+use std::io;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use nalgebra::Vector3;
+
+use crate::clock::{Pacer, SimClock};
+use crate::mavlink_fc::{self, MavlinkFc};
+use crate::physics::{self, Physics};
+use crate::truth::{NavGrid, Vehicle};
+use crate::vehicle::drone::{self, Contacts, DroneHandles, DroneState, StartPose};
+use crate::vehicle::fc::{Autopilot, FlightController};
+use crate::world::{self, generate_house, mjcf};
+
+/// Errors from setting up or running the drone simulator.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The scene name is not one this simulator knows.
+    #[error("unknown scene {0:?}: use a seed (3, gta:seed:3) or \"empty\"")]
+    UnknownScene(String),
+    /// The scene has no place to start the drone.
+    #[error("scene {0} has no navigable start point for the drone")]
+    NoStart(String),
+    /// Building the drone into the scene failed.
+    #[error(transparent)]
+    Drone(#[from] drone::Error),
+    /// `MuJoCo` rejected the model.
+    #[error(transparent)]
+    Physics(#[from] physics::Error),
+    /// The UDP socket failed.
+    #[error("MAVLink UDP: {0}")]
+    Io(#[from] io::Error),
+}
+
+/// Which world the drone flies in.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SceneSpec {
+    /// A flat floor, 40 m × 40 m, nothing on it; the drone starts at the origin facing +x.
+    Empty,
+    /// The procedural house of a seed; the drone starts in the first room (the hallway).
+    Seed(u64),
+}
+
+impl std::str::FromStr for SceneSpec {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == "empty" {
+            return Ok(Self::Empty);
+        }
+        let digits = s.strip_prefix(world::SEED_SCENE_PREFIX).unwrap_or(s);
+        digits
+            .parse()
+            .map(Self::Seed)
+            .map_err(|_| Error::UnknownScene(s.to_owned()))
+    }
+}
+
+impl SceneSpec {
+    /// The scene id (`empty`, `gta:seed:N`).
+    pub fn id(&self) -> String {
+        match self {
+            Self::Empty => "empty".into(),
+            Self::Seed(n) => format!("{}{n}", world::SEED_SCENE_PREFIX),
+        }
+    }
+
+    /// The scene's MJCF (without the drone) and where the drone starts.
+    pub fn build(&self) -> Result<(String, StartPose), Error> {
+        match self {
+            Self::Empty => Ok((
+                EMPTY_MJCF.to_owned(),
+                StartPose::on_ground(0.0, 0.0, 0.0, 0.0),
+            )),
+            Self::Seed(seed) => {
+                let scene = generate_house(*seed);
+                let grid = NavGrid::new(&scene, Vehicle::Drone);
+                let start = scene
+                    .rooms
+                    .iter()
+                    .find_map(|room| grid.navigable_point_in(&room.interior))
+                    .ok_or_else(|| Error::NoStart(scene.scene_id.clone()))?;
+                Ok((
+                    mjcf::write_mjcf(&scene),
+                    StartPose::on_ground(start[0], start[1], 0.0, 0.0),
+                ))
+            }
+        }
+    }
+}
+
+/// The empty scene: a floor plane and a light.
+const EMPTY_MJCF: &str = r#"<mujoco model="empty">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.002" gravity="0 0 -9.81" integrator="implicitfast"/>
+  <visual>
+    <global offwidth="640" offheight="480"/>
+    <quality shadowsize="0" offsamples="0"/>
+    <map znear="0.01" zfar="60"/>
+  </visual>
+  <worldbody>
+    <light name="sun" pos="0 0 10" dir="0 0 -1" directional="true" castshadow="false"/>
+    <geom name="floor" type="plane" size="20 20 0.1" rgba="0.5 0.5 0.5 1"/>
+  </worldbody>
+</mujoco>
+"#;
+
+/// The drone in its world: physics, flight controller and clock, stepped together.
+#[derive(Debug)]
+pub struct DroneSim {
+    physics: Physics,
+    drone: DroneHandles,
+    fc: FlightController,
+    clock: SimClock,
+    start: StartPose,
+    scene_id: String,
+}
+
+impl DroneSim {
+    /// The drone in a scene, on the ground at the scene's start pose, disarmed.
+    pub fn new(scene: &SceneSpec, autopilot: Autopilot) -> Result<Self, Error> {
+        let (xml, start) = scene.build()?;
+        Self::from_mjcf(&xml, start, autopilot, scene.id())
+    }
+
+    /// The drone inserted at `start` into any MJCF world.
+    pub fn from_mjcf(
+        mjcf: &str,
+        start: StartPose,
+        autopilot: Autopilot,
+        scene_id: String,
+    ) -> Result<Self, Error> {
+        let xml = drone::insert_into_mjcf(mjcf, &start)?;
+        let physics = Physics::from_mjcf(&xml)?;
+        let drone = DroneHandles::find(&physics)?;
+        let clock = SimClock::new(physics.timestep_s());
+        let fc = FlightController::new(autopilot, &DroneState::at_rest(&start));
+        Ok(Self {
+            physics,
+            drone,
+            fc,
+            clock,
+            start,
+            scene_id,
+        })
+    }
+
+    /// One physics step: the FC computes thrusts from the current state, physics advances, the
+    /// clock advances.
+    pub fn step(&mut self) {
+        let state = self.state();
+        let contacts = self.contacts();
+        let thrusts = self.fc.step(self.clock.now_s(), &state, &contacts);
+        self.drone.set_thrusts(&mut self.physics, thrusts);
+        self.physics.step();
+        self.clock.advance();
+    }
+
+    /// The drone's true state.
+    pub fn state(&self) -> DroneState {
+        self.drone.state(&self.physics)
+    }
+
+    /// What the drone touches.
+    pub fn contacts(&self) -> Contacts {
+        self.drone.contacts(&self.physics)
+    }
+
+    /// The flight controller.
+    pub fn fc(&self) -> &FlightController {
+        &self.fc
+    }
+
+    /// The flight controller, for commands.
+    pub fn fc_mut(&mut self) -> &mut FlightController {
+        &mut self.fc
+    }
+
+    /// The flight controller and the drone's state together (for command handlers).
+    pub fn fc_and_state(&mut self) -> (&mut FlightController, DroneState) {
+        let state = self.drone.state(&self.physics);
+        (&mut self.fc, state)
+    }
+
+    /// The simulation clock.
+    pub fn clock(&self) -> &SimClock {
+        &self.clock
+    }
+
+    /// Where the drone started (the local NED origin).
+    pub fn start(&self) -> &StartPose {
+        &self.start
+    }
+
+    /// The scene id.
+    pub fn scene_id(&self) -> &str {
+        &self.scene_id
+    }
+
+    /// The physics (cameras render from it; the drone camera is [`drone::CAMERA`]).
+    pub fn physics(&self) -> &Physics {
+        &self.physics
+    }
+
+    /// The physics, mutably (renderers need it).
+    pub fn physics_mut(&mut self) -> &mut Physics {
+        &mut self.physics
+    }
+}
+
+/// The `MAVLink` 2 link over UDP.
+#[derive(Debug)]
+pub struct MavlinkUdp {
+    socket: UdpSocket,
+    target: Option<SocketAddr>,
+    peers: Vec<SocketAddr>,
+    mav: MavlinkFc,
+    buf: Vec<u8>,
+    received: u64,
+    sent: u64,
+}
+
+impl MavlinkUdp {
+    /// Binds the FC's socket at `listen` (port 0: any free port) and streams to `target`.
+    pub fn bind(
+        listen: SocketAddr,
+        target: Option<SocketAddr>,
+        autopilot: Autopilot,
+    ) -> io::Result<Self> {
+        let socket = UdpSocket::bind(listen)?;
+        socket.set_nonblocking(true)?;
+        Ok(Self {
+            socket,
+            target,
+            peers: Vec::new(),
+            mav: MavlinkFc::new(autopilot),
+            buf: vec![0; 65_536],
+            received: 0,
+            sent: 0,
+        })
+    }
+
+    /// Where the FC listens.
+    pub fn local_addr(&self) -> io::Result<SocketAddr> {
+        self.socket.local_addr()
+    }
+
+    /// Where the FC streams to: the target and every peer that has talked to it.
+    pub fn destinations(&self) -> Vec<SocketAddr> {
+        let mut out: Vec<SocketAddr> = self.target.into_iter().collect();
+        for p in &self.peers {
+            if !out.contains(p) {
+                out.push(*p);
+            }
+        }
+        out
+    }
+
+    /// Messages received and sent so far.
+    pub fn counts(&self) -> (u64, u64) {
+        (self.received, self.sent)
+    }
+
+    /// The protocol side (stream intervals).
+    pub fn mavlink(&self) -> &MavlinkFc {
+        &self.mav
+    }
+
+    fn send(&mut self, msgs: &[mavlink::dialects::common::MavMessage]) -> io::Result<()> {
+        if msgs.is_empty() {
+            return Ok(());
+        }
+        let dests = self.destinations();
+        for msg in msgs {
+            let frame = mavlink_fc::encode(self.mav.next_header(), msg);
+            for d in &dests {
+                match self.socket.send_to(&frame, d) {
+                    Ok(_) => {}
+                    // Nobody listening (yet), or the kernel's buffer is full: drop, like UDP.
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            io::ErrorKind::ConnectionRefused | io::ErrorKind::WouldBlock
+                        ) => {}
+                    Err(e) => return Err(e),
+                }
+            }
+            self.sent += 1;
+        }
+        Ok(())
+    }
+
+    /// Reads every datagram waiting, handles its messages and sends the replies.
+    pub fn poll(&mut self, sim: &mut DroneSim) -> io::Result<()> {
+        loop {
+            let (n, from) = match self.socket.recv_from(&mut self.buf) {
+                Ok(x) => x,
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        io::ErrorKind::WouldBlock | io::ErrorKind::ConnectionRefused
+                    ) =>
+                {
+                    return Ok(());
+                }
+                Err(e) => return Err(e),
+            };
+            if !self.peers.contains(&from) {
+                self.peers.push(from);
+            }
+            let now_ns = sim.clock().now_ns();
+            let mut replies = Vec::new();
+            for (_, msg) in mavlink_fc::decode_all(&self.buf[..n]) {
+                self.received += 1;
+                let (fc, state) = sim.fc_and_state();
+                replies.extend(self.mav.handle(&msg, fc, &state, now_ns));
+            }
+            self.send(&replies)?;
+        }
+    }
+
+    /// Sends the telemetry due now.
+    pub fn publish(&mut self, sim: &mut DroneSim) -> io::Result<()> {
+        let now_ns = sim.clock().now_ns();
+        let (fc, state) = sim.fc_and_state();
+        let msgs = self.mav.telemetry(fc, &state, now_ns);
+        self.send(&msgs)
+    }
+}
+
+/// One sample of the drone's true trajectory.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct TruthSample {
+    /// Simulation time (s).
+    pub t_s: f64,
+    /// World position (m, z up).
+    pub position: [f64; 3],
+    /// Local NED position (m), as `LOCAL_POSITION_NED` reports it.
+    pub ned: [f64; 3],
+    /// Whether the motors were armed.
+    pub armed: bool,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunReport {
+    /// The scene id.
+    pub scene: String,
+    /// The start pose (the local NED origin).
+    pub start: StartPose,
+    /// Simulation time at the end (s).
+    pub sim_s: f64,
+    /// Physics steps taken.
+    pub steps: u64,
+    /// `MAVLink` messages received and sent.
+    pub messages_received: u64,
+    /// `MAVLink` messages sent (each to every destination).
+    pub messages_sent: u64,
+    /// Collisions the FC detected.
+    pub collisions: u64,
+    /// The true trajectory at 10 Hz.
+    pub trajectory: Vec<TruthSample>,
+}
+
+/// The drone simulator with its `MAVLink` link.
+#[derive(Debug)]
+pub struct Server {
+    sim: DroneSim,
+    link: MavlinkUdp,
+    trajectory: Vec<TruthSample>,
+}
+
+/// Truth is sampled every this many seconds of simulation time.
+const TRUTH_PERIOD_NS: i64 = 100_000_000;
+
+impl Server {
+    /// A server for a simulator and a link.
+    pub fn new(sim: DroneSim, link: MavlinkUdp) -> Self {
+        Self {
+            sim,
+            link,
+            trajectory: Vec::new(),
+        }
+    }
+
+    /// The simulator.
+    pub fn sim(&self) -> &DroneSim {
+        &self.sim
+    }
+
+    /// The link.
+    pub fn link(&self) -> &MavlinkUdp {
+        &self.link
+    }
+
+    /// One step: messages in, physics and FC, telemetry out, truth sampled.
+    pub fn step(&mut self) -> io::Result<()> {
+        self.link.poll(&mut self.sim)?;
+        self.sim.step();
+        self.link.publish(&mut self.sim)?;
+        let now = self.sim.clock().now_ns();
+        if now % TRUTH_PERIOD_NS < self.sim.clock().step_ns() {
+            let s = self.sim.state();
+            let origin = Vector3::from(self.sim.start().position);
+            let ned = crate::vehicle::fc::ned_from_world(&s.position, &origin);
+            self.trajectory.push(TruthSample {
+                t_s: self.sim.clock().now_s(),
+                position: s.position.into(),
+                ned: ned.into(),
+                armed: self.sim.fc().armed(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Runs until `stop` is set or `until_s` of simulation time, paced by `pacer`.
+    pub fn run(
+        &mut self,
+        pacer: &mut Pacer,
+        stop: &AtomicBool,
+        until_s: Option<f64>,
+    ) -> io::Result<RunReport> {
+        let until_ns = until_s.map(|s| (s * 1e9) as i64);
+        while !stop.load(Ordering::Relaxed) {
+            if until_ns.is_some_and(|u| self.sim.clock().now_ns() >= u) {
+                break;
+            }
+            if pacer.pacing() == crate::clock::Pacing::Paused {
+                // Paused: keep answering the link, do not advance time.
+                self.link.poll(&mut self.sim)?;
+                pacer.pace(self.sim.clock().now_ns());
+                continue;
+            }
+            self.step()?;
+            pacer.pace(self.sim.clock().now_ns());
+        }
+        Ok(self.report())
+    }
+
+    /// The report of the run so far.
+    pub fn report(&self) -> RunReport {
+        let (messages_received, messages_sent) = self.link.counts();
+        RunReport {
+            scene: self.sim.scene_id().to_owned(),
+            start: *self.sim.start(),
+            sim_s: self.sim.clock().now_s(),
+            steps: self.sim.clock().steps(),
+            messages_received,
+            messages_sent,
+            collisions: self.sim.fc().collisions(),
+            trajectory: self.trajectory.clone(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vehicle::fc::{LandedState, Mode};
+
+    #[test]
+    fn scene_names_parse() {
+        assert_eq!("empty".parse::<SceneSpec>().unwrap(), SceneSpec::Empty);
+        assert_eq!("7".parse::<SceneSpec>().unwrap(), SceneSpec::Seed(7));
+        assert_eq!(
+            "gta:seed:12".parse::<SceneSpec>().unwrap(),
+            SceneSpec::Seed(12)
+        );
+        assert!("kitchen.obj".parse::<SceneSpec>().is_err());
+    }
+
+    #[test]
+    fn the_drone_takes_off_and_lands_in_a_seeded_house() {
+        let mut sim = DroneSim::new(&SceneSpec::Seed(3), Autopilot::ArduPilot).unwrap();
+        let start = Vector3::from(sim.start().position);
+        for _ in 0..500 {
+            sim.step();
+        }
+        assert!((sim.state().position - start).norm() < 0.01);
+        let (fc, s) = sim.fc_and_state();
+        fc.set_mode(Mode::Guided, &s).unwrap();
+        fc.arm().unwrap();
+        fc.takeoff(Some(1.5), &s).unwrap();
+        for _ in 0..2500 {
+            sim.step();
+        }
+        let s = sim.state();
+        assert!((s.position.z - start.z - 1.5).abs() < 0.1, "{s:?}");
+        assert_eq!(sim.fc().landed_state(), LandedState::InAir);
+        let (fc, s) = sim.fc_and_state();
+        fc.land(&s).unwrap();
+        for _ in 0..3000 {
+            sim.step();
+        }
+        assert!(!sim.fc().armed());
+        assert!((sim.state().position - start).norm() < 0.1);
+        assert_eq!(sim.fc().collisions(), 0);
+        assert!((sim.clock().now_s() - 12.0).abs() < 1e-9);
+    }
+}
