@@ -1220,7 +1220,7 @@ impl Servo {
 }
 
 /// The name serde gives a unit variant.
-fn serde_name<T: Serialize>(v: &T) -> String {
+pub(crate) fn serde_name<T: Serialize>(v: &T) -> String {
     serde_json::to_value(v)
         .ok()
         .and_then(|v| v.as_str().map(str::to_owned))

@@ -5,6 +5,7 @@
 //! - [`geofence`]: the area and ceiling the robot must stay in.
 //! - [`pose`]: the pose buffer (SE(3) interpolation to capture times), NED → z-up world
 //!   conversions, camera extrinsics with the servo angle.
+//! - [`preflight`]: the checks of `gta-onboard check`.
 //! - [`safety`]: the safety supervisor, a pure state machine.
 //! - [`topo`]: the paper's topological graph (visit counts, loop alert, vertical awareness).
 //! - [`keyframe`]: which frames become keyframes for the server.
@@ -20,6 +21,7 @@ pub mod hal;
 pub mod keyframe;
 pub mod mapping;
 pub mod pose;
+pub mod preflight;
 pub mod safety;
 pub mod topo;
 pub mod validate;
