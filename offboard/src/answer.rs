@@ -147,12 +147,20 @@ pub enum AnswerError {
         value: f64,
     },
     /// A view that is neither `"bev"` nor 0..=3.
-    #[error(
-        "field `action.view` is {found}; it must be \"bev\" or one of the ego view ids 0, 1, 2, 3"
-    )]
+    #[error("field `{field}` is {found}; it must be \"bev\" or one of the ego view ids 0, 1, 2, 3")]
     BadView {
+        /// Its path.
+        field: String,
         /// The value given.
         found: String,
+    },
+    /// More candidates than asked for.
+    #[error("`candidates` holds {count} moves; propose at most {max}")]
+    TooManyCandidates {
+        /// How many were given.
+        count: usize,
+        /// The limit.
+        max: usize,
     },
     /// An action kind that is neither `"move"` nor `"stop"`.
     #[error("field `action.kind` is {found}; it must be \"move\" or \"stop\"")]
@@ -281,9 +289,9 @@ fn string(v: &Value, path: String) -> Result<String, AnswerError> {
     })
 }
 
-fn coordinate(obj: &Map<String, Value>, name: &str) -> Result<f64, AnswerError> {
-    let v = field(obj, "action", name)?;
-    let path = join("action", name);
+fn coordinate(obj: &Map<String, Value>, at: &str, name: &str) -> Result<f64, AnswerError> {
+    let v = field(obj, at, name)?;
+    let path = join(at, name);
     let x = v.as_f64().ok_or_else(|| AnswerError::WrongType {
         field: path.clone(),
         expected: "a number from 0 to 1000",
@@ -298,8 +306,11 @@ fn coordinate(obj: &Map<String, Value>, name: &str) -> Result<f64, AnswerError> 
     Ok(x)
 }
 
-fn view(v: &Value) -> Result<ViewRef, AnswerError> {
-    let bad = || AnswerError::BadView { found: short(v) };
+fn view(v: &Value, path: &str) -> Result<ViewRef, AnswerError> {
+    let bad = || AnswerError::BadView {
+        field: path.to_owned(),
+        found: short(v),
+    };
     match v {
         Value::String(s) => {
             let s = s.trim();
@@ -389,9 +400,9 @@ pub fn parse_step_answer(text: &str) -> Result<StepAnswer, AnswerError> {
     let action = match kind.trim().to_ascii_lowercase().as_str() {
         "stop" => Action::Stop,
         "move" => Action::Move(Move {
-            view: view(field(action_obj, "action", "view")?)?,
-            u: coordinate(action_obj, "u")?,
-            v: coordinate(action_obj, "v")?,
+            view: view(field(action_obj, "action", "view")?, "action.view")?,
+            u: coordinate(action_obj, "action", "u")?,
+            v: coordinate(action_obj, "action", "v")?,
         }),
         _ => {
             return Err(AnswerError::BadKind {
@@ -403,6 +414,100 @@ pub fn parse_step_answer(text: &str) -> Result<StepAnswer, AnswerError> {
         reasoning,
         checklist,
         action,
+    })
+}
+
+/// One proposed move of the counterfactual first turn.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Candidate {
+    /// The move.
+    pub mv: Move,
+    /// What the model expects there.
+    pub why: String,
+}
+
+/// The first turn of a counterfactual step: up to K candidate moves, or `stop`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Proposal {
+    /// The model's reasoning.
+    pub reasoning: String,
+    /// The updated checklist.
+    pub checklist: Vec<ChecklistItem>,
+    /// The candidates; empty when the model stops.
+    pub candidates: Vec<Candidate>,
+    /// The model stops without rollouts.
+    pub stop: bool,
+}
+
+/// Parses the first turn of a counterfactual step: `{"reasoning", "checklist", "candidates":
+/// [{"view", "u", "v", "why"}, …]}` with 1 to `max` candidates, or the step answer's
+/// `"action": {"kind": "stop"}` instead of `candidates`.
+pub fn parse_proposal(text: &str, max: usize) -> Result<Proposal, AnswerError> {
+    let obj = extract_object(text)?;
+    let reasoning = string(field(&obj, "", "reasoning")?, "reasoning".to_owned())?;
+    let checklist = checklist(field(&obj, "", "checklist")?, "checklist")?;
+    if !obj.contains_key("candidates")
+        && let Some(action) = obj.get("action")
+    {
+        let kind = action.get("kind");
+        if kind
+            .and_then(Value::as_str)
+            .is_some_and(|k| k.trim().eq_ignore_ascii_case("stop"))
+        {
+            return Ok(Proposal {
+                reasoning,
+                checklist,
+                candidates: Vec::new(),
+                stop: true,
+            });
+        }
+        return Err(AnswerError::MissingField {
+            field: "candidates".to_owned(),
+        });
+    }
+    let list_v = field(&obj, "", "candidates")?;
+    let list = list_v.as_array().ok_or_else(|| AnswerError::WrongType {
+        field: "candidates".to_owned(),
+        expected: "an array",
+        found: short(list_v),
+    })?;
+    if list.is_empty() {
+        return Err(AnswerError::WrongType {
+            field: "candidates".to_owned(),
+            expected: "a non-empty array (or \"action\": {\"kind\": \"stop\"})",
+            found: "[]".to_owned(),
+        });
+    }
+    if list.len() > max {
+        return Err(AnswerError::TooManyCandidates {
+            count: list.len(),
+            max,
+        });
+    }
+    let mut candidates = Vec::with_capacity(list.len());
+    for (i, c) in list.iter().enumerate() {
+        let at = format!("candidates[{i}]");
+        let o = c.as_object().ok_or_else(|| AnswerError::WrongType {
+            field: at.clone(),
+            expected: "an object {\"view\", \"u\", \"v\", \"why\"}",
+            found: short(c),
+        })?;
+        let mv = Move {
+            view: view(field(o, &at, "view")?, &join(&at, "view"))?,
+            u: coordinate(o, &at, "u")?,
+            v: coordinate(o, &at, "v")?,
+        };
+        let why = match o.get("why") {
+            Some(w) => string(w, join(&at, "why"))?,
+            None => String::new(),
+        };
+        candidates.push(Candidate { mv, why });
+    }
+    Ok(Proposal {
+        reasoning,
+        checklist,
+        candidates,
+        stop: false,
     })
 }
 
@@ -466,6 +571,31 @@ pub fn step_answer_schema() -> Value {
             }
         }
     })
+}
+
+/// The JSON Schema of a proposal with up to `max` candidates (or a stop).
+pub fn proposal_schema(max: usize) -> Value {
+    let mut s = step_answer_schema();
+    let candidate = json!({
+        "type": "object",
+        "additionalProperties": false,
+        "required": ["view", "u", "v", "why"],
+        "properties": {
+            "view": {"anyOf": [
+                {"type": "string", "enum": ["bev"]},
+                {"type": "integer", "enum": [0, 1, 2, 3]}
+            ]},
+            "u": {"type": "number", "minimum": 0, "maximum": 1000},
+            "v": {"type": "number", "minimum": 0, "maximum": 1000},
+            "why": {"type": "string"}
+        }
+    });
+    let stop_only = s["properties"]["action"]["anyOf"][0].clone();
+    s["properties"]["action"] = stop_only;
+    s["properties"]["candidates"] =
+        json!({"type": "array", "items": candidate, "minItems": 1, "maxItems": max});
+    s["required"] = json!(["reasoning", "checklist"]);
+    s
 }
 
 /// The JSON Schema of the checklist answer.
@@ -672,6 +802,46 @@ mod tests {
     }
 
     #[test]
+    fn proposals_with_candidates_or_stop() {
+        let text = r#"{"reasoning": "two doors", "checklist": ["[ ] Go to the door"],
+            "candidates": [{"view": "bev", "u": 100, "v": 200, "why": "left door"},
+                           {"view": 1, "u": 500, "v": 900}]}"#;
+        let p = parse_proposal(text, 3).unwrap();
+        assert!(!p.stop);
+        assert_eq!(p.candidates.len(), 2);
+        assert_eq!(p.candidates[0].why, "left door");
+        assert_eq!(p.candidates[1].mv.view, ViewRef::Ego(1));
+        assert_eq!(
+            parse_proposal(text, 1).unwrap_err(),
+            AnswerError::TooManyCandidates { count: 2, max: 1 }
+        );
+        let bad = text.replace("\"u\": 500", "\"u\": 5000");
+        let e = parse_proposal(&bad, 3).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "field `candidates[1].u` is 5000, it must be between 0 and 1000"
+        );
+        let bad = text.replace("\"view\": 1", "\"view\": 7");
+        let e = parse_proposal(&bad, 3).unwrap_err();
+        assert!(
+            e.to_string().starts_with("field `candidates[1].view` is 7"),
+            "{e}"
+        );
+        let stop = r#"{"reasoning": "done", "checklist": [], "action": {"kind": "stop"}}"#;
+        assert!(parse_proposal(stop, 3).unwrap().stop);
+        let neither = r#"{"reasoning": "", "checklist": []}"#;
+        assert_eq!(
+            parse_proposal(neither, 3).unwrap_err().to_string(),
+            "field `candidates` is missing"
+        );
+        let empty = r#"{"reasoning": "", "checklist": [], "candidates": []}"#;
+        assert!(matches!(
+            parse_proposal(empty, 3),
+            Err(AnswerError::WrongType { .. })
+        ));
+    }
+
+    #[test]
     fn checklist_answer() {
         let items =
             parse_checklist_answer(r#"{"checklist": ["Exit the room", "[x] Turn left"]}"#).unwrap();
@@ -689,5 +859,11 @@ mod tests {
         let any = s["properties"]["action"]["anyOf"].as_array().unwrap();
         assert_eq!(any.len(), 2);
         assert_eq!(checklist_answer_schema()["required"], json!(["checklist"]));
+        let p = proposal_schema(3);
+        assert_eq!(p["properties"]["candidates"]["maxItems"], json!(3));
+        assert_eq!(
+            p["properties"]["action"]["properties"]["kind"]["enum"],
+            json!(["stop"])
+        );
     }
 }

@@ -7,6 +7,7 @@
 //! The reasoning interface, as a library (no server or model client yet):
 //! - [`answer`]: parsing the model's replies, with errors meant to be sent back to it.
 //! - [`columns`]: the map seen from above (surface height and ground class per voxel column).
+//! - [`counterfactual`]: candidate moves decoded, rolled out and described for the second turn.
 //! - [`decode`]: a move `(view, u, v)` to a validated waypoint (ray cast, snap, `d_max`, A*).
 //! - [`nav`]: the traversability grid, A* with clearance, counterfactual rollouts.
 //! - [`prompt`]: the versioned prompt templates (`prompts/`) and what fills them.
@@ -17,6 +18,7 @@
 
 pub mod answer;
 pub mod columns;
+pub mod counterfactual;
 pub mod decode;
 pub mod nav;
 pub mod prompt;

@@ -2,9 +2,18 @@
 //! `T_prompt = I_task ⊕ State(G_topo) ⊕ History(H_t) ⊕ I_instr`, plus a description of the
 //! images and the answer format.
 //!
-//! Templates live in `offboard/prompts/` (`step_v1.txt`, `checklist_v1.txt`), compiled in, and
-//! are versioned by file name: a change a model would read differently gets a new version
-//! rather than an edit. A template holds `{{name}}` placeholders; filling it fails if one is
+//! Templates live in `offboard/prompts/`, compiled in, and are versioned by file name: a change
+//! a model would read differently gets a new version rather than an edit.
+//! - `checklist_v1.txt`: the first call of an episode, decomposing the instruction.
+//! - `context_v1.txt`: images, instruction, checklist, state, alerts, history: the start of
+//!   every step prompt.
+//! - `answer_move_v1.txt`: asks for one move or `stop` (a direct step, and the commit turn of a
+//!   counterfactual step).
+//! - `answer_propose_v1.txt`: asks for up to K candidate moves (first turn of a counterfactual
+//!   step).
+//! - `rollouts_v1.txt`: what each candidate would lead to (second turn, before the answer).
+//!
+//! A template holds `{{name}}` placeholders; filling it fails if one is
 //! left without a value or a value is given that the template does not use.
 
 use std::fmt::Write as _;
@@ -15,8 +24,14 @@ use crate::answer::{ChecklistItem, ViewRef};
 
 /// The version of the templates this build uses.
 pub const TEMPLATE_VERSION: &str = "v1";
-/// The step template.
-pub const STEP_TEMPLATE: &str = include_str!("../prompts/step_v1.txt");
+/// The context part of every step prompt.
+pub const CONTEXT_TEMPLATE: &str = include_str!("../prompts/context_v1.txt");
+/// The answer part asking for one move or stop.
+pub const ANSWER_MOVE_TEMPLATE: &str = include_str!("../prompts/answer_move_v1.txt");
+/// The answer part asking for up to K candidates.
+pub const ANSWER_PROPOSE_TEMPLATE: &str = include_str!("../prompts/answer_propose_v1.txt");
+/// The rollout results of the counterfactual second turn.
+pub const ROLLOUTS_TEMPLATE: &str = include_str!("../prompts/rollouts_v1.txt");
 /// The checklist (task decomposition) template.
 pub const CHECKLIST_TEMPLATE: &str = include_str!("../prompts/checklist_v1.txt");
 /// History window `w` (paper: 5).
@@ -384,17 +399,15 @@ pub struct StepInputs<'a> {
     pub d_max_m: f64,
 }
 
-/// Builds the text of a step prompt.
-pub fn step_prompt(inputs: &StepInputs<'_>) -> Result<String, Error> {
+fn context(inputs: &StepInputs<'_>) -> Result<String, Error> {
     let images = inputs.images.render();
     let checklist = render_checklist(inputs.checklist);
     let state = inputs.topo.render();
     let alerts = inputs.alerts.render();
     let history = render_history(inputs.history, inputs.history_window);
     let window = inputs.history_window.to_string();
-    let d_max = format!("{:.1}", inputs.d_max_m);
     fill(
-        STEP_TEMPLATE,
+        CONTEXT_TEMPLATE,
         &[
             ("robot_kind", inputs.robot_kind),
             ("images", images.trim_end()),
@@ -404,9 +417,65 @@ pub fn step_prompt(inputs: &StepInputs<'_>) -> Result<String, Error> {
             ("alerts", &alerts),
             ("history_window", &window),
             ("history", &history),
-            ("d_max_m", &d_max),
         ],
     )
+}
+
+fn answer_move(d_max_m: f64) -> Result<String, Error> {
+    fill(
+        ANSWER_MOVE_TEMPLATE,
+        &[("d_max_m", &format!("{d_max_m:.1}"))],
+    )
+}
+
+/// Builds the text of a step prompt that asks for one move or `stop`.
+pub fn step_prompt(inputs: &StepInputs<'_>) -> Result<String, Error> {
+    Ok(context(inputs)? + &answer_move(inputs.d_max_m)?)
+}
+
+/// Builds the text of the first turn of a counterfactual step: up to `k` candidates.
+pub fn propose_prompt(inputs: &StepInputs<'_>, k: usize) -> Result<String, Error> {
+    let answer = fill(
+        ANSWER_PROPOSE_TEMPLATE,
+        &[
+            ("k", &k.to_string()),
+            ("d_max_m", &format!("{:.1}", inputs.d_max_m)),
+        ],
+    )?;
+    Ok(context(inputs)? + &answer)
+}
+
+/// Builds the second turn of a counterfactual step: what each candidate would lead to, which
+/// attached images are imagined views (`(image number, candidate index)`, both 1-based), and
+/// the request for one move.
+pub fn rollouts_prompt(
+    outcomes: &[crate::counterfactual::CandidateOutcome],
+    imagined: &[(usize, usize)],
+    d_max_m: f64,
+) -> Result<String, Error> {
+    let lines: Vec<String> = outcomes
+        .iter()
+        .enumerate()
+        .map(|(i, o)| crate::counterfactual::describe(i + 1, o))
+        .collect();
+    let rollouts = if lines.is_empty() {
+        "- (no candidates)".to_owned()
+    } else {
+        lines.join("\n")
+    };
+    let mut imagined_text = String::new();
+    for (img, cand) in imagined {
+        let _ = writeln!(
+            imagined_text,
+            "Image {img}: what the camera would see at the end of candidate {cand}, facing \
+             along its path (rendered from the map; dark hatching = never observed)."
+        );
+    }
+    let part = fill(
+        ROLLOUTS_TEMPLATE,
+        &[("rollouts", &rollouts), ("imagined", &imagined_text)],
+    )?;
+    Ok(part + &answer_move(d_max_m)?)
 }
 
 /// Builds the text of the checklist (task decomposition) prompt.

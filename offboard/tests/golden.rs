@@ -124,7 +124,8 @@ fn imagined_view_of_the_room_matches_golden() {
 fn step_prompt_matches_golden() {
     use gta_offboard::answer::{ChecklistItem, ViewRef};
     use gta_offboard::prompt::{
-        Alerts, HistoryEntry, ImageList, StepInputs, TopoState, checklist_prompt, step_prompt,
+        Alerts, HistoryEntry, ImageList, StepInputs, TopoState, checklist_prompt, propose_prompt,
+        step_prompt,
     };
     use gta_proto::wire;
 
@@ -207,7 +208,7 @@ fn step_prompt_matches_golden() {
         ego_view_ids: vec![0, 1, 2, 3],
         ego_fallback_m: Some(0.8),
     };
-    let prompt = step_prompt(&StepInputs {
+    let inputs = StepInputs {
         robot_kind: "ground robot",
         instruction: "Leave the bedroom, go up the stairs and stop next to the plant.",
         checklist: &checklist,
@@ -217,11 +218,75 @@ fn step_prompt_matches_golden() {
         history_window: 5,
         images: &images,
         d_max_m: 3.0,
-    })
-    .unwrap();
-    check_text("step_prompt_v1.txt", &prompt);
+    };
+    check_text("step_prompt_v1.txt", &step_prompt(&inputs).unwrap());
+    check_text(
+        "propose_prompt_v1.txt",
+        &propose_prompt(&inputs, 3).unwrap(),
+    );
     let prompt =
         checklist_prompt("Leave the bedroom, go up the stairs and stop next to the plant.")
             .unwrap();
     check_text("checklist_prompt_v1.txt", &prompt);
+}
+
+#[test]
+fn rollouts_prompt_matches_golden() {
+    use gta_offboard::answer::{Candidate, Move, ViewRef};
+    use gta_offboard::counterfactual::evaluate;
+    use gta_offboard::decode::{DecodeConfig, DecodeInputs};
+    use gta_offboard::nav::{NavConfig, NavGrid};
+    use gta_offboard::prompt::rollouts_prompt;
+    use gta_proto::wire;
+
+    let map = Room::with_table().build(default_params()).unwrap();
+    let nav = NavConfig::default();
+    let grid = NavGrid::from_map(&map, 0.0, &nav);
+    let columns = ColumnGrid::from_map(&map, ColumnParams::for_robot(0.0, nav.robot_height_m));
+    let overlay = BevOverlay {
+        agent: Pose2 {
+            x_m: 3.0,
+            y_m: 1.0,
+            yaw_rad: 0.0,
+        },
+        trajectory: &[],
+        waypoints: &[],
+    };
+    let bev = render_bev(&columns, &overlay, &BevConfig::default()).transform;
+    let inputs = DecodeInputs {
+        map: &map,
+        grid: &grid,
+        bev: &bev,
+        ego: &[],
+        robot: Point3::new(3.0, 1.0, 0.3),
+    };
+    let candidate = |x: f64, y: f64, why: &str| {
+        let [u, v] = bev.world_to_uv(x, y);
+        Candidate {
+            mv: Move {
+                view: ViewRef::Bev,
+                u: u.round(),
+                v: v.round(),
+            },
+            why: why.into(),
+        }
+    };
+    let graph = wire::TopoGraph {
+        nodes: vec![wire::TopoNode {
+            node_id: 2,
+            x_m: 1.5,
+            y_m: 2.5,
+            visit_count: 3,
+        }],
+        ..Default::default()
+    };
+    let candidates = [
+        candidate(1.4, 2.6, "back to the entrance"),
+        candidate(4.8, 3.0, "the unexplored corner behind the table"),
+        candidate(4.0, 2.0, "on the table"),
+        candidate(0.5, 3.8, "the far corner"),
+    ];
+    let outcomes = evaluate(&inputs, &candidates, &DecodeConfig::ground(), Some(&graph));
+    let text = rollouts_prompt(&outcomes, &[(6, 1), (7, 2)], 3.0).unwrap();
+    check_text("rollouts_prompt_v1.txt", &text);
 }
