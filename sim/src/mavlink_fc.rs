@@ -11,7 +11,7 @@
 //!   streams them from boot ([`default_rate_hz`]); ArduPilot-like only after rates are requested
 //!   with `REQUEST_DATA_STREAM` or `MAV_CMD_SET_MESSAGE_INTERVAL`. `STATUSTEXT` and `COMMAND_ACK` are
 //!   always sent.
-//! - Commands (`COMMAND_LONG`, each answered by a `COMMAND_ACK`): `COMPONENT_ARM_DISARM`
+//! - Commands (`COMMAND_LONG` or `COMMAND_INT`, each answered by a `COMMAND_ACK`): `COMPONENT_ARM_DISARM`
 //!   (param2 = 21196 forces a disarm), `NAV_TAKEOFF` (param7 = altitude in metres above the local
 //!   origin; NaN: 2.5 m on PX4-like), `NAV_LAND`, `DO_SET_MODE` (param1 base mode with
 //!   `CUSTOM_MODE_ENABLED`, param2 custom/main mode, param3 PX4 sub mode), `SET_MESSAGE_INTERVAL`
@@ -320,6 +320,23 @@ impl MavlinkFc {
         match msg {
             MavMessage::COMMAND_LONG(c) if ours(c.target_system) => {
                 out.push(self.command(c, fc, state, now_ns));
+            }
+            MavMessage::COMMAND_INT(c) if ours(c.target_system) => {
+                // The same commands; x, y (scaled integers) and z land in param5–7.
+                let long = COMMAND_LONG_DATA {
+                    param1: c.param1,
+                    param2: c.param2,
+                    param3: c.param3,
+                    param4: c.param4,
+                    param5: c.x as f32,
+                    param6: c.y as f32,
+                    param7: c.z,
+                    command: c.command,
+                    target_system: c.target_system,
+                    target_component: c.target_component,
+                    confirmation: 0,
+                };
+                out.push(self.command(&long, fc, state, now_ns));
             }
             MavMessage::SET_MODE(m) if ours(m.target_system) => {
                 let result = self.set_mode_message(m, fc, state);
@@ -749,6 +766,17 @@ mod tests {
             0,
         );
         assert_eq!(result(&r), MavResult::MAV_RESULT_DENIED);
+        let r = m.handle(
+            &MavMessage::COMMAND_INT(mavlink::dialects::common::COMMAND_INT_DATA {
+                command: MavCmd::MAV_CMD_DO_REPOSITION,
+                target_system: 1,
+                ..mavlink::dialects::common::COMMAND_INT_DATA::DEFAULT
+            }),
+            &mut f,
+            &s,
+            0,
+        );
+        assert_eq!(result(&r), MavResult::MAV_RESULT_UNSUPPORTED);
         let r = m.handle(&cmd(MavCmd::MAV_CMD_DO_REPOSITION, [0.0; 7]), &mut f, &s, 0);
         assert_eq!(result(&r), MavResult::MAV_RESULT_UNSUPPORTED);
         // OFFBOARD without a stream: denied (PX4 DO_SET_MODE: param2 main mode 6).

@@ -487,6 +487,30 @@ mod tests {
     use crate::vehicle::fc::{LandedState, Mode};
 
     #[test]
+    fn the_same_commands_at_the_same_steps_give_the_same_flight() {
+        let fly = || {
+            let mut sim = DroneSim::new(&SceneSpec::Seed(5), Autopilot::Px4).unwrap();
+            let mut out = Vec::new();
+            for k in 0..4000 {
+                if k == 300 {
+                    let (fc, s) = sim.fc_and_state();
+                    fc.arm().unwrap();
+                    fc.takeoff(Some(1.0), &s).unwrap();
+                }
+                sim.step();
+                if k % 100 == 0 {
+                    let s = sim.state();
+                    out.push((s.position, s.attitude.coords, sim.fc().thrusts()));
+                }
+            }
+            out
+        };
+        let a = fly();
+        assert_eq!(a, fly());
+        assert!(a.last().unwrap().0.z > 0.8, "{:?}", a.last());
+    }
+
+    #[test]
     fn scene_names_parse() {
         assert_eq!("empty".parse::<SceneSpec>().unwrap(), SceneSpec::Empty);
         assert_eq!("7".parse::<SceneSpec>().unwrap(), SceneSpec::Seed(7));
