@@ -675,6 +675,9 @@ pub struct Motion {
     pub flight_height_m: f64,
     /// Rover: a goal's floor may differ from the current floor by at most this, metres.
     pub max_floor_step_m: f64,
+    /// Rover: the robot's height, camera included; this band above the floor must be free,
+    /// metres.
+    pub robot_height_m: f64,
 }
 
 impl Default for Motion {
@@ -687,6 +690,7 @@ impl Default for Motion {
             clearance_margin_m: 0.1,
             flight_height_m: 1.2,
             max_floor_step_m: 0.1,
+            robot_height_m: 0.5,
         }
     }
 }
@@ -1070,6 +1074,13 @@ impl Config {
         c.non_negative("motion.clearance_margin_m", m.clearance_margin_m);
         c.positive("motion.flight_height_m", m.flight_height_m);
         c.non_negative("motion.max_floor_step_m", m.max_floor_step_m);
+        c.positive("motion.robot_height_m", m.robot_height_m);
+        if m.robot_height_m <= m.max_floor_step_m {
+            c.0.push(
+                "motion.robot_height_m",
+                "must be above motion.max_floor_step_m",
+            );
+        }
         if kind == VehicleKind::Drone
             && let Some(g) = &self.geofence
             && let Some(ceiling) = g.max_altitude_m

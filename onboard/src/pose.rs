@@ -1,5 +1,7 @@
 //! Poses: a bounded buffer of stamped `world_from_body` poses interpolated (SE(3): linear in
-//! translation, spherical in rotation) to each frame's capture time; the conversions from
+//! translation, spherical in rotation) to each frame's capture time, and the same for the servo
+//! angle (linear); a frame without bracketing samples gets a typed [`Error`] and is not
+//! integrated; the conversions from
 //! MAVLink's local NED and FRD body frames to our z-up world and FLU body; and the camera's
 //! extrinsics composed with the servo angle, `T_bc(θ_s)` in the paper.
 //!
@@ -17,37 +19,49 @@ use thiserror::Error;
 
 use crate::hal::duration_between;
 
-/// Why a pose was not accepted, or a time has no pose.
+/// Why a sample was not accepted, or a time has none. `what` names the buffer (`"pose"`,
+/// `"servo angle"`).
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum Error {
-    /// The buffer holds no pose.
-    #[error("no pose received yet")]
-    Empty,
-    /// A pose with a NaN or infinite component.
-    #[error("pose at {stamp_ns} ns is not finite")]
+    /// The buffer holds nothing.
+    #[error("no {what} received yet")]
+    Empty {
+        /// The buffer's contents.
+        what: &'static str,
+    },
+    /// A sample with a NaN or infinite component.
+    #[error("{what} at {stamp_ns} ns is not finite")]
     NotFinite {
+        /// The buffer's contents.
+        what: &'static str,
         /// Its stamp, nanoseconds.
         stamp_ns: i64,
     },
-    /// A pose not newer than the newest one held.
-    #[error("pose at {stamp_ns} ns is not newer than the newest pose at {newest_ns} ns")]
+    /// A sample not newer than the newest one held.
+    #[error("{what} at {stamp_ns} ns is not newer than the newest one at {newest_ns} ns")]
     OutOfOrder {
+        /// The buffer's contents.
+        what: &'static str,
         /// Its stamp, nanoseconds.
         stamp_ns: i64,
         /// The newest stamp held, nanoseconds.
         newest_ns: i64,
     },
-    /// A time before the oldest pose held.
-    #[error("frame at {stamp_ns} ns is older than the oldest pose at {oldest_ns} ns")]
+    /// A time before the oldest sample held.
+    #[error("frame at {stamp_ns} ns is older than the oldest {what} at {oldest_ns} ns")]
     TooOld {
+        /// The buffer's contents.
+        what: &'static str,
         /// The requested time, nanoseconds.
         stamp_ns: i64,
         /// The oldest stamp held, nanoseconds.
         oldest_ns: i64,
     },
-    /// A time after the newest pose by more than the tolerance.
-    #[error("frame at {stamp_ns} ns is {ahead_ms:.1} ms after the newest pose at {newest_ns} ns")]
+    /// A time after the newest sample by more than the tolerance.
+    #[error("frame at {stamp_ns} ns is {ahead_ms:.1} ms after the newest {what} at {newest_ns} ns")]
     InFuture {
+        /// The buffer's contents.
+        what: &'static str,
         /// The requested time, nanoseconds.
         stamp_ns: i64,
         /// The newest stamp held, nanoseconds.
@@ -55,37 +69,70 @@ pub enum Error {
         /// How far after it, milliseconds.
         ahead_ms: f64,
     },
-    /// The two poses around the time are further apart than the gap limit.
+    /// The two samples around the time are further apart than the gap limit.
     #[error(
-        "frame at {stamp_ns} ns falls in a {gap_ms:.1} ms gap between poses (limit {limit_ms:.1} ms)"
+        "frame at {stamp_ns} ns falls in a {gap_ms:.1} ms gap between {what} samples (limit {limit_ms:.1} ms)"
     )]
     Gap {
+        /// The buffer's contents.
+        what: &'static str,
         /// The requested time, nanoseconds.
         stamp_ns: i64,
-        /// The time between the bracketing poses, milliseconds.
+        /// The time between the bracketing samples, milliseconds.
         gap_ms: f64,
         /// The limit, milliseconds.
         limit_ms: f64,
     },
 }
 
-/// One pose.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StampedPose {
-    /// When the pose was valid.
-    pub stamp: Timestamp,
-    /// The body in the world.
-    pub world_from_body: Isometry3<f64>,
+/// A value that a [`TimeBuffer`] can hold and interpolate.
+pub trait Interpolate: Copy {
+    /// The value a fraction `s` (in `[0, 1]`) of the way from `a` to `b`.
+    fn interpolate(a: &Self, b: &Self, s: f64) -> Self;
+    /// Whether every component is finite.
+    fn is_finite(&self) -> bool;
 }
 
-/// Limits of a [`PoseBuffer`].
+impl Interpolate for Isometry3<f64> {
+    fn interpolate(a: &Self, b: &Self, s: f64) -> Self {
+        interpolate(a, b, s)
+    }
+
+    fn is_finite(&self) -> bool {
+        self.translation.vector.iter().all(|v| f64::is_finite(*v))
+            && self.rotation.coords.iter().all(|v| f64::is_finite(*v))
+    }
+}
+
+/// A servo angle, radians (linear: a servo does not wrap).
+impl Interpolate for f64 {
+    fn interpolate(a: &Self, b: &Self, s: f64) -> Self {
+        a + (b - a) * s
+    }
+
+    fn is_finite(&self) -> bool {
+        f64::is_finite(*self)
+    }
+}
+
+/// One sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stamped<T> {
+    /// When the value was valid.
+    pub stamp: Timestamp,
+    /// The value (for poses: `world_from_body`).
+    pub value: T,
+}
+
+/// Limits of a [`TimeBuffer`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BufferParams {
-    /// Poses held (the oldest is dropped when full).
+    /// Samples held (the oldest is dropped when full).
     pub capacity: usize,
-    /// Bracketing poses further apart than this give no pose.
+    /// Bracketing samples further apart than this give no value.
     pub max_gap: Duration,
-    /// A time after the newest pose by at most this gets the newest pose (no extrapolation).
+    /// A time after the newest sample by at most this gets the newest value (no
+    /// extrapolation).
     pub future_tolerance: Duration,
 }
 
@@ -100,22 +147,44 @@ impl Default for BufferParams {
     }
 }
 
-/// A bounded ring of stamped poses in time order.
+/// A bounded ring of stamped values in time order, interpolated to any time between them.
 #[derive(Debug, Clone)]
-pub struct PoseBuffer {
+pub struct TimeBuffer<T> {
+    what: &'static str,
     params: BufferParams,
-    poses: VecDeque<StampedPose>,
+    samples: VecDeque<Stamped<T>>,
 }
 
+/// Stamped `world_from_body` poses.
+pub type PoseBuffer = TimeBuffer<Isometry3<f64>>;
+/// Stamped servo angles, radians.
+pub type AngleBuffer = TimeBuffer<f64>;
+
 impl PoseBuffer {
-    /// An empty buffer (a capacity of 0 is taken as 2, the least that can interpolate).
-    pub fn new(params: BufferParams) -> Self {
+    /// An empty pose buffer.
+    pub fn poses(params: BufferParams) -> Self {
+        Self::new("pose", params)
+    }
+}
+
+impl AngleBuffer {
+    /// An empty servo-angle buffer.
+    pub fn servo_angles(params: BufferParams) -> Self {
+        Self::new("servo angle", params)
+    }
+}
+
+impl<T: Interpolate> TimeBuffer<T> {
+    /// An empty buffer of `what` (named in errors); a capacity below 2 is taken as 2, the
+    /// least that can interpolate.
+    pub fn new(what: &'static str, params: BufferParams) -> Self {
         let params = BufferParams {
             capacity: params.capacity.max(2),
             ..params
         };
         Self {
-            poses: VecDeque::with_capacity(params.capacity),
+            what,
+            samples: VecDeque::with_capacity(params.capacity),
             params,
         }
     }
@@ -125,64 +194,58 @@ impl PoseBuffer {
         &self.params
     }
 
-    /// Poses held.
+    /// Samples held.
     pub fn len(&self) -> usize {
-        self.poses.len()
+        self.samples.len()
     }
 
-    /// Whether no pose is held.
+    /// Whether nothing is held.
     pub fn is_empty(&self) -> bool {
-        self.poses.is_empty()
+        self.samples.is_empty()
     }
 
-    /// The newest pose.
-    pub fn latest(&self) -> Option<&StampedPose> {
-        self.poses.back()
+    /// The newest sample.
+    pub fn latest(&self) -> Option<&Stamped<T>> {
+        self.samples.back()
     }
 
-    /// Adds a pose newer than all held ones; drops the oldest when full. A non-finite or
-    /// out-of-order pose is refused and the buffer is unchanged.
-    pub fn push(&mut self, stamp: Timestamp, world_from_body: Isometry3<f64>) -> Result<(), Error> {
-        let finite = world_from_body
-            .translation
-            .vector
-            .iter()
-            .all(|v| v.is_finite())
-            && world_from_body
-                .rotation
-                .coords
-                .iter()
-                .all(|v| v.is_finite());
-        if !finite {
-            return Err(Error::NotFinite { stamp_ns: stamp.ns });
+    /// Adds a sample newer than all held ones; drops the oldest when full. A non-finite or
+    /// out-of-order sample is refused and the buffer is unchanged.
+    pub fn push(&mut self, stamp: Timestamp, value: T) -> Result<(), Error> {
+        let what = self.what;
+        if !value.is_finite() {
+            return Err(Error::NotFinite {
+                what,
+                stamp_ns: stamp.ns,
+            });
         }
-        if let Some(newest) = self.poses.back()
+        if let Some(newest) = self.samples.back()
             && stamp.ns <= newest.stamp.ns
         {
             return Err(Error::OutOfOrder {
+                what,
                 stamp_ns: stamp.ns,
                 newest_ns: newest.stamp.ns,
             });
         }
-        if self.poses.len() == self.params.capacity {
-            self.poses.pop_front();
+        if self.samples.len() == self.params.capacity {
+            self.samples.pop_front();
         }
-        self.poses.push_back(StampedPose {
-            stamp,
-            world_from_body,
-        });
+        self.samples.push_back(Stamped { stamp, value });
         Ok(())
     }
 
-    /// The pose at `t`: interpolated between the two poses around it, exact at a pose's own
-    /// stamp, the newest pose for a `t` at most `future_tolerance` after it. No pose for a `t`
-    /// before the oldest pose, further in the future, or in a gap wider than `max_gap`.
-    pub fn at(&self, t: Timestamp) -> Result<Isometry3<f64>, Error> {
-        let (Some(oldest), Some(newest)) = (self.poses.front(), self.poses.back()) else {
-            return Err(Error::Empty);
+    /// The value at `t`: interpolated between the two samples around it, exact at a sample's
+    /// own stamp, the newest value for a `t` at most `future_tolerance` after it. Nothing for a
+    /// `t` before the oldest sample, further in the future, or in a gap wider than `max_gap`.
+    pub fn at(&self, t: Timestamp) -> Result<T, Error> {
+        let what = self.what;
+        let (Some(oldest), Some(newest)) = (self.samples.front(), self.samples.back()) else {
+            return Err(Error::Empty { what });
         };
         if t.ns < oldest.stamp.ns {
             return Err(Error::TooOld {
+                what,
                 stamp_ns: t.ns,
                 oldest_ns: oldest.stamp.ns,
             });
@@ -191,38 +254,42 @@ impl PoseBuffer {
             let ahead = duration_between(newest.stamp, t);
             if ahead > self.params.future_tolerance {
                 return Err(Error::InFuture {
+                    what,
                     stamp_ns: t.ns,
                     newest_ns: newest.stamp.ns,
                     ahead_ms: ahead.as_secs_f64() * 1e3,
                 });
             }
-            return Ok(newest.world_from_body);
+            return Ok(newest.value);
         }
-        // The first pose after t; there is one, and one at or before it.
-        let after = self.poses.partition_point(|p| p.stamp.ns <= t.ns);
-        let (Some(a), Some(b)) = (self.poses.get(after.wrapping_sub(1)), self.poses.get(after))
-        else {
-            return Err(Error::Empty);
+        // The first sample after t; there is one, and one at or before it.
+        let after = self.samples.partition_point(|p| p.stamp.ns <= t.ns);
+        let (Some(a), Some(b)) = (
+            self.samples.get(after.wrapping_sub(1)),
+            self.samples.get(after),
+        ) else {
+            return Err(Error::Empty { what });
         };
         if a.stamp.ns == t.ns {
-            return Ok(a.world_from_body);
+            return Ok(a.value);
         }
         let gap = duration_between(a.stamp, b.stamp);
         if gap > self.params.max_gap {
             return Err(Error::Gap {
+                what,
                 stamp_ns: t.ns,
                 gap_ms: gap.as_secs_f64() * 1e3,
                 limit_ms: self.params.max_gap.as_secs_f64() * 1e3,
             });
         }
         let s = (t.ns - a.stamp.ns) as f64 / (b.stamp.ns - a.stamp.ns) as f64;
-        Ok(interpolate(&a.world_from_body, &b.world_from_body, s))
+        Ok(T::interpolate(&a.value, &b.value, s))
     }
 }
 
 impl Default for PoseBuffer {
     fn default() -> Self {
-        Self::new(BufferParams::default())
+        Self::poses(BufferParams::default())
     }
 }
 
@@ -400,7 +467,7 @@ mod tests {
     #[test]
     fn frames_without_bracketing_poses_get_typed_errors() {
         let mut buf = PoseBuffer::default();
-        assert_eq!(buf.at(t(0)), Err(Error::Empty));
+        assert_eq!(buf.at(t(0)), Err(Error::Empty { what: "pose" }));
         buf.push(t(1_000), pose(0.0, 0.0)).unwrap();
         buf.push(t(1_100), pose(1.0, 0.0)).unwrap();
         buf.push(t(1_500), pose(2.0, 0.0)).unwrap();
@@ -420,7 +487,7 @@ mod tests {
 
     #[test]
     fn push_refuses_out_of_order_and_non_finite_poses_and_drops_the_oldest_when_full() {
-        let mut buf = PoseBuffer::new(BufferParams {
+        let mut buf = PoseBuffer::poses(BufferParams {
             capacity: 3,
             ..BufferParams::default()
         });
@@ -442,6 +509,32 @@ mod tests {
         ));
         assert_eq!(buf.len(), 3);
         assert_eq!(buf.latest().unwrap().stamp, t(30));
+    }
+
+    #[test]
+    fn servo_angles_interpolate_linearly_with_the_same_limits() {
+        let mut buf = AngleBuffer::servo_angles(BufferParams::default());
+        assert!(
+            buf.at(t(0))
+                .unwrap_err()
+                .to_string()
+                .contains("no servo angle")
+        );
+        buf.push(t(0), 0.0).unwrap();
+        buf.push(t(100), FRAC_PI_2).unwrap();
+        assert!((buf.at(t(50)).unwrap() - FRAC_PI_2 / 2.0).abs() < 1e-12);
+        let err = buf.at(t(200)).unwrap_err();
+        assert!(
+            err.to_string().contains("after the newest servo angle"),
+            "{err}"
+        );
+        assert!(matches!(
+            buf.push(t(150), f64::NAN),
+            Err(Error::NotFinite {
+                what: "servo angle",
+                ..
+            })
+        ));
     }
 
     #[test]

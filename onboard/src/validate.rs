@@ -143,7 +143,7 @@ impl Params {
             kind: config.robot.kind,
             d_max_m: config.motion.d_max_m(config.robot.kind),
             clearance_m: config.motion.clearance_m(),
-            body_height_m: 0.4,
+            body_height_m: config.motion.robot_height_m,
             max_floor_step_m: config.motion.max_floor_step_m,
             flight_height_m: config.motion.flight_height_m,
             max_expansions: 400_000,

@@ -320,3 +320,35 @@ fn drone_rejects_unobserved_flight_space() {
         "{err}"
     );
 }
+
+#[test]
+fn params_from_the_example_rover_config_validate_the_room() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/sim-rover.toml");
+    let config = crate::config::Config::load(&path).unwrap();
+    let params = Params::from_config(&config);
+    assert_eq!(params.kind, VehicleKind::Rover);
+    assert_eq!(params.d_max_m, 3.0);
+    assert!((params.clearance_m - 0.28).abs() < 1e-12);
+    let map = Room { closed: false }.map();
+    let fence = config.geofence();
+    assert!(
+        validate_goto(
+            &map,
+            fence.as_ref(),
+            &params,
+            [1.0, 1.0, 0.0],
+            [3.0, 1.0, 0.0]
+        )
+        .is_ok()
+    );
+    let closed = Room { closed: true }.map();
+    let err = validate_goto(
+        &closed,
+        fence.as_ref(),
+        &params,
+        [1.0, 1.0, 0.0],
+        [3.0, 1.0, 0.0],
+    )
+    .unwrap_err();
+    assert_eq!(err.ack_reason(), AckReason::Unreachable);
+}
