@@ -266,6 +266,10 @@ fn validation_errors_name_the_field() {
             Box::new(|c| c.safety.battery_warn_percent = 120.0),
         ),
         (
+            "motion.robot_height_m",
+            Box::new(|c| c.motion.robot_height_m = 0.05),
+        ),
+        (
             "topo.merge_radius_m",
             Box::new(|c| c.topo.merge_radius_m = 0.0),
         ),
