@@ -25,6 +25,7 @@ pub mod mavlink_fc;
 pub mod metrics;
 pub mod physics;
 pub mod rng;
+pub mod ros2;
 pub mod serve;
 pub mod truth;
 pub mod vehicle;

@@ -3,3 +3,4 @@
 
 pub mod drone;
 pub mod fc;
+pub mod rover;

@@ -1,0 +1,566 @@
+//! The rover's DDS side: a loopback-only participant, the robot's topics and the
+//! `NavigateToPose` action server (polled, no async runtime).
+//!
+//! Topics (ROS names; DDS adds `rt/`):
+//! - `/clock` `rosgraph_msgs/Clock`, `/odom` `nav_msgs/Odometry` (`odom` → `base_link`), `/tf`
+//!   `tf2_msgs/TFMessage` (`odom` → `base_link`, `base_link` → `camera_color_optical_frame`),
+//!   `/servo/state` `sensor_msgs/JointState`: reliable.
+//! - `/servo/command` `std_msgs/Float64` (rad) and `/cmd_vel` `geometry_msgs/Twist`
+//!   (subscribed).
+//! - `/camera/camera/color/image_raw` (`rgb8`), `/camera/camera/aligned_depth_to_color/image_raw`
+//!   (`16UC1`, mm), `/camera/camera/color/camera_info`: best effort (sensor data).
+//! - the action `/navigate_to_pose` `nav2_msgs/action/NavigateToPose` (services reliable and
+//!   volatile, status transient-local), in the [`Distro`]'s result layout.
+
+use std::net::Ipv4Addr;
+
+use ros2_client::action::{
+    ActionServer, ActionServerQosPolicies, GoalId, GoalInfo, GoalStatusEnum, SendGoalResponse,
+};
+use ros2_client::action_msgs::{
+    CancelGoalResponse, CancelGoalResponseEnum, GoalStatus, GoalStatusArray,
+};
+use ros2_client::builtin_interfaces::Time as RosTime;
+use ros2_client::dds::rustdds::DomainParticipantBuilder;
+use ros2_client::qos::{Durability, History, Reliability, WhenFull};
+use ros2_client::{
+    ActionTypeName, Context, MessageTypeName, Name, Node, NodeName, NodeOptions, QosProfile,
+    RmwRequestId, ServiceMapping,
+};
+use ros2_client::{Publisher, Subscription};
+use serde::Deserialize;
+
+use super::msgs::{
+    CameraInfo, Clock, Distro, Float64, Image, JointState, NavResult, NavigateToPoseFeedback,
+    NavigateToPoseGoal, NavigateToPoseResultHumble, NavigateToPoseResultJazzy, Odometry,
+    TfMessage, Time, Twist, to_cdr,
+};
+
+/// Errors from the DDS side.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// Making a participant, node, topic or endpoint failed.
+    #[error("ROS 2 (DDS): {0}")]
+    Dds(String),
+    /// `ROS_DOMAIN_ID` is not a domain id.
+    #[error("ROS_DOMAIN_ID={0:?} is not a domain id (0..=232)")]
+    BadDomain(String),
+}
+
+fn dds<E: std::fmt::Debug>(e: E) -> Error {
+    Error::Dds(format!("{e:?}"))
+}
+
+/// The largest ROS 2 domain id.
+pub const MAX_DOMAIN_ID: u16 = 232;
+
+/// `ROS_DOMAIN_ID` from the environment (ros2-client's `Context::new()` ignores it).
+pub fn domain_id_from_env() -> Result<Option<u16>, Error> {
+    match std::env::var("ROS_DOMAIN_ID") {
+        Ok(s) if s.trim().is_empty() => Ok(None),
+        Ok(s) => s
+            .trim()
+            .parse::<u16>()
+            .ok()
+            .filter(|d| *d <= MAX_DOMAIN_ID)
+            .map(Some)
+            .ok_or(Error::BadDomain(s)),
+        Err(_) => Ok(None),
+    }
+}
+
+/// A DDS participant on `domain_id` that uses only 127.0.0.1: no multicast on any other
+/// interface, only loopback locators advertised, discovery to the local well-known ports.
+pub fn loopback_context(domain_id: u16) -> Result<Context, Error> {
+    if domain_id > MAX_DOMAIN_ID {
+        return Err(Error::BadDomain(domain_id.to_string()));
+    }
+    let participant = DomainParticipantBuilder::new(domain_id)
+        .with_only_networks([Ipv4Addr::LOCALHOST])
+        .build()
+        .map_err(dds)?;
+    Context::from_domain_participant(participant).map_err(dds)
+}
+
+/// QoS for sensor streams: best effort, the last few samples.
+pub fn sensor_qos() -> QosProfile {
+    QosProfile::subscription_default()
+        .reliability(Reliability::BestEffort)
+        .history(History::KeepLast { depth: 5 })
+}
+
+/// QoS for state streams (`/odom`, `/tf`, `/clock`): reliable, volatile.
+pub fn reliable_qos(depth: usize) -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability(Reliability::Reliable {
+            when_full: WhenFull::Wait(std::time::Duration::from_millis(20)),
+        })
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth })
+}
+
+/// The rclcpp action defaults, for a server.
+pub fn action_server_qos() -> ActionServerQosPolicies {
+    let service = reliable_qos(10);
+    ActionServerQosPolicies {
+        goal_service: service.clone(),
+        result_service: service.clone(),
+        cancel_service: service.clone(),
+        feedback_publisher: service,
+        status_publisher: reliable_qos(1).durability(Durability::TransientLocal),
+    }
+}
+
+/// The action type `nav2_msgs/action/NavigateToPose`.
+pub fn navigate_to_pose_type() -> ActionTypeName {
+    ActionTypeName::new("nav2_msgs", "NavigateToPose")
+}
+
+/// A ROS name from a `/`-rooted path (`/camera/camera/color/image_raw`).
+pub fn ros_name(path: &str) -> Result<Name, Error> {
+    let path = path.trim_start_matches('/');
+    let (ns, base) = path.rsplit_once('/').unwrap_or(("", path));
+    Name::new(&format!("/{ns}"), base).map_err(dds)
+}
+
+/// The topic names and types.
+pub mod topics {
+    /// `rosgraph_msgs/Clock`.
+    pub const CLOCK: &str = "/clock";
+    /// `nav_msgs/Odometry`.
+    pub const ODOM: &str = "/odom";
+    /// `tf2_msgs/TFMessage`.
+    pub const TF: &str = "/tf";
+    /// `std_msgs/Float64`, rad.
+    pub const SERVO_COMMAND: &str = "/servo/command";
+    /// `sensor_msgs/JointState`.
+    pub const SERVO_STATE: &str = "/servo/state";
+    /// `geometry_msgs/Twist`.
+    pub const CMD_VEL: &str = "/cmd_vel";
+    /// `sensor_msgs/Image`, rgb8.
+    pub const COLOR: &str = "/camera/camera/color/image_raw";
+    /// `sensor_msgs/Image`, 16UC1 millimetres.
+    pub const DEPTH: &str = "/camera/camera/aligned_depth_to_color/image_raw";
+    /// `sensor_msgs/CameraInfo`.
+    pub const CAMERA_INFO: &str = "/camera/camera/color/camera_info";
+    /// The Nav2 action.
+    pub const NAVIGATE_TO_POSE: &str = "/navigate_to_pose";
+}
+
+/// A topic's publisher made in one call.
+pub fn publisher<T: serde::Serialize>(
+    node: &mut Node,
+    path: &str,
+    (package, ty): (&str, &str),
+    qos: &QosProfile,
+) -> Result<Publisher<T>, Error> {
+    let topic = node
+        .create_topic(&ros_name(path)?, MessageTypeName::new(package, ty), qos)
+        .map_err(dds)?;
+    node.create_publisher(&topic, None).map_err(dds)
+}
+
+/// A topic's subscription made in one call.
+pub fn subscription<T: 'static>(
+    node: &mut Node,
+    path: &str,
+    (package, ty): (&str, &str),
+    qos: &QosProfile,
+) -> Result<Subscription<T>, Error> {
+    let topic = node
+        .create_topic(&ros_name(path)?, MessageTypeName::new(package, ty), qos)
+        .map_err(dds)?;
+    node.create_subscription(&topic, None).map_err(dds)
+}
+
+/// `action_msgs/CancelGoal` request as it is on the wire (ros2-client keeps its fields private).
+#[derive(Debug, Deserialize)]
+struct CancelRequestMirror {
+    goal_id: [u8; 16],
+    stamp: Time,
+}
+
+type Server<R> = ActionServer<NavigateToPoseGoal, R, NavigateToPoseFeedback>;
+
+/// The action server in one of the two result layouts.
+enum NavServer {
+    Jazzy(Server<NavigateToPoseResultJazzy>),
+    Humble(Server<NavigateToPoseResultHumble>),
+}
+
+macro_rules! each {
+    ($self:expr, $s:ident => $body:expr) => {
+        match $self {
+            NavServer::Jazzy($s) => $body,
+            NavServer::Humble($s) => $body,
+        }
+    };
+}
+
+fn send_result<R: NavResult>(
+    s: &Server<R>,
+    req: RmwRequestId,
+    status: GoalStatusEnum,
+    code: u16,
+    msg: &str,
+) {
+    let _ = s.send_result(
+        req,
+        ros2_client::action::GetResultResponse {
+            status,
+            result: R::from_outcome(code, msg),
+        },
+    );
+}
+
+#[derive(Debug, Clone)]
+struct GoalRecord {
+    info: GoalInfo,
+    status: GoalStatusEnum,
+    error_code: u16,
+    error_msg: String,
+}
+
+/// What a poll of the action server brought.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ActionEvent {
+    /// A new goal was accepted and is now executing (it preempts the current one).
+    Goal(NavigateToPoseGoal),
+    /// The client asked to cancel the executing goal.
+    Cancel,
+}
+
+/// The rover's node: its publishers, subscriptions and the action server.
+pub struct RoverNode {
+    node: Node,
+    clock: Publisher<Clock>,
+    odom: Publisher<Odometry>,
+    tf: Publisher<TfMessage>,
+    servo_state: Publisher<JointState>,
+    servo_command: Subscription<Float64>,
+    cmd_vel: Subscription<Twist>,
+    color: Publisher<Image>,
+    depth: Publisher<Image>,
+    camera_info: Publisher<CameraInfo>,
+    nav: NavServer,
+    goals: Vec<GoalRecord>,
+    waiting_results: Vec<(RmwRequestId, GoalId)>,
+}
+
+impl std::fmt::Debug for RoverNode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RoverNode")
+            .field("node", &self.node.fully_qualified_name())
+            .field("goals", &self.goals)
+            .finish_non_exhaustive()
+    }
+}
+
+/// How many finished goals the server remembers (for late result requests and the status).
+const KEPT_GOALS: usize = 16;
+
+impl RoverNode {
+    /// The node `/gta_sim_rover` on `context` with every topic and the action server.
+    pub fn new(
+        context: &Context,
+        distro: Distro,
+        service_mapping: ServiceMapping,
+    ) -> Result<Self, Error> {
+        let mut node = context
+            .new_node(
+                NodeName::new("/", "gta_sim_rover").map_err(dds)?,
+                NodeOptions::new().enable_rosout(false),
+            )
+            .map_err(dds)?;
+        let state = reliable_qos(10);
+        let clock = publisher(
+            &mut node,
+            topics::CLOCK,
+            ("rosgraph_msgs", "Clock"),
+            &reliable_qos(1),
+        )?;
+        let odom = publisher(&mut node, topics::ODOM, ("nav_msgs", "Odometry"), &state)?;
+        let tf = publisher(
+            &mut node,
+            topics::TF,
+            ("tf2_msgs", "TFMessage"),
+            &reliable_qos(100),
+        )?;
+        let servo_state = publisher(
+            &mut node,
+            topics::SERVO_STATE,
+            ("sensor_msgs", "JointState"),
+            &state,
+        )?;
+        let servo_command = subscription(
+            &mut node,
+            topics::SERVO_COMMAND,
+            ("std_msgs", "Float64"),
+            &state,
+        )?;
+        let cmd_vel = subscription(
+            &mut node,
+            topics::CMD_VEL,
+            ("geometry_msgs", "Twist"),
+            &state,
+        )?;
+        let sensor = sensor_qos();
+        let color = publisher(&mut node, topics::COLOR, ("sensor_msgs", "Image"), &sensor)?;
+        let depth = publisher(&mut node, topics::DEPTH, ("sensor_msgs", "Image"), &sensor)?;
+        let camera_info = publisher(
+            &mut node,
+            topics::CAMERA_INFO,
+            ("sensor_msgs", "CameraInfo"),
+            &sensor,
+        )?;
+        let name = ros_name(topics::NAVIGATE_TO_POSE)?;
+        let ty = navigate_to_pose_type();
+        let nav = match distro {
+            Distro::Jazzy => NavServer::Jazzy(
+                node.create_action_server(service_mapping, &name, &ty, action_server_qos())
+                    .map_err(dds)?,
+            ),
+            Distro::Humble => NavServer::Humble(
+                node.create_action_server(service_mapping, &name, &ty, action_server_qos())
+                    .map_err(dds)?,
+            ),
+        };
+        Ok(Self {
+            node,
+            clock,
+            odom,
+            tf,
+            servo_state,
+            servo_command,
+            cmd_vel,
+            color,
+            depth,
+            camera_info,
+            nav,
+            goals: Vec::new(),
+            waiting_results: Vec::new(),
+        })
+    }
+
+    /// The executing goal's record, if any.
+    fn executing(&mut self) -> Option<&mut GoalRecord> {
+        self.goals.iter_mut().find(|g| {
+            matches!(
+                g.status,
+                GoalStatusEnum::Executing | GoalStatusEnum::Accepted | GoalStatusEnum::Canceling
+            )
+        })
+    }
+
+    /// Whether a goal is executing.
+    pub fn has_goal(&self) -> bool {
+        self.goals.iter().any(|g| {
+            matches!(
+                g.status,
+                GoalStatusEnum::Executing | GoalStatusEnum::Accepted | GoalStatusEnum::Canceling
+            )
+        })
+    }
+
+    fn publish_statuses(&self) {
+        let array = GoalStatusArray {
+            status_list: self
+                .goals
+                .iter()
+                .map(|g| GoalStatus {
+                    goal_info: g.info.clone(),
+                    status: g.status,
+                })
+                .collect(),
+        };
+        let _ = each!(&self.nav, s => s.send_goal_statuses(array));
+    }
+
+    /// Ends the executing goal with `status` (`Succeeded`, `Aborted`, `Canceled`), Nav2's
+    /// `error_code` (0 on success) and a message; answers the result requests waiting for it.
+    pub fn finish(&mut self, status: GoalStatusEnum, error_code: u16, error_msg: &str) {
+        let Some(g) = self.executing() else {
+            return;
+        };
+        g.status = status;
+        g.error_code = error_code;
+        g.error_msg = error_msg.to_owned();
+        let id = g.info.goal_id;
+        let waiting = std::mem::take(&mut self.waiting_results);
+        for (req, goal) in waiting {
+            if goal == id {
+                each!(&self.nav, s => send_result(s, req, status, error_code, error_msg));
+            } else {
+                self.waiting_results.push((req, goal));
+            }
+        }
+        while self.goals.len() > KEPT_GOALS {
+            self.goals.remove(0);
+        }
+        self.publish_statuses();
+    }
+
+    /// Handles every request waiting at the action server: new goals (accepted; a new goal
+    /// preempts the executing one, which is aborted), cancel requests (the executing goal turns
+    /// `Canceling`; the caller stops and calls [`RoverNode::finish`] with `Canceled`), result
+    /// requests (answered now for finished goals, later for the executing one).
+    pub fn poll_action(&mut self, now_ns: i64) -> Vec<ActionEvent> {
+        let mut events = Vec::new();
+        while let Ok(Some((req, goal))) = each!(&self.nav, s => s.receive_goal()) {
+            if self.has_goal() {
+                self.finish(GoalStatusEnum::Aborted, 0, "preempted by a new goal");
+            }
+            let info = GoalInfo {
+                goal_id: goal.goal_id,
+                stamp: RosTime::from_nanos(now_ns),
+            };
+            let _ = each!(&self.nav, s => s.send_goal_response(
+                req,
+                SendGoalResponse {
+                    accepted: true,
+                    stamp: info.stamp,
+                },
+            ));
+            self.goals.push(GoalRecord {
+                info,
+                status: GoalStatusEnum::Executing,
+                error_code: 0,
+                error_msg: String::new(),
+            });
+            self.publish_statuses();
+            events.push(ActionEvent::Goal(goal.goal));
+        }
+        while let Ok(Some((req, cancel))) = each!(&self.nav, s => s.receive_cancel_request()) {
+            let mirror: Option<CancelRequestMirror> = {
+                use ros2_client::dds::rustdds::no_key::DeserializerAdapter as _;
+                use ros2_client::dds::rustdds::{CDRDeserializerAdapter, RepresentationIdentifier};
+                CDRDeserializerAdapter::<CancelRequestMirror>::from_bytes(
+                    &to_cdr(&cancel),
+                    RepresentationIdentifier::CDR_LE,
+                )
+                .ok()
+            };
+            let mut canceling = Vec::new();
+            if let Some(m) = mirror {
+                let zero_id = m.goal_id == [0; 16];
+                let stamp_ns = m.stamp.to_ns();
+                if let Some(g) = self.executing() {
+                    let id_bytes = to_cdr(&g.info.goal_id);
+                    let by_id = !zero_id && id_bytes == m.goal_id;
+                    let by_time = zero_id && (stamp_ns == 0 || g.info.stamp.to_nanos() <= stamp_ns);
+                    if (by_id || by_time) && g.status != GoalStatusEnum::Canceling {
+                        g.status = GoalStatusEnum::Canceling;
+                        canceling.push(g.info.clone());
+                    }
+                }
+            }
+            let response = CancelGoalResponse {
+                return_code: if canceling.is_empty() {
+                    CancelGoalResponseEnum::Rejected
+                } else {
+                    CancelGoalResponseEnum::None
+                },
+                goals_canceling: canceling.clone(),
+            };
+            let _ = each!(&self.nav, s => s.send_cancel_response(req, response));
+            if !canceling.is_empty() {
+                self.publish_statuses();
+                events.push(ActionEvent::Cancel);
+            }
+        }
+        while let Ok(Some((req, r))) = each!(&self.nav, s => s.receive_result_request()) {
+            match self.goals.iter().find(|g| g.info.goal_id == r.goal_id) {
+                Some(g)
+                    if matches!(
+                        g.status,
+                        GoalStatusEnum::Succeeded
+                            | GoalStatusEnum::Aborted
+                            | GoalStatusEnum::Canceled
+                    ) =>
+                {
+                    let (status, code, msg) = (g.status, g.error_code, g.error_msg.clone());
+                    each!(&self.nav, s => send_result(s, req, status, code, &msg));
+                }
+                Some(_) => self.waiting_results.push((req, r.goal_id)),
+                None => {
+                    each!(&self.nav, s => send_result(s, req, GoalStatusEnum::Unknown, 0, "unknown goal"));
+                }
+            }
+        }
+        events
+    }
+
+    /// Publishes feedback for the executing goal.
+    pub fn feedback(&mut self, feedback: NavigateToPoseFeedback) {
+        let Some(id) = self.executing().map(|g| g.info.goal_id) else {
+            return;
+        };
+        let _ = each!(&self.nav, s => s.send_feedback(id, feedback.clone()));
+    }
+
+    /// The newest servo command waiting (rad), if any.
+    pub fn take_servo_command(&self) -> Option<f64> {
+        let mut last = None;
+        while let Ok(Some((m, _))) = self.servo_command.take() {
+            last = Some(m.data);
+        }
+        last
+    }
+
+    /// The newest `/cmd_vel` waiting, if any.
+    pub fn take_cmd_vel(&self) -> Option<Twist> {
+        let mut last = None;
+        while let Ok(Some((m, _))) = self.cmd_vel.take() {
+            last = Some(m);
+        }
+        last
+    }
+
+    /// Publishes `/clock`.
+    pub fn publish_clock(&self, now_ns: i64) {
+        let _ = self.clock.publish(Clock {
+            clock: Time::from_ns(now_ns),
+        });
+    }
+
+    /// Publishes `/odom`.
+    pub fn publish_odom(&self, odom: Odometry) {
+        let _ = self.odom.publish(odom);
+    }
+
+    /// Publishes `/tf`.
+    pub fn publish_tf(&self, tf: TfMessage) {
+        let _ = self.tf.publish(tf);
+    }
+
+    /// Publishes `/servo/state`.
+    pub fn publish_servo_state(&self, state: JointState) {
+        let _ = self.servo_state.publish(state);
+    }
+
+    /// Publishes one RGB-D frame: colour, aligned depth and camera info.
+    pub fn publish_camera(&self, color: Image, depth: Image, info: CameraInfo) {
+        let _ = self.color.publish(color);
+        let _ = self.depth.publish(depth);
+        let _ = self.camera_info.publish(info);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_split_into_namespace_and_base() {
+        let n = ros_name("/camera/camera/color/image_raw").unwrap();
+        assert_eq!(n.to_dds_name("rt", &NodeName::new("/", "x").unwrap(), ""), "rt/camera/camera/color/image_raw");
+        let n = ros_name("/odom").unwrap();
+        assert_eq!(n.to_dds_name("rt", &NodeName::new("/", "x").unwrap(), ""), "rt/odom");
+    }
+
+    #[test]
+    fn the_goal_id_is_sixteen_raw_bytes() {
+        let id = GoalId::new_random();
+        assert_eq!(to_cdr(&id), id.uuid.as_bytes().to_vec());
+    }
+}
