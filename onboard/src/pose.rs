@@ -414,6 +414,20 @@ impl Extrinsics {
     }
 }
 
+/// `world_from_camera` at capture time `t`: the body pose and (with a servo) the servo angle
+/// interpolated to `t`, composed with the extrinsics. Either buffer's error means the frame has
+/// no pose and is not integrated.
+pub fn camera_pose_at(
+    poses: &PoseBuffer,
+    servo_angles: Option<&AngleBuffer>,
+    extrinsics: &Extrinsics,
+    t: Timestamp,
+) -> Result<Isometry3<f64>, Error> {
+    let world_from_body = poses.at(t)?;
+    let angle = servo_angles.map_or(Ok(0.0), |a| a.at(t))?;
+    Ok(extrinsics.world_from_camera(&world_from_body, angle))
+}
+
 #[cfg(test)]
 mod tests {
     use std::f64::consts::{FRAC_PI_2, PI};
@@ -531,6 +545,37 @@ mod tests {
         assert!(matches!(
             buf.push(t(150), f64::NAN),
             Err(Error::NotFinite {
+                what: "servo angle",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn camera_pose_at_capture_time_uses_both_buffers() {
+        let ext = Extrinsics {
+            body_from_servo_base: Isometry3::translation(0.0, 0.0, 0.3),
+            servo_from_camera: Isometry3::from_parts(Translation3::identity(), flu_from_optical()),
+        };
+        let mut poses = PoseBuffer::default();
+        poses.push(t(0), pose(0.0, 0.0)).unwrap();
+        poses.push(t(100), pose(1.0, 0.0)).unwrap();
+        let mut angles = AngleBuffer::servo_angles(BufferParams::default());
+        angles.push(t(0), 0.0).unwrap();
+        angles.push(t(100), PI).unwrap();
+        // Halfway: body at x = 0.5, servo at 90°: the camera looks along world +y.
+        let wc = camera_pose_at(&poses, Some(&angles), &ext, t(50)).unwrap();
+        assert!((wc.translation.vector - Vector3::new(0.5, 0.0, 0.3)).norm() < 1e-12);
+        assert!((wc.rotation * Vector3::z() - Vector3::y()).norm() < 1e-9);
+        // Without a servo the camera looks forward.
+        let wc = camera_pose_at(&poses, None, &ext, t(50)).unwrap();
+        assert!((wc.rotation * Vector3::z() - Vector3::x()).norm() < 1e-12);
+        // A servo angle missing at that time: no pose.
+        let mut late = AngleBuffer::servo_angles(BufferParams::default());
+        late.push(t(80), 0.0).unwrap();
+        assert!(matches!(
+            camera_pose_at(&poses, Some(&late), &ext, t(50)),
+            Err(Error::TooOld {
                 what: "servo angle",
                 ..
             })

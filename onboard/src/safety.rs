@@ -253,6 +253,20 @@ pub enum Command {
     ResetEStop,
 }
 
+impl Command {
+    /// The supervisor's command for a server command that it reacts to directly: `Resume` and
+    /// `EStop`. (An accepted `GoTo` is [`Command::NewGoal`], given by the caller after
+    /// validation; `Hold`, `Stop` and `Land` are operator actions for the control layer.)
+    pub fn from_downlink(body: &gta_proto::wire::downlink::Body) -> Option<Self> {
+        use gta_proto::wire::downlink::Body;
+        match body {
+            Body::Resume(_) => Some(Self::Resume),
+            Body::Estop(_) => Some(Self::EStop),
+            _ => None,
+        }
+    }
+}
+
 /// Timings and thresholds.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Limits {

@@ -20,7 +20,8 @@
 //!    by a number of expanded cells.
 //!
 //! The result is the goal point for the local planner (rover: on the floor; drone: at flight
-//! height) and the grid path to it.
+//! height) and the grid path to it. While the robot follows a path, [`path_obstacle_distance`]
+//! gives the safety supervisor its obstacle input on the growing map.
 
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
@@ -287,6 +288,50 @@ pub fn validate_goto(
             search_limit: false,
         }),
     }
+}
+
+/// The safety supervisor's obstacle input: the distance along `path_m` from the robot at
+/// `position_m` to the first point whose column is an obstacle for this vehicle (rover:
+/// something occupied in the body's band above the floor, or no floor; drone: something occupied
+/// in the flight band), sampled every voxel. `None` when the remaining path is clear or empty.
+/// The path's part behind the robot (before the path point nearest to it) is skipped. Unknown
+/// columns do not count: a path validated on the map runs through known space.
+pub fn path_obstacle_distance(
+    map: &VoxelMap,
+    params: &Params,
+    position_m: [f64; 3],
+    path_m: &[[f64; 3]],
+) -> Option<f64> {
+    let probe = Probe {
+        map,
+        params,
+        floor_z: position_m[2],
+    };
+    let nearest = path_m
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i, (p[0] - position_m[0]).hypot(p[1] - position_m[1])))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(i, _)| i)?;
+    let step = probe.voxel_m();
+    let mut along = 0.0;
+    let mut from = [position_m[0], position_m[1]];
+    for p in &path_m[nearest..] {
+        let to = [p[0], p[1]];
+        let len = (to[0] - from[0]).hypot(to[1] - from[1]);
+        let n = (len / step).ceil().max(1.0) as usize;
+        for k in 1..=n {
+            let s = k as f64 / n as f64;
+            let x = from[0] + (to[0] - from[0]) * s;
+            let y = from[1] + (to[1] - from[1]) * s;
+            if probe.column(x, y) == Column::Obstacle {
+                return Some(along + len * s);
+            }
+        }
+        along += len;
+        from = to;
+    }
+    None
 }
 
 /// Column queries against the map.

@@ -552,3 +552,20 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn server_resume_and_estop_map_to_supervisor_commands() {
+    use gta_proto::wire::{self, downlink::Body};
+    assert_eq!(
+        Command::from_downlink(&Body::Resume(wire::Resume { command_id: 1 })),
+        Some(Command::Resume)
+    );
+    assert_eq!(
+        Command::from_downlink(&Body::Estop(wire::EStop { command_id: 2 })),
+        Some(Command::EStop)
+    );
+    assert_eq!(
+        Command::from_downlink(&Body::Hold(wire::Hold { command_id: 3 })),
+        None
+    );
+}

@@ -352,3 +352,50 @@ fn params_from_the_example_rover_config_validate_the_room() {
     .unwrap_err();
     assert_eq!(err.ack_reason(), AckReason::Unreachable);
 }
+
+#[test]
+fn obstacle_distance_along_a_path_finds_what_blocks_it() {
+    let open = Room { closed: false }.map();
+    let closed = Room { closed: true }.map();
+    let path = validate_goto(&open, None, &rover(), [1.0, 1.0, 0.0], [3.0, 1.0, 0.0])
+        .unwrap()
+        .path_m;
+    // On the map it was planned on, nothing is in the way.
+    assert_eq!(
+        path_obstacle_distance(&open, &rover(), [1.0, 1.0, 0.0], &path),
+        None
+    );
+    // The gap has closed: the obstacle is where the path crosses x = 1.95 near y ≈ 3.5.
+    let d = path_obstacle_distance(&closed, &rover(), [1.0, 1.0, 0.0], &path).unwrap();
+    let crossing = path
+        .windows(2)
+        .scan(0.0, |acc, w| {
+            let start = *acc;
+            *acc += (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
+            Some((start, w[1][0]))
+        })
+        .find(|&(_, x)| x >= 1.95)
+        .unwrap()
+        .0;
+    assert!((d - crossing).abs() < 0.2, "{d} vs {crossing}");
+    // From a point further along, the distance shrinks by about the way travelled.
+    let mid = path[path.len() / 3];
+    let d2 = path_obstacle_distance(&closed, &rover(), mid, &path).unwrap();
+    assert!(d2 < d, "{d2} < {d}");
+    // A straight path into the wall from 0.2 m away.
+    let d = path_obstacle_distance(
+        &open,
+        &rover(),
+        [1.75, 1.0, 0.0],
+        &[[1.75, 1.0, 0.0], [1.9, 1.0, 0.0], [2.5, 1.0, 0.0]],
+    )
+    .unwrap();
+    assert!(
+        (d - 0.2).abs() <= 0.06,
+        "within a voxel or so of 0.2 m: {d}"
+    );
+    assert_eq!(
+        path_obstacle_distance(&open, &rover(), [1.0, 1.0, 0.0], &[]),
+        None
+    );
+}
