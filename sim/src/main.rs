@@ -86,9 +86,13 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
-    /// The scene: a seed (3, gta:seed:3) or "empty" (a bare floor).
+    /// The scene: a seed (3, gta:seed:3), "empty" (a bare floor) or an MJCF file (.xml).
     #[arg(long)]
     scene: String,
+    /// Start the vehicle here instead of the scene's start pose: world X,Y on the floor and a
+    /// heading YAW in radians (counter-clockwise from +x).
+    #[arg(long, value_name = "X,Y,YAW", value_parser = parse_start)]
+    start: Option<[f64; 3]>,
     /// The vehicle.
     #[arg(long, value_enum)]
     vehicle: VehicleArg,
@@ -293,6 +297,18 @@ fn main() -> Result<()> {
     }
 }
 
+/// `X,Y,YAW` as three numbers.
+fn parse_start(text: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|p| p.trim().parse::<f64>().map_err(|e| format!("{p:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [x, y, yaw] if v.iter().all(|a| a.is_finite()) => Ok([*x, *y, *yaw]),
+        _ => Err(format!("{text:?} is not X,Y,YAW")),
+    }
+}
+
 /// `udp:HOST:PORT` (or `HOST:PORT`) on loopback.
 fn udp_addr(text: &str) -> Result<std::net::SocketAddr> {
     let addr: std::net::SocketAddr = text
@@ -324,11 +340,16 @@ fn serve(args: &ServeArgs) -> Result<()> {
     let scene: SceneSpec = args.scene.parse()?;
     let target = udp_addr(&args.mavlink)?;
     let listen = udp_addr(&args.mavlink_listen)?;
-    let mut sim = DroneSim::new(&scene, autopilot).context("building the drone's world")?;
-    sim.fc_mut().set_offboard_loss_action(match args.offboard_loss {
-        OffboardLossArg::Land => OffboardLossAction::Land,
-        OffboardLossArg::Hold => OffboardLossAction::Hold,
-    });
+    let start = args
+        .start
+        .map(|[x, y, yaw]| gta_sim::vehicle::drone::StartPose::on_ground(x, y, 0.0, yaw));
+    let mut sim =
+        DroneSim::with_start(&scene, autopilot, start).context("building the drone's world")?;
+    sim.fc_mut()
+        .set_offboard_loss_action(match args.offboard_loss {
+            OffboardLossArg::Land => OffboardLossAction::Land,
+            OffboardLossArg::Hold => OffboardLossAction::Hold,
+        });
     let link = MavlinkUdp::bind(listen, Some(target), autopilot)
         .with_context(|| format!("binding the MAVLink socket at {listen}"))?;
     let local = link.local_addr()?;
@@ -360,7 +381,11 @@ fn serve(args: &ServeArgs) -> Result<()> {
         .context("running the simulator")?;
     eprintln!(
         "gta-sim serve: stopped at {:.3} s simulation time after {} steps; {} MAVLink messages in, {} out; {} collisions",
-        report.sim_s, report.steps, report.messages_received, report.messages_sent, report.collisions
+        report.sim_s,
+        report.steps,
+        report.messages_received,
+        report.messages_sent,
+        report.collisions
     );
     if let Some(path) = &args.report {
         episode::save(path, &report).context("writing the run report")?;
@@ -380,7 +405,14 @@ fn drone_bench(scene: &str, sim_s: f64) -> Result<()> {
     // Hover 1.5 m above the start, sweeping ±0.5 m in x every 4 s (stays inside a room).
     let setpoint = |t: f64| Setpoint {
         position: [
-            Some(start[0] + if ((t / 4.0) as u64).is_multiple_of(2) { 0.5 } else { -0.5 }),
+            Some(
+                start[0]
+                    + if ((t / 4.0) as u64).is_multiple_of(2) {
+                        0.5
+                    } else {
+                        -0.5
+                    },
+            ),
             Some(start[1]),
             Some(start[2] + 1.5),
         ],

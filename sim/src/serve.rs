@@ -44,8 +44,11 @@ use crate::world::{self, generate_house, mjcf};
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// The scene name is not one this simulator knows.
-    #[error("unknown scene {0:?}: use a seed (3, gta:seed:3) or \"empty\"")]
+    #[error("unknown scene {0:?}: use a seed (3, gta:seed:3), \"empty\" or an MJCF file.xml")]
     UnknownScene(String),
+    /// The scene file could not be read.
+    #[error("reading the scene file {0}: {1}")]
+    SceneFile(std::path::PathBuf, #[source] io::Error),
     /// The scene has no place to start the drone.
     #[error("scene {0} has no navigable start point for the drone")]
     NoStart(String),
@@ -67,6 +70,8 @@ pub enum SceneSpec {
     Empty,
     /// The procedural house of a seed; the drone starts in the first room (the hallway).
     Seed(u64),
+    /// An MJCF file (any `MuJoCo` world with a `<worldbody>`); the drone starts at the origin.
+    File(std::path::PathBuf),
 }
 
 impl std::str::FromStr for SceneSpec {
@@ -75,6 +80,12 @@ impl std::str::FromStr for SceneSpec {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         if s == "empty" {
             return Ok(Self::Empty);
+        }
+        if std::path::Path::new(s)
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("xml"))
+        {
+            return Ok(Self::File(s.into()));
         }
         let digits = s.strip_prefix(world::SEED_SCENE_PREFIX).unwrap_or(s);
         digits
@@ -90,6 +101,7 @@ impl SceneSpec {
         match self {
             Self::Empty => "empty".into(),
             Self::Seed(n) => format!("{}{n}", world::SEED_SCENE_PREFIX),
+            Self::File(path) => format!("file:{}", path.display()),
         }
     }
 
@@ -113,6 +125,10 @@ impl SceneSpec {
                     StartPose::on_ground(start[0], start[1], 0.0, 0.0),
                 ))
             }
+            Self::File(path) => Ok((
+                std::fs::read_to_string(path).map_err(|e| Error::SceneFile(path.clone(), e))?,
+                StartPose::on_ground(0.0, 0.0, 0.0, 0.0),
+            )),
         }
     }
 }
@@ -147,8 +163,17 @@ pub struct DroneSim {
 impl DroneSim {
     /// The drone in a scene, on the ground at the scene's start pose, disarmed.
     pub fn new(scene: &SceneSpec, autopilot: Autopilot) -> Result<Self, Error> {
-        let (xml, start) = scene.build()?;
-        Self::from_mjcf(&xml, start, autopilot, scene.id())
+        Self::with_start(scene, autopilot, None)
+    }
+
+    /// Like [`DroneSim::new`], with the start pose overridden (`None`: the scene's own).
+    pub fn with_start(
+        scene: &SceneSpec,
+        autopilot: Autopilot,
+        start: Option<StartPose>,
+    ) -> Result<Self, Error> {
+        let (xml, scene_start) = scene.build()?;
+        Self::from_mjcf(&xml, start.unwrap_or(scene_start), autopilot, scene.id())
     }
 
     /// The drone inserted at `start` into any MJCF world.
@@ -519,6 +544,17 @@ mod tests {
             SceneSpec::Seed(12)
         );
         assert!("kitchen.obj".parse::<SceneSpec>().is_err());
+        assert_eq!(
+            "scan.xml".parse::<SceneSpec>().unwrap(),
+            SceneSpec::File("scan.xml".into())
+        );
+        assert!(matches!(
+            DroneSim::new(
+                &SceneSpec::File("/nonexistent/x.xml".into()),
+                Autopilot::Px4
+            ),
+            Err(Error::SceneFile(..))
+        ));
     }
 
     #[test]

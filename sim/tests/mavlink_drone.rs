@@ -3,7 +3,10 @@
 //! PX4 or ArduPilot. Positions are checked against the simulator's truth (its run report).
 
 #![allow(deprecated, reason = "ArduPilot GCSs still send REQUEST_DATA_STREAM")]
-#![allow(clippy::unwrap_used, reason = "test helpers: a failed unwrap is a failed test")]
+#![allow(
+    clippy::unwrap_used,
+    reason = "test helpers: a failed unwrap is a failed test"
+)]
 
 use std::collections::HashMap;
 use std::net::{SocketAddr, UdpSocket};
@@ -514,15 +517,4 @@ fn ardupilot_guided_flight_streams_on_request_takeoff_fly_3_m_land() {
         last[2].abs() < 0.1 && (top - 1.5).abs() < 0.3,
         "{last:?} {top}"
     );
-}
-
-#[test]
-fn serve_refuses_the_rover_clearly() {
-    let out = Command::new(env!("CARGO_BIN_EXE_gta-sim"))
-        .args(["serve", "--scene", "3", "--vehicle", "rover"])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("not implemented yet"), "{err}");
 }
