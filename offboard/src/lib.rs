@@ -13,6 +13,7 @@
 //! - [`prompt`]: the versioned prompt templates (`prompts/`) and what fills them.
 //! - [`raster`]: RGB8 images, drawing, the built-in digit font, PNG.
 //! - [`render`]: the bird's-eye view with its grid and overlays, imagined views by ray casting.
+//! - [`step`]: one step end to end: world → images + prompt inputs, move → waypoint.
 //! - [`synth`]: synthetic rooms written straight into a map, for tests and benches.
 //! - [`views`]: the four ego views of a step (the paper's selection rule) and their grid overlay.
 
@@ -24,5 +25,6 @@ pub mod nav;
 pub mod prompt;
 pub mod raster;
 pub mod render;
+pub mod step;
 pub mod synth;
 pub mod views;
