@@ -14,8 +14,12 @@
 //! - [`camera`]: headless RGB-D cameras (EGL + `MuJoCo`'s renderer), exact z-depth, a
 //!   RealSense-like depth model, `CameraInfo` intrinsics, ray-cast ground truth.
 //!
-//! Still to come: vehicles (drone behind a `MAVLink` flight controller, rover behind Nav2),
-//! the simulation clock, episode generation, and a second storey.
+//! - [`clock`]: the lockstep simulation clock and its pacing (real time × speed, as fast as
+//!   possible, paused).
+//! - [`vehicle`], [`mavlink_fc`], [`serve`]: the quadrotor, its emulated flight controller
+//!   (PX4-like or ArduPilot-like) and its `MAVLink` 2 link over UDP, behind `gta-sim serve`.
+//!
+//! Still to come: the rover behind Nav2, episode generation, and a second storey.
 
 pub mod camera;
 pub mod clock;
