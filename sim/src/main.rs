@@ -117,6 +117,15 @@ struct ServeArgs {
     /// Write the run report (start pose, true trajectory at 10 Hz) as JSON here on exit.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// The rover's ROS 2 domain id (default: `ROS_DOMAIN_ID`, else 0). DDS stays on 127.0.0.1.
+    #[arg(long)]
+    ros_domain: Option<u16>,
+    /// Whose `NavigateToPose` layout the rover's Nav2 speaks: jazzy or humble.
+    #[arg(long, default_value = "jazzy")]
+    ros_distro: String,
+    /// The rover camera's stream: WIDTHxHEIGHT@HZ (e.g. 640x480@15), or "off".
+    #[arg(long, default_value = "640x480@15")]
+    camera: String,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -329,9 +338,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
     use gta_sim::vehicle::fc::{Autopilot, OffboardLossAction};
 
     if matches!(args.vehicle, VehicleArg::Rover) {
-        anyhow::bail!(
-            "gta-sim serve --vehicle rover is not implemented yet (the rover behind Nav2 over ROS 2 is still to come); use --vehicle drone"
-        );
+        return serve_rover(args);
     }
     let autopilot = match args.autopilot {
         AutopilotArg::Px4 => Autopilot::Px4,
@@ -446,4 +453,96 @@ fn drone_bench(scene: &str, sim_s: f64) -> Result<()> {
         "collisions": sim.fc().collisions(),
     });
     write_stdout(&(report.to_string() + "\n"))
+}
+
+/// `WIDTHxHEIGHT@HZ` or `off`.
+fn camera_arg(text: &str) -> Result<Option<gta_sim::ros2::server::CameraOptions>> {
+    if text == "off" {
+        return Ok(None);
+    }
+    let parse = || -> Option<gta_sim::ros2::server::CameraOptions> {
+        let (size, rate) = text.split_once('@')?;
+        let (w, h) = size.split_once('x')?;
+        Some(gta_sim::ros2::server::CameraOptions {
+            width: w.parse().ok()?,
+            height: h.parse().ok()?,
+            rate_hz: rate.parse().ok().filter(|r: &f64| *r > 0.0)?,
+        })
+    };
+    parse()
+        .map(Some)
+        .with_context(|| format!("--camera {text:?} is not WIDTHxHEIGHT@HZ or off"))
+}
+
+/// `gta-sim serve --vehicle rover`: the rover behind an emulated Nav2 over ROS 2.
+fn serve_rover(args: &ServeArgs) -> Result<()> {
+    use gta_sim::clock::{Pacer, Pacing};
+    use gta_sim::ros2::node::{domain_id_from_env, loopback_context, topics};
+    use gta_sim::ros2::server::{RoverOptions, RoverServer};
+    use gta_sim::serve::SceneSpec;
+
+    let SceneSpec::Seed(seed) = args.scene.parse::<SceneSpec>()? else {
+        anyhow::bail!("the rover drives in a house: give --scene SEED");
+    };
+    let domain = match args.ros_domain {
+        Some(d) => d,
+        None => domain_id_from_env()?.unwrap_or(0),
+    };
+    let distro = args
+        .ros_distro
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!(e))?;
+    let options = RoverOptions {
+        distro,
+        camera: camera_arg(&args.camera)?,
+        ..RoverOptions::default()
+    };
+    let context = loopback_context(domain).context("making the DDS participant")?;
+    let mut server =
+        RoverServer::for_seed(seed, &context, &options).context("building the rover's world")?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let stop = std::sync::Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, std::sync::atomic::Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let start = *server.sim().start();
+    let [x, y, z] = start.position;
+    write_stdout(&format!(
+        "gta-sim serve: scene {} vehicle rover distro {} speed {} physics {} Hz\n\
+         ros2 domain {domain} on 127.0.0.1 only; node /gta_sim_rover; action {} (nav2_msgs/action/NavigateToPose, goals in map = odom)\n\
+         topics {} {} {} {} {} {} {} {} {} (camera {})\n\
+         start pose world x {x:.3} y {y:.3} z {z:.3} yaw {:.3} rad (the odom frame's origin)\n",
+        server.scene_id(),
+        args.ros_distro,
+        args.speed,
+        (1.0 / server.sim().clock().step_s()).round(),
+        topics::NAVIGATE_TO_POSE,
+        topics::CLOCK,
+        topics::ODOM,
+        topics::TF,
+        topics::SERVO_COMMAND,
+        topics::SERVO_STATE,
+        topics::CMD_VEL,
+        topics::COLOR,
+        topics::DEPTH,
+        topics::CAMERA_INFO,
+        args.camera,
+        start.yaw_rad,
+    ))?;
+    let report = server
+        .run(&mut Pacer::new(Pacing::from_speed(args.speed)), &stop, args.duration_s)
+        .context("running the simulator")?;
+    eprintln!(
+        "gta-sim serve: stopped at {:.3} s simulation time after {} steps; {} goals ended; {} camera frames; {} collisions",
+        report.sim_s,
+        report.steps,
+        report.goals.len(),
+        report.frames,
+        report.collisions
+    );
+    if let Some(path) = &args.report {
+        episode::save(path, &report).context("writing the report")?;
+    }
+    Ok(())
 }

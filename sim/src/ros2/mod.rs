@@ -4,3 +4,4 @@
 pub mod nav2;
 pub mod msgs;
 pub mod node;
+pub mod server;

@@ -1,0 +1,314 @@
+//! The rover behind its emulated Nav2, driven by a ROS 2 client in this process over real DDS
+//! (ros2-client/RustDDS, loopback only, a test-private domain): `gta-sim serve --vehicle rover`
+//! runs as a separate process; a goal is reached (checked against the simulator's truth report),
+//! a goal can be cancelled, and a goal inside a wall aborts with Nav2's `GOAL_OCCUPIED`.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use gta_sim::ros2::msgs::{
+    Header, NavigateToPoseFeedback, NavigateToPoseGoal, NavigateToPoseResultJazzy, Odometry,
+    Point, Pose, PoseStamped, Quaternion,
+};
+use gta_sim::ros2::node::{self, loopback_context, reliable_qos, ros_name, topics};
+use gta_sim::ros2::server::odom_from_world;
+use gta_sim::truth::{NavGrid, Vehicle};
+use gta_sim::vehicle::rover::start_on_ground;
+use gta_sim::world::generate_house;
+use ros2_client::action::{ActionClient, ActionClientQosPolicies, GoalId, GoalStatusEnum};
+use ros2_client::qos::Durability;
+use ros2_client::{Node, NodeName, NodeOptions, ServiceMapping, Subscription};
+
+const SEED: u64 = 3;
+
+/// A domain id private to this test process and test (parallel tests and runs don't share).
+fn domain(test: u16) -> u16 {
+    100 + (std::process::id() % 40) as u16 * 3 + test
+}
+
+struct Sim {
+    child: Child,
+    start: [f64; 3],
+    report: std::path::PathBuf,
+}
+
+impl Sim {
+    fn start(domain: u16, tag: &str) -> Self {
+        let report = std::env::temp_dir().join(format!(
+            "gta-ros2-rover-{}-{tag}.json",
+            std::process::id()
+        ));
+        let mut child = Command::new(env!("CARGO_BIN_EXE_gta-sim"))
+            .args([
+                "serve",
+                "--scene",
+                &SEED.to_string(),
+                "--vehicle",
+                "rover",
+                "--ros-domain",
+                &domain.to_string(),
+                "--camera",
+                "off",
+                "--speed",
+                "4",
+                "--duration-s",
+                "400",
+                "--report",
+            ])
+            .arg(&report)
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("starting gta-sim serve");
+        let stdout = child.stdout.take().unwrap();
+        let mut start = None;
+        for line in BufReader::new(stdout).lines() {
+            let line = line.unwrap();
+            if let Some(rest) = line.strip_prefix("start pose world ") {
+                let w: Vec<&str> = rest.split_whitespace().collect();
+                start = Some([w[1], w[3], w[5]].map(|v| v.parse::<f64>().unwrap()));
+                break;
+            }
+        }
+        Self {
+            child,
+            start: start.expect("gta-sim serve printed no start pose"),
+            report,
+        }
+    }
+
+    /// Stops the simulator with Ctrl-C and reads its truth report.
+    fn stop(mut self) -> serde_json::Value {
+        let pid = self.child.id().to_string();
+        let _ = Command::new("kill").args(["-INT", &pid]).status();
+        let status = self.child.wait().unwrap();
+        assert!(status.success(), "gta-sim serve exited with {status}");
+        let text = std::fs::read_to_string(&self.report).expect("no report");
+        let _ = std::fs::remove_file(&self.report);
+        serde_json::from_str(&text).unwrap()
+    }
+}
+
+impl Drop for Sim {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+    }
+}
+
+type Client = ActionClient<NavigateToPoseGoal, NavigateToPoseResultJazzy, NavigateToPoseFeedback>;
+
+struct Ros {
+    _node: Node,
+    client: Client,
+    odom: Subscription<Odometry>,
+}
+
+fn client(domain: u16) -> Ros {
+    let ctx = loopback_context(domain).unwrap();
+    let mut node = ctx
+        .new_node(
+            NodeName::new("/", "gta_test_client").unwrap(),
+            NodeOptions::new().enable_rosout(false),
+        )
+        .unwrap();
+    let q = reliable_qos(10);
+    let qos = ActionClientQosPolicies {
+        goal_service: q.clone(),
+        result_service: q.clone(),
+        cancel_service: q.clone(),
+        feedback_subscription: q.clone(),
+        status_subscription: reliable_qos(1).durability(Durability::TransientLocal),
+    };
+    let client = node
+        .create_action_client(
+            ServiceMapping::Enhanced,
+            &ros_name(topics::NAVIGATE_TO_POSE).unwrap(),
+            &node::navigate_to_pose_type(),
+            qos,
+        )
+        .unwrap();
+    let odom = node::subscription(&mut node, topics::ODOM, ("nav_msgs", "Odometry"), &q).unwrap();
+    Ros {
+        _node: node,
+        client,
+        odom,
+    }
+}
+
+fn poll<T>(what: &str, timeout_s: f64, mut f: impl FnMut() -> Option<T>) -> T {
+    #[allow(clippy::disallowed_methods, reason = "a test's wall-clock timeout")]
+    let t0 = Instant::now();
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        assert!(
+            t0.elapsed().as_secs_f64() < timeout_s,
+            "timed out after {timeout_s} s waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+impl Ros {
+    /// Waits for `/odom` (the participants have discovered each other), then a little for the
+    /// action's endpoints to match.
+    fn wait_for_sim(&self) -> Odometry {
+        let odom = poll("/odom", 20.0, || self.latest_odom());
+        std::thread::sleep(Duration::from_millis(500));
+        odom
+    }
+
+    fn latest_odom(&self) -> Option<Odometry> {
+        let mut last = None;
+        while let Ok(Some((m, _))) = self.odom.take() {
+            last = Some(m);
+        }
+        last
+    }
+
+    /// Sends a goal in `map` and waits until it is accepted (resending once if the first
+    /// request was lost before the endpoints matched).
+    fn send(&self, xy: [f64; 2], yaw: f64) -> GoalId {
+        let goal = NavigateToPoseGoal {
+            pose: PoseStamped {
+                header: Header::new(0, "map"),
+                pose: Pose {
+                    position: Point {
+                        x: xy[0],
+                        y: xy[1],
+                        z: 0.0,
+                    },
+                    orientation: Quaternion::from_yaw(yaw),
+                },
+            },
+            behavior_tree: String::new(),
+        };
+        for _ in 0..3 {
+            let (req, id) = self.client.send_goal(goal.clone()).unwrap();
+            #[allow(clippy::disallowed_methods, reason = "a test's wall-clock timeout")]
+            let t0 = Instant::now();
+            while t0.elapsed() < Duration::from_secs(3) {
+                if let Ok(Some(r)) = self.client.receive_goal_response(req) {
+                    assert!(r.accepted);
+                    return id;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        }
+        panic!("the goal was never answered");
+    }
+
+    fn result(&self, id: GoalId, timeout_s: f64) -> (GoalStatusEnum, NavigateToPoseResultJazzy) {
+        let req = self.client.request_result(id).unwrap();
+        poll("the result", timeout_s, || {
+            self.client.receive_result(req).ok().flatten()
+        })
+    }
+}
+
+/// The start (world), and a reachable goal (world) 3–7 m away by the geodesic.
+fn start_and_goal(start: [f64; 3]) -> ([f64; 2], f64) {
+    let scene = generate_house(SEED);
+    let grid = NavGrid::new(&scene, Vehicle::Rover);
+    let field = grid.distance_field([start[0], start[1]]).unwrap();
+    scene
+        .rooms
+        .iter()
+        .filter_map(|r| field.reachable_point_in(&r.interior))
+        .filter_map(|p| field.distance_from(p).map(|d| (p, d)))
+        .find(|(_, d)| (3.0..7.0).contains(d))
+        .expect("no room 3-7 m away")
+}
+
+#[test]
+fn ros2_navigate_to_pose_reaches_the_goal_in_the_simulators_truth() {
+    let d = domain(0);
+    let sim = Sim::start(d, "arrive");
+    let ros = client(d);
+    let odom = ros.wait_for_sim();
+    assert_eq!(odom.header.frame_id, "odom");
+    assert_eq!(odom.child_frame_id, "base_link");
+    assert!(odom.pose.pose.position.x.abs() < 0.01, "{odom:?}");
+    let (goal_world, geodesic) = start_and_goal(sim.start);
+    let start = start_on_ground(sim.start[0], sim.start[1], 0.0, 0.0);
+    let goal = odom_from_world(&start, goal_world);
+    let id = ros.send(goal, 0.5);
+    let mut feedback = None;
+    let (status, result) = {
+        let req = ros.client.request_result(id).unwrap();
+        poll("the result", 50.0, || {
+            if let Ok(Some(f)) = ros.client.receive_feedback(id) {
+                feedback.get_or_insert(f);
+            }
+            ros.client.receive_result(req).ok().flatten()
+        })
+    };
+    assert_eq!(status, GoalStatusEnum::Succeeded, "{result:?}");
+    assert_eq!(result.error_code, 0);
+    let f = feedback.expect("no feedback");
+    assert!(f.distance_remaining > 0.0 && f64::from(f.distance_remaining) < geodesic + 0.5);
+    assert_eq!(f.current_pose.header.frame_id, "map");
+    // /odom agrees with the goal.
+    std::thread::sleep(Duration::from_millis(200));
+    let odom = ros.latest_odom().unwrap();
+    let p = odom.pose.pose.position;
+    assert!((p.x - goal[0]).hypot(p.y - goal[1]) < 0.2, "{p:?} vs {goal:?}");
+    assert!((odom.pose.pose.orientation.yaw().unwrap() - 0.5).abs() < 0.2);
+    // The simulator's truth.
+    let report = sim.stop();
+    let goals = report["goals"].as_array().unwrap();
+    assert_eq!(goals.len(), 1, "{goals:?}");
+    assert_eq!(goals[0]["status"], "succeeded");
+    let at = &goals[0]["position_world"];
+    let (x, y) = (at[0].as_f64().unwrap(), at[1].as_f64().unwrap());
+    assert!(
+        (x - goal_world[0]).hypot(y - goal_world[1]) < 0.2,
+        "truth ({x}, {y}) vs goal {goal_world:?}"
+    );
+    assert_eq!(report["collisions"], 0);
+}
+
+#[test]
+fn ros2_navigate_to_pose_cancel_stops_and_a_goal_in_a_wall_aborts() {
+    let d = domain(1);
+    let sim = Sim::start(d, "cancel");
+    let ros = client(d);
+    ros.wait_for_sim();
+    let start = start_on_ground(sim.start[0], sim.start[1], 0.0, 0.0);
+    // A goal inside the wall of the first room: Nav2's GOAL_OCCUPIED.
+    let scene = generate_house(SEED);
+    let r = scene.rooms[0].rect;
+    let wall = odom_from_world(&start, [r.min[0], r.min[1] + 0.3]);
+    let id = ros.send(wall, 0.0);
+    let (status, result) = ros.result(id, 10.0);
+    assert_eq!(status, GoalStatusEnum::Aborted);
+    assert_eq!(result.error_code, 206, "{result:?}");
+    assert!(result.error_msg.contains("occupied"), "{result:?}");
+    // A far goal, cancelled once the rover moves.
+    let (goal_world, _) = start_and_goal(sim.start);
+    let id = ros.send(odom_from_world(&start, goal_world), 0.0);
+    poll("feedback", 20.0, || {
+        ros.client
+            .receive_feedback(id)
+            .ok()
+            .flatten()
+            .filter(|f| f.navigation_time.to_s() > 1.0)
+    });
+    let cancel = ros.client.cancel_goal(id).unwrap();
+    let response = poll("the cancel response", 10.0, || {
+        ros.client.receive_cancel_response(cancel).ok().flatten()
+    });
+    assert_eq!(response.goals_canceling.len(), 1, "{response:?}");
+    let (status, _) = ros.result(id, 10.0);
+    assert_eq!(status, GoalStatusEnum::Canceled);
+    // Stopped: the odometry twist falls to zero.
+    std::thread::sleep(Duration::from_millis(500));
+    let odom = ros.latest_odom().unwrap();
+    assert!(odom.twist.twist.linear.x.abs() < 0.02, "{odom:?}");
+    let report = sim.stop();
+    let goals = report["goals"].as_array().unwrap();
+    let statuses: Vec<&str> = goals.iter().map(|g| g["status"].as_str().unwrap()).collect();
+    assert_eq!(statuses, ["aborted", "canceled"]);
+    assert_eq!(goals[0]["error_code"], 206);
+}
