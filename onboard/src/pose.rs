@@ -1,6 +1,6 @@
 //! Poses: a bounded buffer of stamped `world_from_body` poses interpolated (SE(3): linear in
 //! translation, spherical in rotation) to each frame's capture time, and the same for the servo
-//! angle (linear); a frame without bracketing samples gets a typed [`Error`] and is not
+//! angle (linear); a frame without bracketing samples gets a typed [`enum@Error`] and is not
 //! integrated; the conversions from
 //! MAVLink's local NED and FRD body frames to our z-up world and FLU body; and the camera's
 //! extrinsics composed with the servo angle, `T_bc(θ_s)` in the paper.
