@@ -114,8 +114,9 @@ pub struct PreparedStep {
     pub bev: BevRender,
     /// The BEV as PNG.
     pub bev_png: Vec<u8>,
-    /// The selected views.
-    pub selection: EgoSelection,
+    /// The selected views; `None` when there is no keyframe yet (the step then shows the BEV
+    /// only, and the robot should be asked to scan).
+    pub selection: Option<EgoSelection>,
     /// The ego images (grid and view id drawn on), in view order.
     pub ego_images: Vec<Image>,
     /// The ego images as PNG, in view order.
@@ -151,16 +152,20 @@ pub fn prepare(world: &World<'_>, config: &StepConfig) -> Result<PreparedStep, S
     let bev = render_bev(&columns, &overlay, &config.bev);
     let bev_png = bev.image.to_png()?;
     let infos: Vec<KeyframeInfo> = world.keyframes.iter().map(|k| k.info.clone()).collect();
-    let selection = select_ego_views(
+    let selection = match select_ego_views(
         &infos,
         Vector3::new(world.position.x, world.position.y, world.position.z),
         world.yaw_rad,
         config.delta_s_m,
-    )?;
+    ) {
+        Ok(s) => Some(s),
+        Err(views::Error::NoKeyframes) => None,
+        Err(e) => return Err(e.into()),
+    };
     let mut ego_images = Vec::with_capacity(4);
     let mut ego_pngs = Vec::with_capacity(4);
     let mut ego_cameras = Vec::with_capacity(4);
-    for v in &selection.views {
+    for v in selection.iter().flat_map(|s| s.views.iter()) {
         let k = &world.keyframes[v.index];
         let image = views::ego_image(k.jpeg, &k.info.camera, v.view_id).map_err(|source| {
             StepError::EgoImage {
@@ -184,8 +189,8 @@ pub fn prepare(world: &World<'_>, config: &StepConfig) -> Result<PreparedStep, S
     let alerts = Alerts::collect(&topo, config.tau_loop, world.alerts);
     let images = ImageList {
         bev_side_m: bev.transform.side_m,
-        ego_view_ids: selection.views.iter().map(|v| v.view_id).collect(),
-        ego_fallback_m: selection.fallback_distance_m,
+        ego_view_ids: ego_cameras.iter().map(|c| c.view_id).collect(),
+        ego_fallback_m: selection.as_ref().and_then(|s| s.fallback_distance_m),
     };
     Ok(PreparedStep {
         bev,
@@ -287,7 +292,8 @@ mod tests {
         let config = StepConfig::ground();
         let step = prepare(&world, &config).unwrap();
         // Facing +y: view 0 is the keyframe facing 90°, view 1 the one facing 180°.
-        let ids: Vec<u64> = step.selection.views.iter().map(|v| v.keyframe_id).collect();
+        let selection = step.selection.as_ref().unwrap();
+        let ids: Vec<u64> = selection.views.iter().map(|v| v.keyframe_id).collect();
         assert_eq!(ids, [11, 12, 13, 10]);
         assert_eq!(step.ego_pngs.len(), 4);
         assert!(step.bev_png.starts_with(b"\x89PNG"));

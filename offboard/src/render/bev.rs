@@ -476,6 +476,30 @@ mod tests {
     }
 
     #[test]
+    fn an_empty_map_renders_unknown_around_the_agent() {
+        let map = gta_proto::map::VoxelMap::new(default_params());
+        let columns = ColumnGrid::from_map(&map, ColumnParams::for_robot(0.0, 1.0));
+        let overlay = BevOverlay {
+            agent: Pose2 {
+                x_m: 10.0,
+                y_m: -3.0,
+                yaw_rad: 2.0,
+            },
+            trajectory: &[],
+            waypoints: &[],
+        };
+        let bev = render_bev(&columns, &overlay, &BevConfig::default());
+        let [u, v] = bev.transform.world_to_uv(10.0, -3.0);
+        assert!((u - 500.0).abs() < 1e-9 && (v - 500.0).abs() < 1e-9);
+        let [px, py] = bev.transform.world_to_pixel(10.27, -2.73);
+        let c = bev.image.get(px as i64, py as i64).unwrap();
+        assert!(
+            c == palette::UNKNOWN || c == palette::UNKNOWN_HATCH,
+            "{c:?}"
+        );
+    }
+
+    #[test]
     fn render_is_deterministic() {
         let a = room_bev().image.to_png().unwrap();
         let b = room_bev().image.to_png().unwrap();
