@@ -547,6 +547,52 @@ mod tests {
     }
 
     #[test]
+    fn ego_decoding_agrees_with_the_imagined_render_pixel_for_pixel() {
+        use crate::render::{ImaginedConfig, render_imagined};
+        use crate::synth::TABLE_COLOR;
+        let s = scene();
+        let cam = PinholeCamera::d435_scaled(64, 48);
+        let pose = camera_looking_along(Point3::new(2.0, 2.0, 1.2), 0.0, 0.4);
+        let view = render_imagined(&s.map, &pose, &cam, &ImaginedConfig::default());
+        let ego = [EgoCamera {
+            view_id: 2,
+            keyframe_id: 1,
+            world_from_camera: pose,
+            camera: cam,
+        }];
+        let mut inputs = inputs(&s);
+        inputs.ego = &ego;
+        inputs.robot = Point3::new(2.0, 2.0, 0.3);
+        let config = DecodeConfig {
+            d_max_m: 10.0,
+            snap_radius_m: 1.5,
+            ..DecodeConfig::ground()
+        };
+        let mut table_pixels = 0;
+        for py in (0..48).step_by(3) {
+            for px in (0..64).step_by(3) {
+                let c = view.image.get(px, py).unwrap();
+                // Table pixels are blue-dominant (shaded TABLE_COLOR); the room is not.
+                let is_table = c[2] > c[0] + 40 && c[2] <= TABLE_COLOR[2];
+                let mv = Move {
+                    view: ViewRef::Ego(2),
+                    u: (px as f64 + 0.5) / 64.0 * 1000.0,
+                    v: (py as f64 + 0.5) / 48.0 * 1000.0,
+                };
+                let Ok(w) = decode_move(&inputs, &mv, &config) else {
+                    continue;
+                };
+                let a = w.aimed_m;
+                let on_table =
+                    (3.39..=4.61).contains(&a[0]) && (1.59..=2.41).contains(&a[1]) && a[2] > 0.0;
+                assert_eq!(is_table, on_table, "pixel ({px}, {py}) {c:?} aimed {a:?}");
+                table_pixels += usize::from(is_table);
+            }
+        }
+        assert!(table_pixels > 10, "{table_pixels}");
+    }
+
+    #[test]
     fn geofence_and_unreachable_targets_are_refused() {
         let s = scene();
         let fence = Geofence {
