@@ -16,8 +16,9 @@
 //!    target grown by `d_max`, 8-connected without cutting corners, where a cell is passable if
 //!    its column is free as in 4 (rover floor / drone flight band), farther than the clearance
 //!    from every obstacle column, and inside the geofence; unknown columns are not passable but
-//!    do not grow. The robot's own cell is always passable (it is there). The search is bounded
-//!    by a number of expanded cells.
+//!    do not grow. The robot's own cell is always passable (it is there). Columns are classified
+//!    when the search first reaches them, so a direct path reads little of the map; the search is
+//!    bounded by a number of expanded cells.
 //!
 //! The result is the goal point for the local planner (rover: on the floor; drone: at flight
 //! height) and the grid path to it. While the robot follows a path, [`path_obstacle_distance`]
@@ -241,12 +242,12 @@ pub fn validate_goto(
         }
     }
 
-    let grid = Grid::build(&probe, geofence, position_m, target_m);
+    let mut grid = Grid::new(&probe, geofence, position_m, target_m);
     let goal_cell = grid.cell_of(x, y);
     let start_cell = grid.cell_of(position_m[0], position_m[1]);
     match (goal_cell, start_cell) {
         (Some(g), Some(s)) => {
-            if grid.column[g] == Column::Obstacle || grid.near_obstacle[g] {
+            if grid.column(g) == Column::Obstacle || grid.near_obstacle(g) {
                 return Err(Rejection::NoClearance {
                     clearance_m: params.clearance_m,
                 });
@@ -389,22 +390,26 @@ impl Probe<'_> {
     }
 }
 
-/// The search grid: one cell per voxel column.
-struct Grid {
+/// The search grid: one cell per voxel column, each classified when the search first needs it
+/// (a direct path looks at a small part of the box).
+struct Grid<'a> {
+    probe: &'a Probe<'a>,
+    geofence: Option<&'a Geofence>,
     x0: f64,
     y0: f64,
     cell_m: f64,
     nx: usize,
     ny: usize,
-    column: Vec<Column>,
-    near_obstacle: Vec<bool>,
-    outside: Vec<bool>,
+    column: Vec<Option<Column>>,
+    near_obstacle: Vec<Option<bool>>,
+    /// Cell offsets within the clearance (a disk).
+    disk: Vec<(isize, isize)>,
 }
 
-impl Grid {
-    fn build(
-        probe: &Probe<'_>,
-        geofence: Option<&Geofence>,
+impl<'a> Grid<'a> {
+    fn new(
+        probe: &'a Probe<'a>,
+        geofence: Option<&'a Geofence>,
         start: [f64; 3],
         goal: [f64; 3],
     ) -> Self {
@@ -415,45 +420,59 @@ impl Grid {
         let y0 = ((start[1].min(goal[1]) - margin) / cell_m).floor() * cell_m;
         let nx = (((start[0].max(goal[0]) + margin) - x0) / cell_m).ceil() as usize + 1;
         let ny = (((start[1].max(goal[1]) + margin) - y0) / cell_m).ceil() as usize + 1;
-        let mut grid = Self {
+        let r = probe.params.clearance_m / cell_m;
+        let ri = r.ceil() as isize;
+        let disk = (-ri..=ri)
+            .flat_map(|dj| (-ri..=ri).map(move |di| (di, dj)))
+            .filter(|&(di, dj)| ((di * di + dj * dj) as f64).sqrt() <= r)
+            .collect();
+        Self {
+            probe,
+            geofence,
             x0,
             y0,
             cell_m,
             nx,
             ny,
-            column: Vec::with_capacity(nx * ny),
-            near_obstacle: vec![false; nx * ny],
-            outside: Vec::with_capacity(nx * ny),
-        };
-        for j in 0..ny {
-            for i in 0..nx {
-                let (x, y) = grid.center(j * nx + i);
-                grid.column.push(probe.column(x, y));
-                grid.outside
-                    .push(geofence.is_some_and(|g| !g.contains_xy(x, y)));
+            column: vec![None; nx * ny],
+            near_obstacle: vec![None; nx * ny],
+            disk,
+        }
+    }
+
+    /// What column `c` holds.
+    fn column(&mut self, c: usize) -> Column {
+        if let Some(col) = self.column[c] {
+            return col;
+        }
+        let (x, y) = self.center(c);
+        let col = self.probe.column(x, y);
+        self.column[c] = Some(col);
+        col
+    }
+
+    /// Whether an obstacle column of the grid is within the clearance of cell `c`.
+    fn near_obstacle(&mut self, c: usize) -> bool {
+        if let Some(near) = self.near_obstacle[c] {
+            return near;
+        }
+        let (i, j) = ((c % self.nx) as isize, (c / self.nx) as isize);
+        let mut near = false;
+        for k in 0..self.disk.len() {
+            let (di, dj) = self.disk[k];
+            let (ii, jj) = (i + di, j + dj);
+            if ii >= 0
+                && jj >= 0
+                && (ii as usize) < self.nx
+                && (jj as usize) < self.ny
+                && self.column(jj as usize * self.nx + ii as usize) == Column::Obstacle
+            {
+                near = true;
+                break;
             }
         }
-        // Grow obstacles by the clearance (a disk of cells).
-        let r = probe.params.clearance_m / cell_m;
-        let ri = r.ceil() as isize;
-        let offsets: Vec<(isize, isize)> = (-ri..=ri)
-            .flat_map(|dj| (-ri..=ri).map(move |di| (di, dj)))
-            .filter(|&(di, dj)| ((di * di + dj * dj) as f64).sqrt() <= r)
-            .collect();
-        for j in 0..ny {
-            for i in 0..nx {
-                if grid.column[j * nx + i] != Column::Obstacle {
-                    continue;
-                }
-                for &(di, dj) in &offsets {
-                    let (ii, jj) = (i as isize + di, j as isize + dj);
-                    if ii >= 0 && jj >= 0 && (ii as usize) < nx && (jj as usize) < ny {
-                        grid.near_obstacle[jj as usize * nx + ii as usize] = true;
-                    }
-                }
-            }
-        }
-        grid
+        self.near_obstacle[c] = Some(near);
+        near
     }
 
     fn center(&self, c: usize) -> (f64, f64) {
@@ -471,23 +490,27 @@ impl Grid {
             .then(|| j as usize * self.nx + i as usize)
     }
 
-    fn passable(&self, c: usize) -> bool {
-        self.column[c] == Column::Free && !self.near_obstacle[c] && !self.outside[c]
+    fn passable(&mut self, c: usize) -> bool {
+        let (x, y) = self.center(c);
+        self.geofence.is_none_or(|g| g.contains_xy(x, y))
+            && self.column(c) == Column::Free
+            && !self.near_obstacle(c)
     }
 
     /// The cells from `start` to `goal`, and whether the search hit its limit.
     fn a_star(
-        &self,
+        &mut self,
         start: usize,
         goal: usize,
         max_expansions: usize,
     ) -> (Option<Vec<usize>>, bool) {
         const STRAIGHT: u64 = 1000;
         const DIAGONAL: u64 = 1414;
-        let (gi, gj) = ((goal % self.nx) as i64, (goal / self.nx) as i64);
-        let h = |c: usize| {
-            let dx = ((c % self.nx) as i64 - gi).unsigned_abs();
-            let dy = ((c / self.nx) as i64 - gj).unsigned_abs();
+        let nx = self.nx;
+        let (gi, gj) = ((goal % nx) as i64, (goal / nx) as i64);
+        let h = move |c: usize| {
+            let dx = ((c % nx) as i64 - gi).unsigned_abs();
+            let dy = ((c / nx) as i64 - gj).unsigned_abs();
             let (lo, hi) = (dx.min(dy), dx.max(dy));
             DIAGONAL * lo + STRAIGHT * (hi - lo)
         };
