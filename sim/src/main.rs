@@ -531,7 +531,11 @@ fn serve_rover(args: &ServeArgs) -> Result<()> {
         start.yaw_rad,
     ))?;
     let report = server
-        .run(&mut Pacer::new(Pacing::from_speed(args.speed)), &stop, args.duration_s)
+        .run(
+            &mut Pacer::new(Pacing::from_speed(args.speed)),
+            &stop,
+            args.duration_s,
+        )
         .context("running the simulator")?;
     eprintln!(
         "gta-sim serve: stopped at {:.3} s simulation time after {} steps; {} goals ended; {} camera frames; {} collisions",

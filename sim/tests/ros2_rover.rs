@@ -3,13 +3,18 @@
 //! runs as a separate process; a goal is reached (checked against the simulator's truth report),
 //! a goal can be cancelled, and a goal inside a wall aborts with Nav2's `GOAL_OCCUPIED`.
 
+#![allow(
+    clippy::unwrap_used,
+    reason = "test helpers: a failure there is the test failing"
+)]
+
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use gta_sim::ros2::msgs::{
-    Header, NavigateToPoseFeedback, NavigateToPoseGoal, NavigateToPoseResultJazzy, Odometry,
-    Point, Pose, PoseStamped, Quaternion,
+    Header, NavigateToPoseFeedback, NavigateToPoseGoal, NavigateToPoseResultJazzy, Odometry, Point,
+    Pose, PoseStamped, Quaternion,
 };
 use gta_sim::ros2::node::{self, loopback_context, reliable_qos, ros_name, topics};
 use gta_sim::ros2::server::odom_from_world;
@@ -35,10 +40,8 @@ struct Sim {
 
 impl Sim {
     fn start(domain: u16, tag: &str) -> Self {
-        let report = std::env::temp_dir().join(format!(
-            "gta-ros2-rover-{}-{tag}.json",
-            std::process::id()
-        ));
+        let report =
+            std::env::temp_dir().join(format!("gta-ros2-rover-{}-{tag}.json", std::process::id()));
         let mut child = Command::new(env!("CARGO_BIN_EXE_gta-sim"))
             .args([
                 "serve",
@@ -253,7 +256,10 @@ fn ros2_navigate_to_pose_reaches_the_goal_in_the_simulators_truth() {
     std::thread::sleep(Duration::from_millis(200));
     let odom = ros.latest_odom().unwrap();
     let p = odom.pose.pose.position;
-    assert!((p.x - goal[0]).hypot(p.y - goal[1]) < 0.2, "{p:?} vs {goal:?}");
+    assert!(
+        (p.x - goal[0]).hypot(p.y - goal[1]) < 0.2,
+        "{p:?} vs {goal:?}"
+    );
     assert!((odom.pose.pose.orientation.yaw().unwrap() - 0.5).abs() < 0.2);
     // The simulator's truth.
     let report = sim.stop();
@@ -308,7 +314,10 @@ fn ros2_navigate_to_pose_cancel_stops_and_a_goal_in_a_wall_aborts() {
     assert!(odom.twist.twist.linear.x.abs() < 0.02, "{odom:?}");
     let report = sim.stop();
     let goals = report["goals"].as_array().unwrap();
-    let statuses: Vec<&str> = goals.iter().map(|g| g["status"].as_str().unwrap()).collect();
+    let statuses: Vec<&str> = goals
+        .iter()
+        .map(|g| g["status"].as_str().unwrap())
+        .collect();
     assert_eq!(statuses, ["aborted", "canceled"]);
     assert_eq!(goals[0]["error_code"], 206);
 }

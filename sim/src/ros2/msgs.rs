@@ -148,7 +148,7 @@ impl Quaternion {
     /// The heading (rotation about z) it represents; `None` for a zero quaternion.
     pub fn yaw(&self) -> Option<f64> {
         let n = (self.x * self.x + self.y * self.y + self.z * self.z + self.w * self.w).sqrt();
-        if !(n > 1e-9) {
+        if n.is_nan() || n <= 1e-9 {
             return None;
         }
         let (x, y, z, w) = (self.x / n, self.y / n, self.z / n, self.w / n);
@@ -562,7 +562,7 @@ mod tests {
 
     impl Cdr {
         fn align(&mut self, n: usize) {
-            while self.0.len() % n != 0 {
+            while !self.0.len().is_multiple_of(n) {
                 self.0.push(0);
             }
         }
@@ -700,6 +700,9 @@ mod tests {
 
     #[test]
     fn navigate_to_pose_result_layouts_differ_by_distro() {
+        use ros2_client::dds::rustdds::CDRDeserializerAdapter;
+        use ros2_client::dds::rustdds::RepresentationIdentifier;
+        use ros2_client::dds::rustdds::no_key::DeserializerAdapter as _;
         let jazzy = NavigateToPoseResultJazzy::from_outcome(206, "goal occupied");
         let bytes = to_cdr(&jazzy);
         let mut c = Cdr::default();
@@ -709,9 +712,6 @@ mod tests {
         let humble = NavigateToPoseResultHumble::from_outcome(206, "ignored");
         assert_eq!(to_cdr(&humble), vec![0u8]);
         // A Jazzy reader cannot read a Humble result (one byte): the mismatch is loud.
-        use ros2_client::dds::rustdds::CDRDeserializerAdapter;
-        use ros2_client::dds::rustdds::RepresentationIdentifier;
-        use ros2_client::dds::rustdds::no_key::DeserializerAdapter as _;
         assert!(
             CDRDeserializerAdapter::<NavigateToPoseResultJazzy>::from_bytes(
                 &[0u8],
@@ -759,7 +759,14 @@ mod tests {
         };
         let bytes = to_cdr(&image);
         let mut c = Cdr::default();
-        c.i32(0).u32(0).string("f").u32(1).u32(2).string("rgb8").u8(0).u32(6);
+        c.i32(0)
+            .u32(0)
+            .string("f")
+            .u32(1)
+            .u32(2)
+            .string("rgb8")
+            .u8(0)
+            .u32(6);
         c.u32(6);
         c.0.extend([1, 2, 3, 4, 5, 6]);
         assert_eq!(bytes, c.0);

@@ -514,7 +514,10 @@ mod tests {
         };
         nav.start(goal, Some(1.0), &pose, 0.0).unwrap();
         let first = nav.progress(&pose, 0.0).unwrap();
-        assert!((first.distance_remaining_m - geodesic).abs() < 0.1, "{first:?}");
+        assert!(
+            (first.distance_remaining_m - geodesic).abs() < 0.1,
+            "{first:?}"
+        );
         let dt = 0.02;
         let mut t = 0.0;
         let mut travelled = 0.0;
@@ -536,7 +539,10 @@ mod tests {
         assert_eq!(status, NavStatus::Succeeded);
         assert!((pose.xy() - Vector2::from(goal)).norm() <= 0.15, "{pose:?}");
         assert!(wrap(pose.yaw - 1.0).abs() <= 0.15, "{pose:?}");
-        assert!(travelled < geodesic * 1.15 + 0.5, "{travelled} vs {geodesic}");
+        assert!(
+            travelled < geodesic * 1.15 + 0.5,
+            "{travelled} vs {geodesic}"
+        );
         assert!(t > geodesic / MAX_SPEED_MPS, "faster than the top speed");
     }
 
@@ -600,6 +606,9 @@ mod tests {
         assert!(twist.linear_mps != 0.0 || twist.angular_radps != 0.0);
         nav.cancel();
         assert_eq!(nav.status(), NavStatus::Canceled);
-        assert_eq!(nav.step(&pose, t + 0.1), (Twist::default(), NavStatus::Canceled));
+        assert_eq!(
+            nav.step(&pose, t + 0.1),
+            (Twist::default(), NavStatus::Canceled)
+        );
     }
 }

@@ -32,8 +32,8 @@ use serde::Deserialize;
 
 use super::msgs::{
     CameraInfo, Clock, Distro, Float64, Image, JointState, NavResult, NavigateToPoseFeedback,
-    NavigateToPoseGoal, NavigateToPoseResultHumble, NavigateToPoseResultJazzy, Odometry,
-    TfMessage, Time, Twist, to_cdr,
+    NavigateToPoseGoal, NavigateToPoseResultHumble, NavigateToPoseResultJazzy, Odometry, TfMessage,
+    Time, Twist, to_cdr,
 };
 
 /// Errors from the DDS side.
@@ -82,14 +82,14 @@ pub fn loopback_context(domain_id: u16) -> Result<Context, Error> {
     Context::from_domain_participant(participant).map_err(dds)
 }
 
-/// QoS for sensor streams: best effort, the last few samples.
+/// `QoS` for sensor streams: best effort, the last few samples.
 pub fn sensor_qos() -> QosProfile {
     QosProfile::subscription_default()
         .reliability(Reliability::BestEffort)
         .history(History::KeepLast { depth: 5 })
 }
 
-/// QoS for state streams (`/odom`, `/tf`, `/clock`): reliable, volatile.
+/// `QoS` for state streams (`/odom`, `/tf`, `/clock`): reliable, volatile.
 pub fn reliable_qos(depth: usize) -> QosProfile {
     QosProfile::publisher_default()
         .reliability(Reliability::Reliable {
@@ -384,7 +384,7 @@ impl RoverNode {
         };
         g.status = status;
         g.error_code = error_code;
-        g.error_msg = error_msg.to_owned();
+        error_msg.clone_into(&mut g.error_msg);
         let id = g.info.goal_id;
         let waiting = std::mem::take(&mut self.waiting_results);
         for (req, goal) in waiting {
@@ -491,7 +491,7 @@ impl RoverNode {
     }
 
     /// Publishes feedback for the executing goal.
-    pub fn feedback(&mut self, feedback: NavigateToPoseFeedback) {
+    pub fn feedback(&mut self, feedback: &NavigateToPoseFeedback) {
         let Some(id) = self.executing().map(|g| g.info.goal_id) else {
             return;
         };
@@ -553,9 +553,15 @@ mod tests {
     #[test]
     fn names_split_into_namespace_and_base() {
         let n = ros_name("/camera/camera/color/image_raw").unwrap();
-        assert_eq!(n.to_dds_name("rt", &NodeName::new("/", "x").unwrap(), ""), "rt/camera/camera/color/image_raw");
+        assert_eq!(
+            n.to_dds_name("rt", &NodeName::new("/", "x").unwrap(), ""),
+            "rt/camera/camera/color/image_raw"
+        );
         let n = ros_name("/odom").unwrap();
-        assert_eq!(n.to_dds_name("rt", &NodeName::new("/", "x").unwrap(), ""), "rt/odom");
+        assert_eq!(
+            n.to_dds_name("rt", &NodeName::new("/", "x").unwrap(), ""),
+            "rt/odom"
+        );
     }
 
     #[test]

@@ -445,7 +445,7 @@ impl RoverServer {
             if let Some(p) = self.nav.progress(&pose, self.sim.clock().now_s()) {
                 let odom = self.odom_pose();
                 let t = odom.translation.vector;
-                self.node.feedback(NavigateToPoseFeedback {
+                self.node.feedback(&NavigateToPoseFeedback {
                     current_pose: PoseStamped {
                         header: Header::new(now_ns, "map"),
                         pose: msgs::Pose {
@@ -458,11 +458,8 @@ impl RoverServer {
                         },
                     },
                     navigation_time: msgs::Duration::from_s(p.navigation_time_s),
-                    estimated_time_remaining: msgs::Duration::from_s(
-                        p.estimated_time_remaining_s,
-                    ),
-                    number_of_recoveries: i16::try_from(p.number_of_recoveries)
-                        .unwrap_or(i16::MAX),
+                    estimated_time_remaining: msgs::Duration::from_s(p.estimated_time_remaining_s),
+                    number_of_recoveries: i16::try_from(p.number_of_recoveries).unwrap_or(i16::MAX),
                     distance_remaining: p.distance_remaining_m as f32,
                 });
             }

@@ -296,7 +296,11 @@ impl RoverHandles {
         let servo = actuator(SERVO)?;
         // The rover's bodies are contiguous (one subtree inserted last), and so are their geoms.
         let ids: Vec<usize> = (0..physics.geom_count())
-            .filter(|&g| physics.geom_name(g).is_some_and(|n| n.starts_with("rover:")))
+            .filter(|&g| {
+                physics
+                    .geom_name(g)
+                    .is_some_and(|n| n.starts_with("rover:"))
+            })
             .collect();
         let (Some(&first), Some(&last)) = (ids.first(), ids.last()) else {
             return Err(missing("geoms"));
@@ -350,7 +354,8 @@ impl RoverHandles {
 
     /// Sets the servo's target angle (rad, clamped to its range).
     pub fn set_servo(&self, physics: &mut Physics, angle_rad: f64) {
-        physics.data_mut().ctrl_mut()[self.servo] = angle_rad.clamp(-SERVO_LIMIT_RAD, SERVO_LIMIT_RAD);
+        physics.data_mut().ctrl_mut()[self.servo] =
+            angle_rad.clamp(-SERVO_LIMIT_RAD, SERVO_LIMIT_RAD);
     }
 
     /// The first contact of a rover geom with something other than the floor (`rover geom`,
@@ -366,7 +371,9 @@ impl RoverHandles {
                 continue;
             };
             let other_name = physics.geom_name(other).unwrap_or("");
-            if other_name == "floor" || other_name.starts_with("floor") || self.geoms.contains(&other)
+            if other_name == "floor"
+                || other_name.starts_with("floor")
+                || self.geoms.contains(&other)
             {
                 continue;
             }
@@ -498,7 +505,8 @@ impl RoverSim {
     pub fn step(&mut self) {
         let (l, r) = self.drive.step(self.clock.step_s());
         self.rover.set_wheels(&mut self.physics, l, r);
-        self.rover.set_servo(&mut self.physics, self.servo_target_rad);
+        self.rover
+            .set_servo(&mut self.physics, self.servo_target_rad);
         self.physics.step();
         self.clock.advance();
         let touching = self.rover.collision(&self.physics).is_some();
@@ -640,7 +648,10 @@ mod tests {
         // 1 rad further counter-clockwise.
         let z = pose.rotation * Vector3::z();
         let heading = z.y.atan2(z.x);
-        assert!((heading - (std::f64::consts::FRAC_PI_2 + 1.0)).abs() < 0.03, "{heading}");
+        assert!(
+            (heading - (std::f64::consts::FRAC_PI_2 + 1.0)).abs() < 0.03,
+            "{heading}"
+        );
         assert!((pose.translation.z - SERVO_POS[2]).abs() < 0.01);
         assert_eq!(s.collisions(), 0);
         s.command(Twist {
