@@ -582,6 +582,27 @@ mod tests {
         ));
     }
 
+    proptest::proptest! {
+        #[test]
+        fn interpolation_moves_a_fraction_s_along_the_shortest_arc(
+            ta in proptest::array::uniform3(-5.0f64..5.0),
+            tb in proptest::array::uniform3(-5.0f64..5.0),
+            ra in proptest::array::uniform3(-3.0f64..3.0),
+            rb in proptest::array::uniform3(-3.0f64..3.0),
+            s in 0.0f64..1.0,
+        ) {
+            let a = Isometry3::new(Vector3::from(ta), Vector3::from(ra));
+            let b = Isometry3::new(Vector3::from(tb), Vector3::from(rb));
+            let full = a.rotation.angle_to(&b.rotation);
+            proptest::prop_assume!(full < PI - 1e-3);
+            let m = interpolate(&a, &b, s);
+            let want = a.translation.vector + (b.translation.vector - a.translation.vector) * s;
+            proptest::prop_assert!((m.translation.vector - want).norm() < 1e-9);
+            proptest::prop_assert!((a.rotation.angle_to(&m.rotation) - s * full).abs() < 1e-6);
+            proptest::prop_assert!((m.rotation.angle_to(&b.rotation) - (1.0 - s) * full).abs() < 1e-6);
+        }
+    }
+
     #[test]
     fn ned_positions_and_velocities_map_to_the_z_up_world() {
         // 1 m north, 2 m east, 3 m down.
