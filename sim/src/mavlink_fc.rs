@@ -22,6 +22,7 @@
 //! - `SET_POSITION_TARGET_LOCAL_NED` in `MAV_FRAME_LOCAL_NED`: position, velocity, yaw and yaw
 //!   rate honoured by their ignore bits (accelerations are ignored); other frames are dropped
 //!   with a `STATUSTEXT`.
+//! - `TIMESYNC` requests (`tc1` = 0) are answered with `tc1` = simulation time in ns.
 //! - `SYS_STATUS.errors_count1` counts collisions with the world.
 //!
 //! Local NED: origin at the drone's start position, north = world +x, east = world −y, down =
@@ -42,7 +43,7 @@ use mavlink::dialects::common::{
     MavDataStream, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity,
     MavState, MavSysStatusSensor, MavType, MavVtolState, ODOMETRY_DATA, PositionTargetTypemask,
     SET_MODE_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA, SYS_STATUS_DATA,
-    SYSTEM_TIME_DATA,
+    SYSTEM_TIME_DATA, TIMESYNC_DATA,
 };
 use nalgebra::Vector3;
 
@@ -352,6 +353,13 @@ impl MavlinkFc {
                         "Setpoint ignored: only MAV_FRAME_LOCAL_NED",
                     ));
                 }
+            }
+            MavMessage::TIMESYNC(t) if t.tc1 == 0 => {
+                // A request: answer with our (simulation) time, echoing theirs.
+                out.push(MavMessage::TIMESYNC(TIMESYNC_DATA {
+                    tc1: now_ns.max(1),
+                    ts1: t.ts1,
+                }));
             }
             MavMessage::REQUEST_DATA_STREAM(r) if ours(r.target_system) => {
                 let on = r.start_stop != 0 && r.req_message_rate > 0;
@@ -814,6 +822,20 @@ mod tests {
         );
         assert_eq!(result(&r), MavResult::MAV_RESULT_ACCEPTED);
         assert_eq!(m.heartbeat(&f).custom_mode, (4 << 16) | (6 << 24));
+        // TIMESYNC: simulation time back, the requester's time echoed.
+        let r = m.handle(
+            &MavMessage::TIMESYNC(TIMESYNC_DATA { tc1: 0, ts1: 42 }),
+            &mut f,
+            &s,
+            7_000_000,
+        );
+        assert_eq!(
+            r,
+            vec![MavMessage::TIMESYNC(TIMESYNC_DATA {
+                tc1: 7_000_000,
+                ts1: 42
+            })]
+        );
     }
 
     #[test]
