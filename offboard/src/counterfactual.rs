@@ -12,9 +12,9 @@ use crate::answer::Candidate;
 use crate::decode::{DecodeConfig, DecodeError, DecodeInputs, Waypoint, decode_move};
 use crate::nav::{Rollout, rollout};
 use crate::prompt::Vertical;
-use crate::render::{
-    ImaginedConfig, ImaginedView, PinholeCamera, camera_looking_along, render_imagined,
-};
+use crate::render::imagined::render_imagined_with;
+use crate::render::skip::SkipCaster;
+use crate::render::{ImaginedConfig, ImaginedView, PinholeCamera, camera_looking_along};
 
 /// Merge distance of the topological graph, metres (paper: `δ_merge` = 0.8 m): an end point
 /// this close to a node is at that node.
@@ -103,13 +103,14 @@ pub fn imagined_views(
     eye_height_m: f64,
     config: &ImaginedConfig,
 ) -> Vec<(usize, ImaginedView)> {
+    let caster = SkipCaster::new(map);
     outcomes
         .iter()
         .enumerate()
         .filter_map(|(i, o)| {
             let (_, ro) = o.result.as_ref().ok()?;
             let pose = end_camera_pose(ro, eye_height_m, 0.25)?;
-            Some((i, render_imagined(map, &pose, camera, config)))
+            Some((i, render_imagined_with(&caster, &pose, camera, config)))
         })
         .collect()
 }

@@ -54,6 +54,7 @@ fn check_image(name: &str, image: &Image) {
             golden.height()
         )
     });
+    eprintln!("{name}: mean abs diff {diff:.4} (tolerance {TOLERANCE})");
     assert!(
         diff <= TOLERANCE,
         "{name}: mean abs diff {diff:.3} > {TOLERANCE} (GTA_UPDATE_GOLDEN=1 rewrites it after review)"

@@ -1,7 +1,8 @@
 //! Imagined views: the map rendered by ray casting from a hypothetical camera, for
 //! counterfactual rollouts ("what would I see from there?").
 //!
-//! One ray per pixel centre through the pinhole model; a hit is drawn in the surface's voxel
+//! One ray per pixel centre through the pinhole model, cast with empty blocks skipped
+//! ([`SkipCaster`]); a hit is drawn in the surface's voxel
 //! colour with headlight shading (brighter where the surface faces the camera); a ray that meets
 //! no known surface within range shows the unknown hatch of the BEV, so both images use the same
 //! visual language. Rows are rendered in parallel, each pixel independently, so the result does
@@ -14,6 +15,7 @@ use rayon::prelude::*;
 
 use crate::raster::Image;
 use crate::render::bev::palette;
+use crate::render::skip::SkipCaster;
 
 /// Pinhole intrinsics (pixel centres at integer + 0.5, as in `gta.proto`).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -119,6 +121,16 @@ pub fn render_imagined(
     camera: &PinholeCamera,
     config: &ImaginedConfig,
 ) -> ImaginedView {
+    render_imagined_with(&SkipCaster::new(map), world_from_camera, camera, config)
+}
+
+/// [`render_imagined`] with the empty blocks already marked (several views of one map).
+pub fn render_imagined_with(
+    caster: &SkipCaster<'_>,
+    world_from_camera: &Isometry3<f64>,
+    camera: &PinholeCamera,
+    config: &ImaginedConfig,
+) -> ImaginedView {
     let w = camera.width_px as usize;
     let origin = world_from_camera.translation.vector;
     let rot = world_from_camera.rotation;
@@ -129,7 +141,7 @@ pub fn render_imagined(
             let mut misses = 0;
             for px in 0..w {
                 let d = rot * camera.ray(px as f64 + 0.5, py as f64 + 0.5).normalize();
-                let hit = map.ray_cast(
+                let hit = caster.cast(
                     [origin.x, origin.y, origin.z],
                     [d.x, d.y, d.z],
                     config.max_range_m,

@@ -3,6 +3,7 @@
 
 pub mod bev;
 pub mod imagined;
+pub mod skip;
 
 pub use bev::{BevConfig, BevOverlay, BevRender, BevTransform, Pose2, render_bev};
 pub use imagined::{
