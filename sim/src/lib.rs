@@ -10,7 +10,8 @@
 //! - [`world`]: procedural houses from a seed (rooms with named wall colours, doorways,
 //!   labelled furniture with named colours), their description and their MJCF.
 //! - [`truth`]: per-vehicle navigability grids, geodesic distances and shortest paths.
-//! - [`metrics`], [`episode`], [`eval`]: the VLN-CE metrics, R2R-CE episode files and scoring.
+//! - [`metrics`], [`episode`], [`eval`]: the VLN-CE metrics, R2R-CE episode files and scoring;
+//!   episodes generated from a house with R2R-style instructions, and the shipped benchmark set.
 //! - [`camera`]: headless RGB-D cameras (EGL + `MuJoCo`'s renderer), exact z-depth, a
 //!   RealSense-like depth model, `CameraInfo` intrinsics, ray-cast ground truth.
 //!
@@ -19,7 +20,7 @@
 //! - [`vehicle`], [`mavlink_fc`], [`serve`]: the quadrotor, its emulated flight controller
 //!   (PX4-like or ArduPilot-like) and its `MAVLink` 2 link over UDP, behind `gta-sim serve`.
 //!
-//! Still to come: the rover behind Nav2, episode generation, and a second storey.
+//! Still to come: the rover behind Nav2 and a second storey.
 
 pub mod camera;
 pub mod clock;

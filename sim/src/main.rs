@@ -6,6 +6,10 @@
 //! - `gta-sim metrics --episodes FILE [--gt FILE] --trajectories FILE [--distance
 //!   geodesic|euclidean] [--vehicle rover|drone]` scores trajectories with the VLN-CE metrics and
 //!   prints JSON: per episode and the mean.
+//! - `gta-sim episodes --seed N [--count K] [--vehicle rover|drone] [--out FILE] [--gt FILE]`
+//!   generates VLN episodes of a house in the R2R-CE layout (and their dense references).
+//! - `gta-sim benchmark [--out DIR] [--check]` builds the shipped benchmark set (`sim/benchmark`)
+//!   or checks that it is what the generator gives.
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -68,6 +72,33 @@ enum Command {
         /// Whose ground-truth grid gives geodesic distances.
         #[arg(long, value_enum, default_value_t = VehicleArg::Rover)]
         vehicle: VehicleArg,
+    },
+    /// Generate VLN episodes of a seeded house (R2R-CE JSON; to stdout without --out).
+    Episodes {
+        /// The house seed (the scene id is gta:seed:SEED).
+        #[arg(long)]
+        seed: u64,
+        /// How many episodes.
+        #[arg(long, default_value_t = 5)]
+        count: usize,
+        /// Whose ground-truth grid the reference paths are on.
+        #[arg(long, value_enum, default_value_t = VehicleArg::Rover)]
+        vehicle: VehicleArg,
+        /// Where to write the episodes.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Where to write the dense references (`*_gt.json` layout).
+        #[arg(long)]
+        gt: Option<PathBuf>,
+    },
+    /// Build the shipped benchmark set (sim/benchmark), or check it is up to date.
+    Benchmark {
+        /// The directory of the set.
+        #[arg(long, default_value = "sim/benchmark")]
+        out: PathBuf,
+        /// Compare with the files there instead of writing; fail if any differs.
+        #[arg(long)]
+        check: bool,
     },
     /// Run the simulator by itself: a vehicle in a scene behind its real interfaces (the drone:
     /// an emulated flight controller speaking MAVLink 2 over UDP) until Ctrl-C.
@@ -301,9 +332,92 @@ fn main() -> Result<()> {
             distance,
             vehicle,
         } => metrics(&episodes, gt.as_deref(), &trajectories, distance, vehicle),
+        Command::Episodes {
+            seed,
+            count,
+            vehicle,
+            out,
+            gt,
+        } => episodes(seed, count, vehicle, out.as_deref(), gt.as_deref()),
+        Command::Benchmark { out, check } => benchmark(&out, check),
         Command::Serve(args) => serve(&args),
         Command::DroneBench { scene, sim_s } => drone_bench(&scene, sim_s),
     }
+}
+
+fn episodes(
+    seed: u64,
+    count: usize,
+    vehicle: VehicleArg,
+    out: Option<&Path>,
+    gt: Option<&Path>,
+) -> Result<()> {
+    use gta_sim::episode::generate::{EpisodeSpec, GenerateParams, generate_episodes};
+
+    let scene = generate_house(seed);
+    let truth = GroundTruth::new(&scene);
+    let params = GenerateParams {
+        vehicle: match vehicle {
+            VehicleArg::Rover => Vehicle::Rover,
+            VehicleArg::Drone => Vehicle::Drone,
+        },
+        ..GenerateParams::new(&scene, count)
+    };
+    let specs = generate_episodes(&scene, &truth, &params);
+    if specs.len() < count {
+        eprintln!(
+            "gta-sim episodes: only {} of {count} episodes could be generated in {}",
+            specs.len(),
+            scene.scene_id
+        );
+    }
+    let file = EpisodeFile {
+        episodes: specs.iter().map(EpisodeSpec::to_episode).collect(),
+        extra: std::collections::BTreeMap::new(),
+    };
+    match out {
+        Some(path) => episode::save(path, &file).context("writing the episodes")?,
+        None => write_stdout(
+            &(serde_json::to_string_pretty(&file).context("encoding the episodes")? + "\n"),
+        )?,
+    }
+    if let Some(path) = gt {
+        let gt: GroundTruthFile = specs
+            .iter()
+            .map(|e| (e.episode_id.to_string(), e.ground_truth()))
+            .collect();
+        episode::save(path, &gt).context("writing the gt file")?;
+    }
+    Ok(())
+}
+
+fn benchmark(dir: &Path, check: bool) -> Result<()> {
+    use gta_sim::episode::benchmark::Benchmark;
+
+    let t0 = now();
+    let set = Benchmark::build();
+    let built = t0.elapsed();
+    if check {
+        let differ = set
+            .differences(dir)
+            .context("comparing the benchmark set")?;
+        anyhow::ensure!(
+            differ.is_empty(),
+            "the benchmark set differs from its generator in: {} (regenerate with gta-sim benchmark --out {})",
+            differ.join(", "),
+            dir.display()
+        );
+    } else {
+        set.write(dir).context("writing the benchmark set")?;
+    }
+    eprintln!(
+        "gta-sim benchmark: {} episodes built in {:.0} ms; {} {}",
+        set.episodes.len(),
+        ms(built),
+        if check { "up to date in" } else { "written to" },
+        dir.display()
+    );
+    Ok(())
 }
 
 /// `X,Y,YAW` as three numbers.

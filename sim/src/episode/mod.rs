@@ -16,6 +16,10 @@
 //! Habitat's y axis (see [`habitat_rotation_to_yaw`]). Distances are the same in both frames,
 //! so metrics may be computed in either.
 
+pub mod benchmark;
+pub mod generate;
+pub mod instruction;
+
 use std::collections::BTreeMap;
 use std::fmt;
 use std::path::Path;
@@ -42,6 +46,9 @@ pub enum Error {
         /// The file.
         path: String,
     },
+    /// An episode has no goal.
+    #[error("episode {0} has no goals")]
+    NoGoal(String),
     /// The JSON does not have the expected layout.
     #[error("{what}: {source}")]
     Json {
