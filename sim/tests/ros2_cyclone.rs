@@ -19,7 +19,7 @@ use ros2_client::{NodeName, NodeOptions};
 
 #[test]
 fn cyclone_dds_python_peer_receives_odom() {
-    let domain = 100 + (std::process::id() % 40) as u16 * 3 + 2;
+    let domain = 100 + (std::process::id() % 30) as u16 * 4 + 3;
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/odom_cyclone.py");
     let check = Command::new("python3")
         .args(["-c", "import cyclonedds.domain"])

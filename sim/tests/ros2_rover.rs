@@ -13,8 +13,8 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use gta_sim::ros2::msgs::{
-    Header, NavigateToPoseFeedback, NavigateToPoseGoal, NavigateToPoseResultJazzy, Odometry, Point,
-    Pose, PoseStamped, Quaternion,
+    Header, NavResult, NavigateToPoseFeedback, NavigateToPoseGoal, NavigateToPoseResultHumble,
+    NavigateToPoseResultJazzy, Odometry, Point, Pose, PoseStamped, Quaternion,
 };
 use gta_sim::ros2::node::{self, loopback_context, reliable_qos, ros_name, topics};
 use gta_sim::ros2::server::odom_from_world;
@@ -29,7 +29,7 @@ const SEED: u64 = 3;
 
 /// A domain id private to this test process and test (parallel tests and runs don't share).
 fn domain(test: u16) -> u16 {
-    100 + (std::process::id() % 40) as u16 * 3 + test
+    100 + (std::process::id() % 30) as u16 * 4 + test
 }
 
 struct Sim {
@@ -40,6 +40,10 @@ struct Sim {
 
 impl Sim {
     fn start(domain: u16, tag: &str) -> Self {
+        Self::start_with(domain, tag, &[])
+    }
+
+    fn start_with(domain: u16, tag: &str, extra: &[&str]) -> Self {
         let report =
             std::env::temp_dir().join(format!("gta-ros2-rover-{}-{tag}.json", std::process::id()));
         let mut child = Command::new(env!("CARGO_BIN_EXE_gta-sim"))
@@ -60,6 +64,7 @@ impl Sim {
                 "--report",
             ])
             .arg(&report)
+            .args(extra)
             .stdout(Stdio::piped())
             .spawn()
             .expect("starting gta-sim serve");
@@ -98,15 +103,19 @@ impl Drop for Sim {
     }
 }
 
-type Client = ActionClient<NavigateToPoseGoal, NavigateToPoseResultJazzy, NavigateToPoseFeedback>;
+type Client<R> = ActionClient<NavigateToPoseGoal, R, NavigateToPoseFeedback>;
 
-struct Ros {
+struct Ros<R: NavResult = NavigateToPoseResultJazzy> {
     _node: Node,
-    client: Client,
+    client: Client<R>,
     odom: Subscription<Odometry>,
 }
 
 fn client(domain: u16) -> Ros {
+    client_for(domain)
+}
+
+fn client_for<R: NavResult>(domain: u16) -> Ros<R> {
     let ctx = loopback_context(domain).unwrap();
     let mut node = ctx
         .new_node(
@@ -153,7 +162,7 @@ fn poll<T>(what: &str, timeout_s: f64, mut f: impl FnMut() -> Option<T>) -> T {
     }
 }
 
-impl Ros {
+impl<R: NavResult> Ros<R> {
     /// Waits for `/odom` (the participants have discovered each other), then a little for the
     /// action's endpoints to match.
     fn wait_for_sim(&self) -> Odometry {
@@ -202,7 +211,7 @@ impl Ros {
         panic!("the goal was never answered");
     }
 
-    fn result(&self, id: GoalId, timeout_s: f64) -> (GoalStatusEnum, NavigateToPoseResultJazzy) {
+    fn result(&self, id: GoalId, timeout_s: f64) -> (GoalStatusEnum, R) {
         let req = self.client.request_result(id).unwrap();
         poll("the result", timeout_s, || {
             self.client.receive_result(req).ok().flatten()
@@ -320,4 +329,25 @@ fn ros2_navigate_to_pose_cancel_stops_and_a_goal_in_a_wall_aborts() {
         .collect();
     assert_eq!(statuses, ["aborted", "canceled"]);
     assert_eq!(goals[0]["error_code"], 206);
+}
+
+#[test]
+fn ros2_humble_layout_is_selectable_and_a_humble_client_reads_its_result() {
+    let d = domain(2);
+    let sim = Sim::start_with(d, "humble", &["--ros-distro", "humble"]);
+    let ros: Ros<NavigateToPoseResultHumble> = client_for(d);
+    ros.wait_for_sim();
+    let start = start_on_ground(sim.start[0], sim.start[1], 0.0, 0.0);
+    let scene = generate_house(SEED);
+    let r = scene.rooms[0].rect;
+    let id = ros.send(odom_from_world(&start, [r.min[0], r.min[1] + 0.3]), 0.0);
+    let (status, result) = ros.result(id, 10.0);
+    assert_eq!(status, GoalStatusEnum::Aborted);
+    assert_eq!(result, NavigateToPoseResultHumble::default());
+    let (goal_world, _) = start_and_goal(sim.start);
+    let id = ros.send(odom_from_world(&start, goal_world), 0.0);
+    let (status, _) = ros.result(id, 50.0);
+    assert_eq!(status, GoalStatusEnum::Succeeded);
+    let report = sim.stop();
+    assert_eq!(report["goals"][1]["status"], "succeeded");
 }

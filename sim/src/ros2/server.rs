@@ -376,6 +376,9 @@ impl RoverServer {
     pub fn step(&mut self) -> Result<(), Error> {
         let now_ns = self.sim.clock().now_ns();
         let step_ns = self.sim.clock().step_ns();
+        // The camera sees the state at `now_ns`, before this step (frames fall on the rate's grid
+        // from t = 0).
+        self.publish_camera(now_ns)?;
         if due(now_ns, step_ns, 10 * MS) {
             for event in self.node.poll_action(now_ns) {
                 match event {
@@ -464,7 +467,7 @@ impl RoverServer {
                 });
             }
         }
-        self.publish_camera(now_ns)
+        Ok(())
     }
 
     /// Runs until `stop` is set or `until_s` of simulation time, paced by `pacer`.
