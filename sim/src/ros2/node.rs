@@ -30,10 +30,11 @@ use ros2_client::{
 use ros2_client::{Publisher, Subscription};
 use serde::Deserialize;
 
+use super::camera::CameraTopics;
 use super::msgs::{
-    CameraInfo, Clock, Distro, Float64, Image, JointState, NavResult, NavigateToPoseFeedback,
-    NavigateToPoseGoal, NavigateToPoseResultHumble, NavigateToPoseResultJazzy, Odometry, TfMessage,
-    Time, Twist, to_cdr,
+    Clock, Distro, Float64, JointState, NavResult, NavigateToPoseFeedback, NavigateToPoseGoal,
+    NavigateToPoseResultHumble, NavigateToPoseResultJazzy, Odometry, TfMessage, Time, Twist,
+    to_cdr,
 };
 
 /// Errors from the DDS side.
@@ -239,9 +240,7 @@ pub struct RoverNode {
     servo_state: Publisher<JointState>,
     servo_command: Subscription<Float64>,
     cmd_vel: Subscription<Twist>,
-    color: Publisher<Image>,
-    depth: Publisher<Image>,
-    camera_info: Publisher<CameraInfo>,
+    camera: CameraTopics,
     nav: NavServer,
     goals: Vec<GoalRecord>,
     waiting_results: Vec<(RmwRequestId, GoalId)>,
@@ -304,15 +303,7 @@ impl RoverNode {
             ("geometry_msgs", "Twist"),
             &state,
         )?;
-        let sensor = sensor_qos();
-        let color = publisher(&mut node, topics::COLOR, ("sensor_msgs", "Image"), &sensor)?;
-        let depth = publisher(&mut node, topics::DEPTH, ("sensor_msgs", "Image"), &sensor)?;
-        let camera_info = publisher(
-            &mut node,
-            topics::CAMERA_INFO,
-            ("sensor_msgs", "CameraInfo"),
-            &sensor,
-        )?;
+        let camera = CameraTopics::new(&mut node)?;
         let name = ros_name(topics::NAVIGATE_TO_POSE)?;
         let ty = navigate_to_pose_type();
         let nav = match distro {
@@ -333,9 +324,7 @@ impl RoverNode {
             servo_state,
             servo_command,
             cmd_vel,
-            color,
-            depth,
-            camera_info,
+            camera,
             nav,
             goals: Vec::new(),
             waiting_results: Vec::new(),
@@ -539,10 +528,12 @@ impl RoverNode {
     }
 
     /// Publishes one RGB-D frame: colour, aligned depth and camera info.
-    pub fn publish_camera(&self, color: Image, depth: Image, info: CameraInfo) {
-        let _ = self.color.publish(color);
-        let _ = self.depth.publish(depth);
-        let _ = self.camera_info.publish(info);
+    pub fn publish_camera(
+        &self,
+        frame: &crate::camera::RgbdFrame,
+        info: &crate::camera::CameraInfo,
+    ) {
+        self.camera.publish(frame, info);
     }
 }
 

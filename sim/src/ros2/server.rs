@@ -14,9 +14,8 @@ use ros2_client::action::GoalStatusEnum;
 use ros2_client::{Context, ServiceMapping};
 
 use super::msgs::{
-    self, Bytes, Distro, Header, Image, JointState, NavigateToPoseFeedback, NavigateToPoseGoal,
-    Odometry, PoseStamped, PoseWithCovariance, TfMessage, Transform, TransformStamped,
-    TwistWithCovariance,
+    self, Distro, Header, JointState, NavigateToPoseFeedback, NavigateToPoseGoal, Odometry,
+    PoseStamped, PoseWithCovariance, TfMessage, Transform, TransformStamped, TwistWithCovariance,
 };
 use super::nav2::{NavParams, NavStatus, Navigator, Pose2};
 use super::node::{self, ActionEvent, RoverNode};
@@ -341,33 +340,7 @@ impl RoverServer {
         }
         let pose = camera::model_camera_pose(self.sim.physics().data(), rover::CAMERA)?;
         let frame = cam.render(self.sim.physics_mut(), &pose, now_ns)?;
-        let info = msgs::CameraInfo::from_camera(&cam.camera_info(), now_ns);
-        let (w, h) = (frame.intrinsics.width, frame.intrinsics.height);
-        let frame_id = &info.header.frame_id;
-        let depth: Vec<u8> = frame
-            .depth_mm()
-            .into_iter()
-            .flat_map(u16::to_le_bytes)
-            .collect();
-        let color = Image {
-            header: Header::new(now_ns, frame_id),
-            height: h,
-            width: w,
-            encoding: "rgb8".into(),
-            is_bigendian: 0,
-            step: 3 * w,
-            data: Bytes(frame.rgb),
-        };
-        let depth = Image {
-            header: Header::new(now_ns, frame_id),
-            height: h,
-            width: w,
-            encoding: "16UC1".into(),
-            is_bigendian: 0,
-            step: 2 * w,
-            data: Bytes(depth),
-        };
-        self.node.publish_camera(color, depth, info);
+        self.node.publish_camera(&frame, &cam.camera_info());
         self.frames += 1;
         Ok(())
     }
