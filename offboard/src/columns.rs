@@ -83,6 +83,8 @@ pub struct ColumnGrid {
     /// The parameters it was computed with.
     pub params: ColumnParams,
     cells: Vec<Column>,
+    /// The map's block bounds and version it was computed from.
+    source: Option<((BlockKey, BlockKey), u64)>,
 }
 
 #[derive(Clone, Copy)]
@@ -106,6 +108,7 @@ impl ColumnGrid {
                 cell_m: s,
                 params,
                 cells: Vec::new(),
+                source: None,
             };
         };
         let side = BLOCK_SIDE as i32;
@@ -149,7 +152,50 @@ impl ColumnGrid {
             cell_m: s,
             params,
             cells: rows.concat(),
+            source: Some(((lo, hi), map.version())),
         }
+    }
+
+    /// Brings the grid up to date with `map` after changes (a mirror applying deltas between
+    /// steps): only the columns of blocks changed since the grid was computed are scanned
+    /// again, unless the map's block bounds grew, its resolution or the parameters changed, in
+    /// which case the whole grid is rebuilt. Returns how many block columns were scanned. The
+    /// result equals [`ColumnGrid::from_map`] on the same map.
+    pub fn refresh(&mut self, map: &VoxelMap, params: ColumnParams) -> usize {
+        let s = f64::from(map.params().voxel_size_m);
+        let bounds = map.block_bounds();
+        let Some(((lo, hi), version)) = self.source else {
+            *self = Self::from_map(map, params);
+            return self.nx * self.ny / (BLOCK_SIDE * BLOCK_SIDE);
+        };
+        if bounds != Some((lo, hi)) || params != self.params || s != self.cell_m {
+            *self = Self::from_map(map, params);
+            return self.nx * self.ny / (BLOCK_SIDE * BLOCK_SIDE);
+        }
+        let mut changed: Vec<(i32, i32)> = (0..map.block_count())
+            .filter(|&slot| map.changed_in(slot).is_some_and(|v| v > version))
+            .filter_map(|slot| map.key_at(slot))
+            .map(|k| (k.x, k.y))
+            .collect();
+        changed.sort_unstable();
+        changed.dedup();
+        let side = BLOCK_SIDE as i32;
+        let top_gz = ((params.cut_z_m / s) - 0.5).floor();
+        let top_gz =
+            top_gz.clamp(f64::from(lo.z * side - 1), f64::from((hi.z + 1) * side - 1)) as i32;
+        let bottom_gz = lo.z * side;
+        for &(bx, by) in &changed {
+            let cols = scan_block_column(map, [bx, by], top_gz, bottom_gz, s, &params);
+            let i0 = ((bx - lo.x) * side) as usize;
+            let j0 = ((by - lo.y) * side) as usize;
+            for ly in 0..BLOCK_SIDE {
+                for lx in 0..BLOCK_SIDE {
+                    self.cells[(j0 + ly) * self.nx + i0 + lx] = cols[ly * BLOCK_SIDE + lx];
+                }
+            }
+        }
+        self.source = Some(((lo, hi), map.version()));
+        changed.len()
     }
 
     /// The column at grid cell `(i, j)` (`i` along x).
@@ -307,6 +353,56 @@ mod tests {
         assert_eq!(grid.at(50.0, 3.5).class, ColumnClass::Unknown);
         let b = grid.known_bounds().unwrap();
         assert!(b[0] < -0.1 && b[2] > 6.1, "{b:?}");
+    }
+
+    #[test]
+    fn refresh_rescans_only_changed_block_columns_and_equals_a_rebuild() {
+        let params = ColumnParams::for_robot(0.0, 1.0);
+        let mut map = Room::with_table().build(default_params()).unwrap();
+        let mut grid = ColumnGrid::from_map(&map, params);
+        assert_eq!(grid.refresh(&map, params), 0);
+        // A box appears on the floor at (1.0, 1.0): rewrite the voxels of its block column.
+        let boxed = {
+            let mut room = Room::with_table();
+            room.boxes.push(crate::synth::SolidBox {
+                min: [0.9, 0.9, 0.0],
+                max: [1.1, 1.1, 0.5],
+                color: [10, 200, 10],
+            });
+            room.build(default_params()).unwrap()
+        };
+        let key_x = (1.0f64 / 0.4).floor() as i32;
+        {
+            let mut edit = map.edit();
+            for (key, block) in boxed.blocks() {
+                if key.x == key_x && key.y == key_x {
+                    let slot = edit.allocate(key).unwrap();
+                    *edit.block_mut(slot).unwrap() = block.clone();
+                }
+            }
+        }
+        let scanned = grid.refresh(&map, params);
+        assert_eq!(scanned, 1);
+        let full = ColumnGrid::from_map(&map, params);
+        assert_eq!(grid.at(1.0, 1.0).class, ColumnClass::Obstacle);
+        for j in 0..full.ny {
+            for i in 0..full.nx {
+                let (a, b) = (grid.cell(i, j).unwrap(), full.cell(i, j).unwrap());
+                assert!(
+                    a.class == b.class
+                        && a.color == b.color
+                        && (a.height_m == b.height_m
+                            || (a.height_m.is_nan() && b.height_m.is_nan())),
+                    "({i}, {j}): {a:?} vs {b:?}"
+                );
+            }
+        }
+        // Other parameters: a rebuild.
+        let low = ColumnParams {
+            cut_z_m: 0.4,
+            ..params
+        };
+        assert_eq!(grid.refresh(&map, low), full.nx * full.ny / 64);
     }
 
     #[test]

@@ -135,11 +135,28 @@ pub struct PreparedStep {
 
 /// Renders the images and derives the state of a step.
 pub fn prepare(world: &World<'_>, config: &StepConfig) -> Result<PreparedStep, StepError> {
+    prepare_cached(world, config, &mut None)
+}
+
+/// [`prepare`], keeping the map's columns in `cache` between steps: only the block columns
+/// changed since the last step are scanned again ([`ColumnGrid::refresh`]).
+pub fn prepare_cached(
+    world: &World<'_>,
+    config: &StepConfig,
+    cache: &mut Option<ColumnGrid>,
+) -> Result<PreparedStep, StepError> {
     let params = ColumnParams {
         step_m: config.nav.step_m,
         ..ColumnParams::for_robot(world.floor_z_m, config.nav.robot_height_m)
     };
-    let columns = ColumnGrid::from_map(world.map, params);
+    let columns = if let Some(grid) = cache {
+        grid.refresh(world.map, params);
+        grid.clone()
+    } else {
+        let grid = ColumnGrid::from_map(world.map, params);
+        *cache = Some(grid.clone());
+        grid
+    };
     let overlay = BevOverlay {
         agent: Pose2 {
             x_m: world.position.x,
@@ -291,6 +308,12 @@ mod tests {
         };
         let config = StepConfig::ground();
         let step = prepare(&world, &config).unwrap();
+        // With a column cache the same step comes out.
+        let mut cache = None;
+        let first = prepare_cached(&world, &config, &mut cache).unwrap();
+        let again = prepare_cached(&world, &config, &mut cache).unwrap();
+        assert_eq!(first.bev_png, step.bev_png);
+        assert_eq!(again.bev_png, step.bev_png);
         // Facing +y: view 0 is the keyframe facing 90°, view 1 the one facing 180°.
         let selection = step.selection.as_ref().unwrap();
         let ids: Vec<u64> = selection.views.iter().map(|v| v.keyframe_id).collect();

@@ -18,7 +18,7 @@ use gta_offboard::render::{
     BevOverlay, ImaginedConfig, PinholeCamera, Pose2, camera_looking_along, render_bev,
     render_imagined,
 };
-use gta_offboard::step::{StepConfig, StoredKeyframe, World, prepare};
+use gta_offboard::step::{StepConfig, StoredKeyframe, World, prepare, prepare_cached};
 use gta_offboard::synth::{Room, default_params};
 use gta_offboard::views::{KeyframeInfo, ego_image};
 use nalgebra::Point3;
@@ -35,6 +35,39 @@ fn ms(d: Duration) -> f64 {
 fn quantile(sorted: &[f64], q: f64) -> f64 {
     let i = ((sorted.len() as f64 - 1.0) * q).round() as usize;
     sorted[i.min(sorted.len() - 1)]
+}
+
+#[allow(clippy::print_stdout)] // a bench prints its numbers
+fn report(title: &str, samples: &[[f64; 5]], checksum: usize) {
+    println!(
+        "{} iterations, {title} (checksum {checksum})",
+        samples.len()
+    );
+    println!("{:<48} {:>9} {:>9}", "stage", "median ms", "p95 ms");
+    let stages = [
+        "prepare (columns, BEV, 4 JPEG views, PNGs, grid)",
+        "prompts (direct + proposal)",
+        "parse",
+        "decode + validate",
+        "3 candidates: decode + rollout + report",
+    ];
+    for (k, name) in stages.iter().enumerate() {
+        let mut v: Vec<f64> = samples.iter().map(|s| s[k]).collect();
+        v.sort_by(f64::total_cmp);
+        println!(
+            "{name:<48} {:>9.2} {:>9.2}",
+            quantile(&v, 0.5),
+            quantile(&v, 0.95)
+        );
+    }
+    let mut total: Vec<f64> = samples.iter().map(|s| s.iter().sum()).collect();
+    total.sort_by(f64::total_cmp);
+    println!(
+        "{:<48} {:>9.2} {:>9.2}",
+        "total",
+        quantile(&total, 0.5),
+        quantile(&total, 0.95)
+    );
 }
 
 #[allow(clippy::print_stdout)] // a bench prints its numbers
@@ -143,10 +176,22 @@ fn main() -> Result<()> {
 
     let mut samples: Vec<[f64; 5]> = Vec::with_capacity(iterations);
     let mut checksum = 0usize;
-    for _ in 0..iterations {
+    let mut cache = None;
+    for iteration in 0..2 * iterations {
+        // The first half prepares from scratch, the second keeps the columns between steps
+        // (the map does not change here, so that is the best case of a refresh).
+        let cached = iteration >= iterations;
+        if iteration == iterations {
+            report("from scratch", &samples, checksum);
+            samples.clear();
+        }
         let mut s = [0.0; 5];
         let t = now();
-        let step = prepare(&world, &config)?;
+        let step = if cached {
+            prepare_cached(&world, &config, &mut cache)?
+        } else {
+            prepare(&world, &config)?
+        };
         checksum += step.bev_png.len() + step.ego_pngs.iter().map(Vec::len).sum::<usize>();
         s[0] = ms(t.elapsed());
 
@@ -206,32 +251,7 @@ fn main() -> Result<()> {
         s[4] = ms(t.elapsed());
         samples.push(s);
     }
-    println!("{iterations} iterations (checksum {checksum})");
-    println!("{:<44} {:>9} {:>9}", "stage", "median ms", "p95 ms");
-    let stages = [
-        "prepare (columns, BEV, 4 JPEG views, PNGs, grid)",
-        "prompts (direct + proposal)",
-        "parse",
-        "decode + validate",
-        "3 candidates: decode + rollout + report",
-    ];
-    for (k, name) in stages.iter().enumerate() {
-        let mut v: Vec<f64> = samples.iter().map(|s| s[k]).collect();
-        v.sort_by(f64::total_cmp);
-        println!(
-            "{name:<44} {:>9.2} {:>9.2}",
-            quantile(&v, 0.5),
-            quantile(&v, 0.95)
-        );
-    }
-    let mut total: Vec<f64> = samples.iter().map(|s| s.iter().sum()).collect();
-    total.sort_by(f64::total_cmp);
-    println!(
-        "{:<44} {:>9.2} {:>9.2}",
-        "total",
-        quantile(&total, 0.5),
-        quantile(&total, 0.95)
-    );
+    report("columns kept between steps", &samples, checksum);
 
     // Inside prepare, for orientation.
     let mut parts: Vec<[f64; 3]> = Vec::with_capacity(iterations);
@@ -276,7 +296,7 @@ fn main() -> Result<()> {
         let mut v: Vec<f64> = parts.iter().map(|s| s[k]).collect();
         v.sort_by(f64::total_cmp);
         println!(
-            "{name:<44} {:>9.2} {:>9.2}",
+            "{name:<48} {:>9.2} {:>9.2}",
             quantile(&v, 0.5),
             quantile(&v, 0.95)
         );
