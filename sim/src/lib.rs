@@ -20,7 +20,10 @@
 //! - [`vehicle`], [`mavlink_fc`], [`serve`]: the quadrotor, its emulated flight controller
 //!   (PX4-like or ArduPilot-like) and its `MAVLink` 2 link over UDP, behind `gta-sim serve`.
 //!
-//! Still to come: the rover behind Nav2 and a second storey.
+//! - [`vehicle::rover`], [`ros2`]: the differential-drive rover behind an emulated Nav2 over
+//!   ROS 2 (ros2-client, loopback-only DDS), its topics and camera, behind `gta-sim serve`.
+//!
+//! Still to come: a second storey.
 
 pub mod camera;
 pub mod clock;

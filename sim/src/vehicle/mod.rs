@@ -1,5 +1,5 @@
-//! Vehicles: the simulated drone (a `MuJoCo` quadrotor behind an emulated flight controller).
-//! The rover is still to come.
+//! Vehicles: the simulated drone (a `MuJoCo` quadrotor behind an emulated flight controller)
+//! and the rover (a differential drive, driven by the emulated Nav2 in [`crate::ros2`]).
 
 pub mod drone;
 pub mod fc;
