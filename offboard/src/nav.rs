@@ -326,6 +326,18 @@ pub fn rollout(grid: &NavGrid, from: [f64; 3], to: [f64; 3]) -> Rollout {
     }
 }
 
+/// [`rollout`] on a grid built from `map` for this one query (build the grid once per step
+/// and call [`rollout`] when there are several).
+pub fn rollout_on_map(
+    map: &VoxelMap,
+    floor_z_m: f64,
+    config: &NavConfig,
+    from: [f64; 3],
+    to: [f64; 3],
+) -> Rollout {
+    rollout(&NavGrid::from_map(map, floor_z_m, config), from, to)
+}
+
 /// Drops the cells where the path goes straight on.
 fn simplify(cells: &[Cell]) -> Vec<Cell> {
     if cells.len() <= 2 {
@@ -389,6 +401,15 @@ mod tests {
             );
         }
         assert_eq!(r, rollout(&grid, [2.5, 2.0, 0.0], [5.3, 2.0, 0.0]));
+        let map = Room::with_table().build(default_params()).unwrap();
+        let once = rollout_on_map(
+            &map,
+            0.0,
+            &NavConfig::default(),
+            [2.5, 2.0, 0.0],
+            [5.3, 2.0, 0.0],
+        );
+        assert_eq!(once, r);
         assert!(r.height_change_m.abs() < 0.01);
     }
 
