@@ -19,6 +19,9 @@
 //! server.run(&mut Pacer::new(Pacing::RealTime { speed: 1.0 }), &stop, Some(60.0))?;
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
+//! Or on its own thread: [`spawn`] with a [`ServeConfig`] returns a [`RunningServer`] with the
+//! bound address; [`RunningServer::stop`] ends it and returns the [`RunReport`] (the truth).
+//!
 //! [`DroneSim`] alone (no UDP) steps the physics and the FC by hand: [`DroneSim::step`],
 //! [`DroneSim::state`], [`DroneSim::fc_mut`] for commands.
 //!
@@ -506,6 +509,115 @@ impl Server {
     }
 }
 
+/// Everything [`spawn`] needs to run the drone simulator on its own thread.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    /// The world.
+    pub scene: SceneSpec,
+    /// The flight controller's behaviour.
+    pub autopilot: Autopilot,
+    /// The start pose (`None`: the scene's).
+    pub start: Option<StartPose>,
+    /// Where the FC listens (port 0: any free port).
+    pub listen: SocketAddr,
+    /// Where the FC streams to (it also answers whoever talks to it).
+    pub target: Option<SocketAddr>,
+    /// Real time × speed, as fast as possible, or paused.
+    pub pacing: crate::clock::Pacing,
+    /// The PX4-like offboard-loss action.
+    pub offboard_loss: crate::vehicle::fc::OffboardLossAction,
+    /// Stop after this much simulation time (`None`: until [`RunningServer::stop`]).
+    pub until_s: Option<f64>,
+}
+
+impl ServeConfig {
+    /// The defaults of `gta-sim serve`: real time, listening on any free loopback port, no
+    /// target (answers whoever talks first), offboard loss → land.
+    pub fn new(scene: SceneSpec, autopilot: Autopilot) -> Self {
+        Self {
+            scene,
+            autopilot,
+            start: None,
+            listen: SocketAddr::from(([127, 0, 0, 1], 0)),
+            target: None,
+            pacing: crate::clock::Pacing::RealTime { speed: 1.0 },
+            offboard_loss: crate::vehicle::fc::OffboardLossAction::Land,
+            until_s: None,
+        }
+    }
+}
+
+/// A drone simulator running on its own thread (see [`spawn`]).
+#[derive(Debug)]
+pub struct RunningServer {
+    /// Where the FC listens.
+    pub mavlink_addr: SocketAddr,
+    /// Where the drone started (the local NED origin).
+    pub start: StartPose,
+    stop: std::sync::Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<Result<RunReport, Error>>,
+}
+
+impl RunningServer {
+    /// Whether the simulator has stopped by itself (`until_s` reached, or an error).
+    pub fn is_finished(&self) -> bool {
+        self.thread.is_finished()
+    }
+
+    /// Stops the simulator and returns its run report.
+    pub fn stop(self) -> Result<RunReport, Error> {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread
+            .join()
+            .unwrap_or_else(|_| Err(Error::Io(io::Error::other("the simulator thread panicked"))))
+    }
+}
+
+/// Builds the drone simulator and runs it on a new thread (`MuJoCo`'s state stays on it); returns
+/// once the socket is bound, with its address.
+pub fn spawn(config: ServeConfig) -> Result<RunningServer, Error> {
+    let stop = std::sync::Arc::new(AtomicBool::new(false));
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let thread_stop = std::sync::Arc::clone(&stop);
+    let thread = std::thread::Builder::new()
+        .name("gta-sim-drone".into())
+        .spawn(move || {
+            let setup = (|| {
+                let mut sim = DroneSim::with_start(&config.scene, config.autopilot, config.start)?;
+                sim.fc_mut().set_offboard_loss_action(config.offboard_loss);
+                let link = MavlinkUdp::bind(config.listen, config.target, config.autopilot)?;
+                Ok::<_, Error>((sim, link))
+            })();
+            let (sim, link) = match setup {
+                Ok(x) => x,
+                Err(e) => {
+                    let text = e.to_string();
+                    let _ = ready_tx.send(Err(e));
+                    return Err(Error::Io(io::Error::other(text)));
+                }
+            };
+            let addr = link.local_addr()?;
+            let _ = ready_tx.send(Ok((addr, *sim.start())));
+            let mut server = Server::new(sim, link);
+            Ok(server.run(&mut Pacer::new(config.pacing), &thread_stop, config.until_s)?)
+        })?;
+    match ready_rx.recv() {
+        Ok(Ok((mavlink_addr, start))) => Ok(RunningServer {
+            mavlink_addr,
+            start,
+            stop,
+            thread,
+        }),
+        Ok(Err(e)) => {
+            let _ = thread.join();
+            Err(e)
+        }
+        Err(_) => Err(Error::Io(io::Error::other(
+            "the simulator thread ended before binding its socket",
+        ))),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -533,6 +645,59 @@ mod tests {
         let a = fly();
         assert_eq!(a, fly());
         assert!(a.last().unwrap().0.z > 0.8, "{:?}", a.last());
+    }
+
+    #[test]
+    fn a_spawned_simulator_answers_over_udp_and_stops_with_a_report() {
+        use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage, MavResult};
+        let mut config = ServeConfig::new(SceneSpec::Empty, Autopilot::Px4);
+        config.pacing = crate::clock::Pacing::RealTime { speed: 5.0 };
+        let running = spawn(config).unwrap();
+        let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
+        socket
+            .set_read_timeout(Some(std::time::Duration::from_millis(100)))
+            .unwrap();
+        let arm = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            param1: 1.0,
+            command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            target_system: 1,
+            target_component: 1,
+            ..COMMAND_LONG_DATA::DEFAULT
+        });
+        let header = mavlink::MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence: 0,
+        };
+        let mut ack = None;
+        let mut buf = [0u8; 2048];
+        // Arming is refused before the estimator is ready (0.5 s), then accepted: keep asking,
+        // reading until each attempt's ack.
+        for _ in 0..100 {
+            socket
+                .send_to(&mavlink_fc::encode(header, &arm), running.mavlink_addr)
+                .unwrap();
+            ack = None;
+            while ack.is_none() {
+                let (n, _) = socket.recv_from(&mut buf).expect("an ack within 100 ms");
+                for (_, msg) in mavlink_fc::decode_all(&buf[..n]) {
+                    if let MavMessage::COMMAND_ACK(a) = msg {
+                        ack = Some(a.result);
+                    }
+                }
+            }
+            if ack == Some(MavResult::MAV_RESULT_ACCEPTED) {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        assert_eq!(ack, Some(MavResult::MAV_RESULT_ACCEPTED));
+        let report = running.stop().unwrap();
+        assert!(
+            report.messages_received >= 1 && report.sim_s > 0.5,
+            "{report:?}"
+        );
+        assert_eq!(report.start.position, [0.0, 0.0, drone::STANDING_HEIGHT_M]);
     }
 
     #[test]
