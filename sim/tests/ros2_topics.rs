@@ -1,6 +1,7 @@
 //! The rover's topics over real DDS (ros2-client, loopback only, a test-private domain):
 //! `/clock`, `/tf`, `/servo/state` answering `/servo/command`, and the realsense-ros-named camera
-//! topics (`rgb8` colour, `16UC1` aligned depth, `CameraInfo`), all stamped with simulation time.
+//! topics (`rgb8` colour, `16UC1` aligned depth, `CameraInfo`), all stamped with simulation time;
+//! every endpoint the simulator announces is on 127.0.0.1 only.
 
 #![allow(
     clippy::unwrap_used,
@@ -101,6 +102,32 @@ fn ros2_clock_tf_servo_and_camera_topics() {
             break;
         }
         std::thread::sleep(Duration::from_millis(5));
+    }
+    // Loopback only: every endpoint the simulator announced is reachable at 127.0.0.1 and
+    // nowhere else, and none announces multicast.
+    let writers = ctx.domain_participant().discovered_writers();
+    assert!(
+        writers
+            .iter()
+            .any(|w| w.publication_topic_data.topic_name == "rt/odom"),
+        "the simulator's /odom writer was not discovered"
+    );
+    for w in &writers {
+        let proxy = &w.writer_proxy;
+        assert!(!proxy.unicast_locator_list.is_empty());
+        for loc in &proxy.unicast_locator_list {
+            let text = format!("{loc:?}");
+            assert!(
+                text.contains("127.0.0.1"),
+                "{} announced at {text}",
+                w.publication_topic_data.topic_name
+            );
+        }
+        assert!(
+            proxy.multicast_locator_list.is_empty(),
+            "{:?}",
+            proxy.multicast_locator_list
+        );
     }
     let _ = sim.kill();
     let _ = sim.wait();
