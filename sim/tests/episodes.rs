@@ -250,6 +250,12 @@ fn check_episode(scene: &Scene, truth: &GroundTruth, spec: &EpisodeSpec) {
                     said(&object.phrase());
                 }
             }
+            Step::Through { room } => {
+                // Said right after entering it, and the path leaves it again.
+                assert_eq!(room.id, rooms[enters], "{what}");
+                assert!(enters + 1 < rooms.len(), "{what}: through the last room");
+                said("through it");
+            }
             Step::StopIn { room } => {
                 assert_eq!(room.id, gta.goal_room, "{what}");
                 said(&room.name);
@@ -301,8 +307,8 @@ fn instructions_are_true_for_their_paths() {
     assert!(texts.len() > 100, "{} distinct instructions", texts.len());
     let all: String = texts.into_iter().collect::<Vec<_>>().join(" ");
     for word in [
-        "walk", "go", "head", "exit", "leave", "past", "until", "left", "right", "stop", "wait",
-        "near", "next to", "find", "into",
+        "walk", "go", "head", "move", "exit", "leave", "past", "through", "until", "left", "right",
+        "make a", "stop", "wait", "near", "next to", "find", "into",
     ] {
         assert!(all.to_lowercase().contains(word), "never says {word:?}");
     }

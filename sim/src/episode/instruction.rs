@@ -209,12 +209,17 @@ pub struct ObjectRef {
 }
 
 impl ObjectRef {
-    /// "the teal bed" or "the bed".
+    /// "the teal bed" or "the bed" ("TV" for the label "tv").
     pub fn phrase(&self) -> String {
-        if self.with_colour {
-            format!("the {} {}", self.colour, self.label)
+        let label = if self.label == "tv" {
+            "TV"
         } else {
-            format!("the {}", self.label)
+            &self.label
+        };
+        if self.with_colour {
+            format!("the {} {label}", self.colour)
+        } else {
+            format!("the {label}")
         }
     }
 }
@@ -253,6 +258,11 @@ pub enum Step {
         room: RoomRef,
         /// The turn, if it is clear.
         turn: Option<Turn>,
+    },
+    /// Cross the room just entered and leave it on the far side.
+    Through {
+        /// The room.
+        room: RoomRef,
     },
     /// Stop next to an object.
     StopNear {
@@ -381,10 +391,15 @@ pub fn plan(
             let turn = Turn::classify(geometry.turn_into(k));
             steps.push(Step::Enter { room, turn });
         }
+        let intermediate = k > 0 && k + 1 < geometry.runs.len();
         if rng.chance(0.8)
             && let Some(object) = landmark(scene, &geometry, k, exclude, rng)
         {
             steps.push(Step::Pass { object });
+        } else if intermediate && rng.chance(0.6) {
+            steps.push(Step::Through {
+                room: room_ref(scene, &geometry.runs[k].room)?,
+            });
         }
         if k == 0 && geometry.runs.len() > 1 {
             steps.push(Step::Exit {
@@ -436,6 +451,8 @@ pub fn render(steps: &[Step], rng: &mut Rng) -> String {
         if !clauses.is_empty() {
             let text = match clauses.split_last() {
                 Some((last, rest)) if rest.len() >= 2 => format!("{}, and {last}", rest.join(", ")),
+                // "Turn left and enter the hallway, then walk past the lamp".
+                Some((last, [first])) if first.contains(" and ") => format!("{first}, then {last}"),
                 _ => clauses.join(" and "),
             };
             sentences.push(capitalise(&text) + ".");
@@ -456,7 +473,7 @@ pub fn render(steps: &[Step], rng: &mut Rng) -> String {
             ),
             Step::Pass { object } => {
                 let verb = walk(rng);
-                let prep = pick(rng, &["past", "by", "alongside"]);
+                let prep = pick(rng, &["past", "past", "by"]);
                 clauses.push(format!("{verb} {prep} {}", object.phrase()));
             }
             Step::Exit { room } => {
@@ -488,6 +505,10 @@ pub fn render(steps: &[Step], rng: &mut Rng) -> String {
                 };
                 clauses.push(text);
             }
+            Step::Through { .. } => {
+                let verb = pick(rng, &["walk", "go", "continue", "head"]);
+                clauses.push(format!("{verb} through it"));
+            }
             Step::StopNear { object } => {
                 let text = if rng.chance(0.3) {
                     let verb = pick(rng, &["walk", "go", "continue"]);
@@ -498,13 +519,17 @@ pub fn render(steps: &[Step], rng: &mut Rng) -> String {
                     let prep = pick(rng, &["next to", "near", "by", "beside"]);
                     format!("{verb} {prep} {}", object.phrase())
                 };
-                flush(&mut clauses, &mut sentences);
+                if clauses.len() > 1 {
+                    flush(&mut clauses, &mut sentences);
+                }
                 clauses.push(text);
             }
             Step::StopIn { room } => {
                 let verb = pick(rng, &["stop", "wait"]);
                 let prep = pick(rng, &["in", "inside", "once you are in"]);
-                flush(&mut clauses, &mut sentences);
+                if clauses.len() > 1 {
+                    flush(&mut clauses, &mut sentences);
+                }
                 clauses.push(format!("{verb} {prep} the {}", room.name));
             }
             Step::Find { object, room } => {
