@@ -21,6 +21,7 @@ pub mod answer;
 pub mod columns;
 pub mod counterfactual;
 pub mod decode;
+pub mod link;
 pub mod nav;
 pub mod prompt;
 pub mod raster;
