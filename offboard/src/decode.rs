@@ -127,8 +127,10 @@ pub struct DecodeInputs<'a> {
     pub robot: Point3<f64>,
 }
 
-/// A validated waypoint.
+/// A validated waypoint. Only [`decode_move`] makes one (the type cannot be built outside this
+/// crate), so a `GoTo` from [`Waypoint::to_goto`] always went through the checks.
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub struct Waypoint {
     /// The goal, world metres (floor height plus the target height).
     pub target_m: [f64; 3],
