@@ -152,7 +152,7 @@ mod tests {
             stamp_ns: 1_500_000_000,
             sequence: 0,
             world_from_camera: nalgebra::Isometry3::identity(),
-            intrinsics: k.clone(),
+            intrinsics: k,
             rgb: (0..24).collect(),
             depth_m: vec![0.0, 1.0, 2.5, 0.0005, 1.0, 1.0, 1.0, 70.0],
         };
