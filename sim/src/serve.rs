@@ -393,6 +393,8 @@ pub struct TruthSample {
     pub position: [f64; 3],
     /// Local NED position (m), as `LOCAL_POSITION_NED` reports it.
     pub ned: [f64; 3],
+    /// Heading about world z (radians, counter-clockwise from +x; NED yaw is its negative).
+    pub yaw_rad: f64,
     /// Whether the motors were armed.
     pub armed: bool,
 }
@@ -463,6 +465,7 @@ impl Server {
                 t_s: self.sim.clock().now_s(),
                 position: s.position.into(),
                 ned: ned.into(),
+                yaw_rad: crate::vehicle::fc::yaw_of(&s.attitude),
                 armed: self.sim.fc().armed(),
             });
         }

@@ -277,6 +277,11 @@ impl Client {
     }
 
     fn setpoint(&mut self, x: f32, y: f32, z: f32) {
+        self.setpoint_yaw(x, y, z, 0.0);
+    }
+
+    /// A position setpoint with a NED heading (radians clockwise from north).
+    fn setpoint_yaw(&mut self, x: f32, y: f32, z: f32, yaw: f32) {
         let ignore = PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VX_IGNORE
             | PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VY_IGNORE
             | PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VZ_IGNORE
@@ -289,7 +294,7 @@ impl Client {
                 x,
                 y,
                 z,
-                yaw: 0.0,
+                yaw,
                 type_mask: ignore,
                 target_system: 1,
                 target_component: 1,
@@ -358,8 +363,16 @@ fn px4_offboard_flight_arm_takeoff_fly_3_m_land() {
     assert!(c.armed());
     let go = |c: &mut Client| c.setpoint(3.0, 0.0, -1.5);
     c.until("3 m north", go, |c| c.near(3.0, 0.0, -1.5, 0.1));
+    // Face north-east (NED yaw +45°, clockwise from north): ATTITUDE reports that heading,
+    // and the true yaw (world, counter-clockwise) is −45°.
+    let turn = |c: &mut Client| c.setpoint_yaw(3.0, 0.0, -1.5, std::f32::consts::FRAC_PI_4);
+    c.until("the heading", turn, |c| {
+        matches!(c.latest.get(&30), Some(MavMessage::ATTITUDE(a))
+            if (a.yaw - std::f32::consts::FRAC_PI_4).abs() < 0.05 && a.yawspeed.abs() < 0.05)
+    });
+    assert!(c.near(3.0, 0.0, -1.5, 0.1), "{:?}", c.local());
     assert_eq!(
-        c.command_with(MavCmd::MAV_CMD_NAV_LAND, [0.0; 7], go),
+        c.command_with(MavCmd::MAV_CMD_NAV_LAND, [0.0; 7], turn),
         MavResult::MAV_RESULT_ACCEPTED
     );
     c.wait("touchdown and disarm", |c| c.landed() && !c.armed());
@@ -372,6 +385,12 @@ fn px4_offboard_flight_arm_takeoff_fly_3_m_land() {
     );
     assert!(last[2].abs() < 0.1, "landed: {last:?}");
     assert!((top - 1.5).abs() < 0.3, "highest {top}");
+    let traj = report["trajectory"].as_array().unwrap();
+    let true_yaw = f(&traj[traj.len() - 1]["yaw_rad"]);
+    assert!(
+        (true_yaw + std::f64::consts::FRAC_PI_4).abs() < 0.05,
+        "true yaw {true_yaw}"
+    );
     // What the FC reported agrees with the truth.
     assert!(
         (f64::from(seen[0]) - last[0]).abs() < 0.05,

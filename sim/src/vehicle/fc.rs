@@ -1093,6 +1093,41 @@ mod tests {
     }
 
     #[test]
+    fn the_battery_drains_with_thrust_sags_under_load_and_warns() {
+        let start = StartPose::on_ground(0.0, 0.0, 0.0, 0.0);
+        let mut fc = FlightController::new(Autopilot::Px4, &DroneState::at_rest(&start));
+        let hover = MASS_KG * GRAVITY;
+        // Disarmed: only the electronics draw.
+        fc.battery.update(0.0, false, 60.0);
+        let idle = fc.battery;
+        assert!((idle.current_a - IDLE_CURRENT_A).abs() < 1e-9);
+        // Hovering: about 9.5 A; twice the thrust draws more than twice the current.
+        let mut b = fc.battery;
+        b.update(hover, true, 1.0);
+        let mut b2 = fc.battery;
+        b2.update(2.0 * hover, true, 1.0);
+        assert!((b.current_a - 9.5).abs() < 1e-9);
+        assert!(b2.current_a > 2.0 * b.current_a - IDLE_CURRENT_A);
+        assert!(b2.voltage_v < b.voltage_v, "voltage sags under load");
+        // 14 minutes of hover take it below 30 %: a warning, once.
+        for _ in 0..(14 * 60) {
+            fc.battery.update(hover, true, 1.0);
+            fc.battery_warnings();
+        }
+        let pct = fc.battery().remaining_percent();
+        assert!(pct < 35.0 && pct > 20.0, "{pct}");
+        let texts = fc.take_texts();
+        assert_eq!(
+            texts
+                .iter()
+                .filter(|(_, t)| t.contains("Battery low"))
+                .count(),
+            usize::from(pct < 30.0)
+        );
+        assert!(fc.battery().voltage_v < idle.voltage_v);
+    }
+
+    #[test]
     fn the_mixer_inverts_thrust_and_torques() {
         let f = mix(9.81, &Vector3::new(0.01, -0.02, 0.003));
         let p = drone::rotor_positions();
