@@ -286,6 +286,8 @@ pub fn render_bev(columns: &ColumnGrid, overlay: &BevOverlay<'_>, config: &BevCo
 
     draw_grid(&mut image, &transform, config.label_scale);
     draw_overlay(&mut image, &transform, overlay);
+    // The view's name in the empty corner of the frame, as the ego views carry theirs.
+    image.text(2, 2, "BEV", config.label_scale, palette::AGENT);
     BevRender { image, transform }
 }
 
@@ -473,6 +475,12 @@ mod tests {
             .filter(|&(x, y)| img.get(x, y) == Some(palette::LABEL))
             .count();
         assert!(top_dark > 20 && left_dark > 20, "{top_dark} {left_dark}");
+        // The view name in the corner.
+        let red = (0..i64::from(t.left_px))
+            .flat_map(|x| (0..i64::from(t.top_px)).map(move |y| (x, y)))
+            .filter(|&(x, y)| img.get(x, y) == Some(palette::AGENT))
+            .count();
+        assert!(red > 30, "{red}");
     }
 
     #[test]
