@@ -35,7 +35,7 @@ fn drive(xml: &str, grid: &NavGrid, start: [f64; 2], goal: [f64; 2], limit_s: f6
     let mut recoveries = 0;
     let control_every = (0.05 / sim.clock().step_s()).round() as u64;
     loop {
-        if sim.clock().steps() % control_every == 0 {
+        if sim.clock().steps().is_multiple_of(control_every) {
             let now = sim.clock().now_s();
             if let Some(p) = nav.progress(&pose(&sim), now) {
                 recoveries = p.number_of_recoveries;
@@ -78,7 +78,6 @@ fn house() -> (String, NavGrid, [f64; 2], Vec<[f64; 2]>) {
         })
         .unwrap();
     let path = grid.shortest_path(start, goal).unwrap();
-    let _ = field;
     (mjcf::write_mjcf(&scene), grid, start, path)
 }
 
