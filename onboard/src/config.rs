@@ -408,6 +408,11 @@ pub struct Server {
     pub token_env: String,
     /// The server's certificate (PEM) to pin (absent: the uplink cannot start).
     pub server_cert: Option<PathBuf>,
+    /// SHA-256 fingerprint of the server's certificate (64 hex digits, `:` allowed); pinned
+    /// instead of, or checked against, `server_cert`.
+    pub fingerprint: Option<String>,
+    /// Uplink byte-rate budget, bytes per second, all messages together (0: no limit).
+    pub uplink_budget_bytes_per_s: u64,
 }
 
 impl Default for Server {
@@ -416,6 +421,8 @@ impl Default for Server {
             address: "127.0.0.1:50051".to_owned(),
             token_env: "GTA_ROBOT_TOKEN".to_owned(),
             server_cert: None,
+            fingerprint: None,
+            uplink_budget_bytes_per_s: 250_000,
         }
     }
 }
