@@ -108,6 +108,10 @@ pub enum StepError {
 }
 
 /// Everything the model is shown in a step, and what decoding its answer needs.
+///
+/// The prompt numbers the images in this order, so attach them so: `bev_png` (image 1), then
+/// `ego_pngs` in order (images 2..); imagined views of a counterfactual turn follow, numbered
+/// as given to [`prompt::rollouts_prompt`].
 #[derive(Debug)]
 pub struct PreparedStep {
     /// The BEV and its transform.
