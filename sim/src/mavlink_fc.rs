@@ -19,9 +19,10 @@
 //!   Anything else: `MAV_RESULT_UNSUPPORTED`; a refusal's reason follows its ack as a
 //!   `STATUSTEXT`.
 //! - `SET_MODE` (custom mode), acknowledged like `DO_SET_MODE`.
-//! - `SET_POSITION_TARGET_LOCAL_NED` in `MAV_FRAME_LOCAL_NED`: position, velocity, yaw and yaw
-//!   rate honoured by their ignore bits (accelerations are ignored); other frames are dropped
-//!   with a `STATUSTEXT`.
+//! - `SET_POSITION_TARGET_LOCAL_NED` in `MAV_FRAME_LOCAL_NED`, `LOCAL_OFFSET_NED`,
+//!   `BODY_OFFSET_NED`, `BODY_FRD` or `BODY_NED` ([`setpoint_from_mavlink`]): position, velocity,
+//!   yaw and yaw rate honoured by their ignore bits (accelerations are ignored); other frames
+//!   are dropped with a `STATUSTEXT`.
 //! - `TIMESYNC` requests (`tc1` = 0) are answered with `tc1` = simulation time in ns.
 //! - `SYS_STATUS.errors_count1` counts collisions with the world.
 //!
@@ -136,15 +137,25 @@ fn refusal_result(r: &Refusal) -> MavResult {
     }
 }
 
-/// A NED `SET_POSITION_TARGET_LOCAL_NED` as a world-frame [`Setpoint`] (origin: the local NED
-/// origin), or `None` for frames other than `MAV_FRAME_LOCAL_NED`.
+/// A `SET_POSITION_TARGET_LOCAL_NED` as a world-frame [`Setpoint`] (`origin`: the local NED
+/// origin; `state`: the drone now). Frames: `MAV_FRAME_LOCAL_NED`; `MAV_FRAME_LOCAL_OFFSET_NED`
+/// (positions are offsets from the current position); `MAV_FRAME_BODY_OFFSET_NED`,
+/// `MAV_FRAME_BODY_FRD` and `MAV_FRAME_BODY_NED` (offsets and velocities along the heading:
+/// x forward, y right, z down). Yaw is always the absolute NED heading. Other frames: `None`.
 pub fn setpoint_from_mavlink(
     m: &SET_POSITION_TARGET_LOCAL_NED_DATA,
     origin: &Vector3<f64>,
+    state: &DroneState,
 ) -> Option<Setpoint> {
-    if m.coordinate_frame != MavFrame::MAV_FRAME_LOCAL_NED {
-        return None;
-    }
+    // (positions are offsets from the current position, axes turned by the current heading)
+    let (offset, body) = match m.coordinate_frame {
+        MavFrame::MAV_FRAME_LOCAL_NED => (false, false),
+        MavFrame::MAV_FRAME_LOCAL_OFFSET_NED => (true, false),
+        MavFrame::MAV_FRAME_BODY_NED
+        | MavFrame::MAV_FRAME_BODY_OFFSET_NED
+        | MavFrame::MAV_FRAME_BODY_FRD => (true, true),
+        _ => return None,
+    };
     let mask = m.type_mask;
     let use_if = |ignore: PositionTargetTypemask, v: f32| {
         (!mask.contains(ignore) && v.is_finite()).then_some(f64::from(v))
@@ -181,6 +192,30 @@ pub fn setpoint_from_mavlink(
         PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE,
         m.yaw_rate,
     );
+    let (mut n, mut e, mut vn, mut ve) = (n, e, vn, ve);
+    let here = fc::ned_from_world(&state.position, origin);
+    if body {
+        // Body axes → NED: turn (forward, right) by the NED heading.
+        let psi = -fc::yaw_of(&state.attitude);
+        let (c, s) = (psi.cos(), psi.sin());
+        let turn = |a: Option<f64>, b: Option<f64>| {
+            (a.is_some() || b.is_some()).then(|| {
+                let (x, y) = (a.unwrap_or(0.0), b.unwrap_or(0.0));
+                (c * x - s * y, s * x + c * y)
+            })
+        };
+        if let Some((x, y)) = turn(n, e) {
+            (n, e) = (Some(x), Some(y));
+        }
+        if let Some((x, y)) = turn(vn, ve) {
+            (vn, ve) = (Some(x), Some(y));
+        }
+    }
+    let d = if offset { d.map(|d| here.z + d) } else { d };
+    if offset {
+        n = n.map(|n| here.x + n);
+        e = e.map(|e| here.y + e);
+    }
     Some(Setpoint {
         position: [
             n.map(|n| origin.x + n),
@@ -344,13 +379,13 @@ impl MavlinkFc {
                 out.push(ack(MavCmd::MAV_CMD_DO_SET_MODE, result));
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(m) if ours(m.target_system) => {
-                if let Some(sp) = setpoint_from_mavlink(m, &fc.origin()) {
+                if let Some(sp) = setpoint_from_mavlink(m, &fc.origin(), state) {
                     fc.position_target(sp, state);
                 } else if !self.warned_frame {
                     self.warned_frame = true;
                     out.push(statustext(
                         MavSeverity::MAV_SEVERITY_WARNING,
-                        "Setpoint ignored: only MAV_FRAME_LOCAL_NED",
+                        "Setpoint ignored: unsupported MAV_FRAME",
                     ));
                 }
             }
@@ -856,16 +891,48 @@ mod tests {
             coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
             ..SET_POSITION_TARGET_LOCAL_NED_DATA::DEFAULT
         };
-        let sp = setpoint_from_mavlink(&m, &origin).unwrap();
+        // Hovering 1 m above the origin, facing east (NED yaw +90°, world yaw −90°).
+        let state = DroneState {
+            position: origin + Vector3::new(0.0, 0.0, 1.0),
+            attitude: nalgebra::UnitQuaternion::from_euler_angles(
+                0.0,
+                0.0,
+                -std::f64::consts::FRAC_PI_2,
+            ),
+            velocity: Vector3::zeros(),
+            angular_velocity: Vector3::zeros(),
+        };
+        let sp = setpoint_from_mavlink(&m, &origin, &state).unwrap();
         assert_eq!(sp.position, [Some(4.0), Some(1.0), Some(1.55)]);
         assert_eq!(sp.velocity, [Some(0.5), None, None]);
         assert_eq!(sp.yaw_rad, Some(-0.5));
         assert_eq!(sp.yaw_rate_radps, None);
         m.type_mask = PositionTargetTypemask::from_bits_truncate(0b0000_1101_1111_1000);
-        let sp = setpoint_from_mavlink(&m, &origin).unwrap();
+        let sp = setpoint_from_mavlink(&m, &origin, &state).unwrap();
         assert_eq!(sp.velocity, [None; 3]);
-        m.coordinate_frame = MavFrame::MAV_FRAME_BODY_NED;
-        assert!(setpoint_from_mavlink(&m, &origin).is_none());
+        let close = |a: [Option<f64>; 3], b: [f64; 3]| {
+            a.iter()
+                .zip(b)
+                .all(|(a, b)| a.is_some_and(|a| (a - b).abs() < 1e-9))
+        };
+        // Offsets from here, NED axes: 3 m north, 1 m east, 1.5 m up of (1, 2, 1.05).
+        m.coordinate_frame = MavFrame::MAV_FRAME_LOCAL_OFFSET_NED;
+        let sp = setpoint_from_mavlink(&m, &origin, &state).unwrap();
+        assert!(close(sp.position, [4.0, 1.0, 2.55]), "{sp:?}");
+        // Body axes, facing east: 3 m forward is east (world −y), 1 m right is south (−x).
+        m.coordinate_frame = MavFrame::MAV_FRAME_BODY_OFFSET_NED;
+        m.type_mask = PositionTargetTypemask::from_bits_truncate(0b0000_1101_1100_0111);
+        m.vx = 1.0;
+        m.vy = 0.0;
+        m.vz = 0.0;
+        let sp = setpoint_from_mavlink(&m, &origin, &state).unwrap();
+        assert_eq!(sp.position, [None; 3]);
+        assert!(close(sp.velocity, [0.0, -1.0, 0.0]), "{sp:?}");
+        m.type_mask = PositionTargetTypemask::from_bits_truncate(0b0000_1101_1111_1000);
+        let sp = setpoint_from_mavlink(&m, &origin, &state).unwrap();
+        assert!(close(sp.position, [0.0, -1.0, 2.55]), "{sp:?}");
+        m.coordinate_frame = MavFrame::MAV_FRAME_GLOBAL;
+        assert!(setpoint_from_mavlink(&m, &origin, &state).is_none());
     }
 
     #[test]
