@@ -258,7 +258,10 @@ fn check_episode(scene: &Scene, truth: &GroundTruth, spec: &EpisodeSpec) {
             }
             Step::StopIn { room } => {
                 assert_eq!(room.id, gta.goal_room, "{what}");
-                said(&room.name);
+                // "… into the bathroom and stop there" names it once.
+                if !text.ends_with(" there.") {
+                    said(&room.name);
+                }
             }
         }
     }

@@ -27,7 +27,7 @@ use crate::world::{Object, Scene};
 
 /// The version of the episode generator; bumped whenever the same scene and seed would give
 /// other episodes.
-pub const EPISODE_GENERATOR_VERSION: u32 = 2;
+pub const EPISODE_GENERATOR_VERSION: u32 = 3;
 /// Episodes shorter than this (geodesic) are rejected.
 pub const MIN_GEODESIC_M: f64 = 3.0;
 /// A path at least this long is long-horizon whatever rooms it crosses.

@@ -460,7 +460,7 @@ pub fn render(steps: &[Step], rng: &mut Rng) -> String {
         }
     };
     let mut after_exit = false;
-    for step in steps {
+    for (i, step) in steps.iter().enumerate() {
         let was_after_exit = std::mem::take(&mut after_exit);
         match step {
             Step::Orient { turn } => clauses.push(
@@ -526,11 +526,18 @@ pub fn render(steps: &[Step], rng: &mut Rng) -> String {
             }
             Step::StopIn { room } => {
                 let verb = pick(rng, &["stop", "wait"]);
-                let prep = pick(rng, &["in", "inside", "once you are in"]);
+                // Right after entering the room, "there" says it without repeating its name.
+                let just_entered = i > 0
+                    && matches!(&steps[i - 1], Step::Enter { room: entered, .. } if entered == room);
                 if clauses.len() > 1 {
                     flush(&mut clauses, &mut sentences);
                 }
-                clauses.push(format!("{verb} {prep} the {}", room.name));
+                if just_entered && !clauses.is_empty() {
+                    clauses.push(format!("{verb} there"));
+                } else {
+                    let prep = pick(rng, &["in", "inside", "once you are in"]);
+                    clauses.push(format!("{verb} {prep} the {}", room.name));
+                }
             }
             Step::Find { object, room } => {
                 let template = rng.below(4);
