@@ -1,0 +1,339 @@
+//! The robot's uplink (gta-onboard) against the Link server (gta-offboard) over real TLS on
+//! 127.0.0.1 with generated credentials: the map streamed in deltas ends with equal content
+//! hashes, a GoTo reaches the robot's command channel, a wrong token is refused, a wrong pinned
+//! fingerprint makes the robot refuse the server, the byte budget bounds the uplink, and a
+//! server restart is followed by a reconnect and a resync.
+
+use std::sync::{Arc, RwLock};
+use std::time::Duration;
+
+use gta_offboard::link::{self, ServerConfig, ServerCredentials, TokenStore};
+use gta_onboard::hal::SystemClock;
+use gta_onboard::uplink::{self, Budget, SharedMap, UplinkConfig, UplinkError, parse_fingerprint};
+use gta_proto::map::{BlockKey, MapParams, VoxelMap};
+use gta_proto::wire::{self, CameraIntrinsics, GoTo, Hello, Vec3, VehicleKind, downlink};
+
+const WAIT: Duration = Duration::from_secs(20);
+
+fn hello(robot: &str) -> Hello {
+    Hello {
+        robot_id: robot.into(),
+        vehicle_kind: VehicleKind::Drone.into(),
+        protocol_version: wire::PROTOCOL_VERSION,
+        auth_token: String::new(),
+        intrinsics: Some(CameraIntrinsics {
+            width_px: 640,
+            height_px: 480,
+            fx_px: 500.0,
+            fy_px: 500.0,
+            cx_px: 320.0,
+            cy_px: 240.0,
+            depth_scale_m: 0.001,
+        }),
+        map_params: Some(wire::MapParams {
+            voxel_size_m: 0.05,
+            truncation_m: 0.15,
+            block_side_voxels: 8,
+        }),
+    }
+}
+
+fn shared_map() -> SharedMap {
+    Arc::new(RwLock::new(VoxelMap::new(
+        MapParams::new(0.05, 0.15).expect("params"),
+    )))
+}
+
+/// One edit of `n` blocks in row `row`, values from a seeded hash (poorly compressible).
+fn grow(map: &SharedMap, row: i32, n: i32, seed: u32) {
+    let mut m = map.write().expect("map lock");
+    let mut e = m.edit();
+    for i in 0..n {
+        let slot = e.allocate(BlockKey::new(i, row, 0)).expect("allocate");
+        let b = e.block_mut(slot).expect("block");
+        for j in 0..b.tsdf.len() {
+            let v = (j as u32 ^ seed.wrapping_mul(7919) ^ (i as u32) << 9)
+                .wrapping_mul(2_654_435_761)
+                >> 24;
+            b.tsdf[j] = (v as f32 / 127.5 - 1.0) * 0.15;
+            b.weight[j] = 1.0 + (v % 13) as f32;
+            b.color[j] = [v as u8, (v * 3) as u8, (v * 7) as u8];
+        }
+    }
+}
+
+struct Setup {
+    creds: ServerCredentials,
+    tokens: TokenStore,
+    token: String,
+}
+
+fn setup() -> Setup {
+    let creds = ServerCredentials::generate_localhost().expect("credentials");
+    let mut tokens = TokenStore::new();
+    let token = tokens.issue("drone1").expect("token");
+    Setup {
+        creds,
+        tokens,
+        token,
+    }
+}
+
+fn config(s: &Setup, addr: std::net::SocketAddr) -> UplinkConfig {
+    let mut c = UplinkConfig::new(
+        &addr.to_string(),
+        parse_fingerprint(&s.creds.fingerprint).expect("fingerprint"),
+        s.token.clone(),
+        hello("drone1"),
+    );
+    c.budget = Budget {
+        bytes_per_s: 0,
+        burst_bytes: 0,
+    };
+    c.backoff_min = Duration::from_millis(50);
+    c.backoff_max = Duration::from_millis(400);
+    c
+}
+
+/// Waits until the mirror of drone1 has the map's version and hash.
+async fn synced(hub: &link::Hub, map: &SharedMap) {
+    let (version, hash) = {
+        let m = map.read().expect("map lock");
+        (m.version(), m.content_hash())
+    };
+    tokio::time::timeout(WAIT, async {
+        loop {
+            let got = hub.with_mirror("drone1", |m| (m.version(), m.map().content_hash()));
+            if got == Some((version, hash)) {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await
+    .unwrap_or_else(|_| {
+        panic!(
+            "mirror never reached version {version}: {:?}",
+            hub.robots()
+        )
+    });
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn map_streams_in_deltas_and_a_goto_reaches_the_robot() {
+    let s = setup();
+    let server = link::serve(
+        "127.0.0.1:0".parse().expect("addr"),
+        &s.creds,
+        ServerConfig::new(s.tokens.clone()),
+    )
+    .await
+    .expect("serve");
+    let map = shared_map();
+    let (up, mut commands) =
+        uplink::start(config(&s, server.addr), map.clone(), Arc::new(SystemClock::new()))
+            .expect("uplink");
+    for k in 0..6 {
+        grow(&map, k, 5, k as u32);
+        up.map_changed();
+        tokio::time::sleep(Duration::from_millis(30)).await;
+    }
+    synced(&server.hub, &map).await;
+    let m = server.hub.mirror_snapshot("drone1").expect("mirror");
+    assert!(m.hash_matches());
+    assert_eq!(m.map().block_count(), 30);
+    let stats = up.stats();
+    assert!(stats.deltas_sent >= 2, "{stats:?}");
+    assert_eq!(stats.snapshots_sent, 1, "{stats:?}");
+
+    let goto = GoTo {
+        command_id: 1,
+        target_m: Some(Vec3 {
+            x: 2.0,
+            y: -1.0,
+            z: 1.2,
+        }),
+        yaw_rad: Some(0.5),
+        speed_mps: 0.8,
+    };
+    server
+        .hub
+        .send("drone1", downlink::Body::GoTo(goto.clone()))
+        .expect("queued");
+    let got = tokio::time::timeout(WAIT, async {
+        loop {
+            if let Ok(c) = commands.try_recv() {
+                return c;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await
+    .expect("the GoTo arrives");
+    assert_eq!(got, downlink::Body::GoTo(goto));
+
+    up.stop().expect("uplink ended cleanly");
+    server.shutdown().await.expect("shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wrong_token_is_refused_and_a_wrong_fingerprint_refuses_the_server() {
+    let s = setup();
+    let server = link::serve(
+        "127.0.0.1:0".parse().expect("addr"),
+        &s.creds,
+        ServerConfig::new(s.tokens.clone()),
+    )
+    .await
+    .expect("serve");
+
+    let mut bad_token = config(&s, server.addr);
+    bad_token.token = "0".repeat(64);
+    let (up, _c) =
+        uplink::start(bad_token, shared_map(), Arc::new(SystemClock::new())).expect("uplink");
+    tokio::time::timeout(WAIT, async {
+        while !up.is_finished() {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await
+    .expect("the uplink gives up on a refusal");
+    match up.stop() {
+        Err(UplinkError::Refused { code, message }) => {
+            assert_eq!(code, "Unauthenticated");
+            assert!(message.contains("token is not valid"), "{message}");
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+
+    // Pinned to another server's certificate: the robot never opens a session.
+    let other = ServerCredentials::generate_localhost().expect("credentials");
+    let mut wrong_pin = config(&s, server.addr);
+    wrong_pin.fingerprint = parse_fingerprint(&other.fingerprint).expect("fingerprint");
+    let (up, _c) =
+        uplink::start(wrong_pin, shared_map(), Arc::new(SystemClock::new())).expect("uplink");
+    let err = tokio::time::timeout(WAIT, async {
+        loop {
+            if let Some(e) = up.stats().last_error {
+                return e;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await
+    .expect("a dial error");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let stats = up.stats();
+    assert_eq!(stats.sessions, 0, "{stats:?}");
+    assert!(server.hub.robots().is_empty());
+    assert!(
+        err.contains("fingerprint") || err.contains("certificate"),
+        "the error names the certificate: {err}"
+    );
+    up.stop().expect("stopped");
+    server.shutdown().await.expect("shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_byte_budget_bounds_the_uplink_and_the_flush_matches() {
+    #![allow(
+        clippy::disallowed_methods,
+        reason = "the test measures the uplink against wall time"
+    )]
+    const RATE: u64 = 100_000;
+    const BURST: u64 = 10_000;
+    let s = setup();
+    let server = link::serve(
+        "127.0.0.1:0".parse().expect("addr"),
+        &s.creds,
+        ServerConfig::new(s.tokens.clone()),
+    )
+    .await
+    .expect("serve");
+    let map = shared_map();
+    let mut c = config(&s, server.addr);
+    c.budget = Budget {
+        bytes_per_s: RATE,
+        burst_bytes: BURST,
+    };
+    let t0 = std::time::Instant::now();
+    let (up, _c) = uplink::start(c, map.clone(), Arc::new(SystemClock::new())).expect("uplink");
+    // Grow much faster than the budget: ~40 new blocks (≈ 80 kB of poorly compressible
+    // payload) every 100 ms for 1.5 s.
+    let mut worst = 0.0f64;
+    for k in 0..15 {
+        grow(&map, k, 40, 100 + k as u32);
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let received = server
+            .hub
+            .robots()
+            .first()
+            .map_or(0, |r| r.uplink_bytes) as f64;
+        let t = t0.elapsed().as_secs_f64();
+        let allowed = RATE as f64 * t + BURST as f64 + up.stats().largest_delta_bytes as f64;
+        worst = worst.max(received / allowed);
+        assert!(
+            received <= allowed,
+            "{received} bytes after {t:.2} s, budget allows {allowed}"
+        );
+    }
+    let during = up.stats();
+    assert!(
+        during.deltas_sent < 15,
+        "coalesced into fewer deltas than edits: {during:?}"
+    );
+    synced(&server.hub, &map).await;
+    let stats = up.stats();
+    let t = t0.elapsed().as_secs_f64();
+    assert!(
+        (stats.bytes_sent as f64) <= RATE as f64 * t + (BURST + stats.largest_delta_bytes) as f64,
+        "{stats:?} in {t:.2} s"
+    );
+    assert!(server.hub.mirror_snapshot("drone1").expect("mirror").hash_matches());
+    println!(
+        "budget {RATE} B/s: {} bytes in {t:.2} s ({:.0} B/s), {} deltas, largest {} B, peak use {:.2} of the bound",
+        stats.bytes_sent,
+        stats.bytes_sent as f64 / t,
+        stats.deltas_sent,
+        stats.largest_delta_bytes,
+        worst
+    );
+    up.stop().expect("stopped");
+    server.shutdown().await.expect("shutdown");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_restart_is_followed_by_reconnect_and_resync() {
+    let s = setup();
+    let server = link::serve(
+        "127.0.0.1:0".parse().expect("addr"),
+        &s.creds,
+        ServerConfig::new(s.tokens.clone()),
+    )
+    .await
+    .expect("serve");
+    let addr = server.addr;
+    let map = shared_map();
+    let (up, _c) =
+        uplink::start(config(&s, addr), map.clone(), Arc::new(SystemClock::new())).expect("uplink");
+    grow(&map, 0, 8, 1);
+    synced(&server.hub, &map).await;
+    tokio::time::timeout(WAIT, server.shutdown())
+        .await
+        .expect("the server stops with a robot connected")
+        .expect("shutdown");
+
+    // The map changes while the server is away.
+    grow(&map, 1, 8, 2);
+    grow(&map, 2, 8, 3);
+    let server = link::serve(addr, &s.creds, ServerConfig::new(s.tokens.clone()))
+        .await
+        .expect("serve again on the same port");
+    synced(&server.hub, &map).await;
+    let stats = up.stats();
+    assert_eq!(stats.sessions, 2, "{stats:?}");
+    assert!(stats.snapshots_sent >= 2, "{stats:?}");
+    assert!(server.hub.mirror_snapshot("drone1").expect("mirror").hash_matches());
+    up.stop().expect("stopped");
+    server.shutdown().await.expect("shutdown");
+}
