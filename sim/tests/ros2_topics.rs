@@ -35,7 +35,9 @@ fn ros2_clock_tf_servo_and_camera_topics() {
             "--duration-s",
             "60",
         ])
-        .args(["--ros-domain", &domain.to_string()])
+        // The domain from the environment, as ROS 2 tools take it (the other tests pass
+        // --ros-domain).
+        .env("ROS_DOMAIN_ID", domain.to_string())
         .stdout(Stdio::null())
         .spawn()
         .expect("starting gta-sim serve");
