@@ -352,7 +352,7 @@ fn episodes(
     out: Option<&Path>,
     gt: Option<&Path>,
 ) -> Result<()> {
-    use gta_sim::episode::generate::{EpisodeSpec, GenerateParams, generate_episodes};
+    use gta_sim::episode::generate::{self, GenerateParams, generate_episodes};
 
     let scene = generate_house(seed);
     let truth = GroundTruth::new(&scene);
@@ -371,10 +371,7 @@ fn episodes(
             scene.scene_id
         );
     }
-    let file = EpisodeFile {
-        episodes: specs.iter().map(EpisodeSpec::to_episode).collect(),
-        extra: std::collections::BTreeMap::new(),
-    };
+    let file = generate::to_file(&specs);
     match out {
         Some(path) => episode::save(path, &file).context("writing the episodes")?,
         None => write_stdout(
@@ -382,11 +379,7 @@ fn episodes(
         )?,
     }
     if let Some(path) = gt {
-        let gt: GroundTruthFile = specs
-            .iter()
-            .map(|e| (e.episode_id.to_string(), e.ground_truth()))
-            .collect();
-        episode::save(path, &gt).context("writing the gt file")?;
+        episode::save(path, &generate::gt_file(&specs)).context("writing the gt file")?;
     }
     Ok(())
 }

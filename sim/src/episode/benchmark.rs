@@ -10,6 +10,7 @@ use std::path::Path;
 
 use super::generate::{
     EPISODE_GENERATOR_VERSION, EpisodeSpec, GT_STEP_M, GenerateParams, Group, generate_episodes,
+    gt_file, to_file,
 };
 use super::{EpisodeFile, Error, GroundTruthFile};
 use crate::truth::{GroundTruth, Vehicle};
@@ -47,18 +48,12 @@ impl Benchmark {
 
     /// The episodes file.
     pub fn episode_file(&self) -> EpisodeFile {
-        EpisodeFile {
-            episodes: self.episodes.iter().map(EpisodeSpec::to_episode).collect(),
-            extra: std::collections::BTreeMap::new(),
-        }
+        to_file(&self.episodes)
     }
 
     /// The gt file.
     pub fn gt_file(&self) -> GroundTruthFile {
-        self.episodes
-            .iter()
-            .map(|e| (e.episode_id.to_string(), e.ground_truth()))
-            .collect()
+        gt_file(&self.episodes)
     }
 
     /// How many episodes of a group.

@@ -18,8 +18,8 @@ use serde_json::Value;
 
 use super::instruction::{self, NEAR_M, PathGeometry, Step, Target};
 use super::{
-    Episode, EpisodeId, Error, Goal, GroundTruthPath, Instruction, habitat_rotation_to_yaw,
-    habitat_to_world, world_to_habitat, yaw_to_habitat_rotation,
+    Episode, EpisodeFile, EpisodeId, Error, Goal, GroundTruthFile, GroundTruthPath, Instruction,
+    habitat_rotation_to_yaw, habitat_to_world, world_to_habitat, yaw_to_habitat_rotation,
 };
 use crate::rng::Rng;
 use crate::truth::{GroundTruth, NavGrid, Vehicle};
@@ -263,6 +263,30 @@ impl EpisodeSpec {
         );
         GroundTruthPath { locations, extra }
     }
+}
+
+/// An episode file of specs (R2R-CE layout).
+pub fn to_file(specs: &[EpisodeSpec]) -> EpisodeFile {
+    EpisodeFile {
+        episodes: specs.iter().map(EpisodeSpec::to_episode).collect(),
+        extra: std::collections::BTreeMap::new(),
+    }
+}
+
+/// The specs of every episode of a file (any R2R-CE / RxR-CE file; `info.gta` when present).
+pub fn from_file(file: &EpisodeFile) -> Result<Vec<EpisodeSpec>, Error> {
+    file.episodes
+        .iter()
+        .map(EpisodeSpec::from_episode)
+        .collect()
+}
+
+/// The `*_gt.json` file of specs: episode id → dense reference.
+pub fn gt_file(specs: &[EpisodeSpec]) -> GroundTruthFile {
+    specs
+        .iter()
+        .map(|e| (e.episode_id.to_string(), e.ground_truth()))
+        .collect()
 }
 
 /// A polyline resampled every `step_m` of arc length, the last point always included.
@@ -585,6 +609,29 @@ pub fn generate_episodes(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rxr_ce_files_with_string_ids_read_and_write_back() {
+        let file: EpisodeFile = serde_json::from_str(
+            r#"{"episodes": [{"episode_id": "rxr-7", "scene_id": "gta:seed:3",
+                "start_position": [1.0, 0.0, -2.0], "start_rotation": [0, 0, 0, 1],
+                "goals": [{"position": [2.0, 0.0, -2.0]}],
+                "instruction": {"instruction_text": "Go."}}]}"#,
+        )
+        .unwrap();
+        let specs = from_file(&file).unwrap();
+        assert_eq!(specs[0].episode_id, EpisodeId::Text("rxr-7".to_owned()));
+        assert_eq!(specs[0].goal_radius_m, SUCCESS_RADIUS_M);
+        assert!(specs[0].reference_path.is_empty() && specs[0].geodesic_distance_m.is_none());
+        let back = to_file(&specs);
+        let e = &back.episodes[0];
+        assert_eq!(e.start_position, file.episodes[0].start_position);
+        assert_eq!(e.goals[0].position, file.episodes[0].goals[0].position);
+        assert_eq!(e.instruction.instruction_text, "Go.");
+        // No numeric id, no trajectory_id; no distance or gta info, no info.
+        assert!(e.extra.is_empty());
+        assert_eq!(gt_file(&specs)["rxr-7"].locations, Vec::<[f64; 3]>::new());
+    }
 
     #[test]
     fn densify_keeps_the_ends_and_the_spacing() {
