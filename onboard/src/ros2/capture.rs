@@ -1,0 +1,772 @@
+//! The ROS 2 camera: colour + aligned depth + `CameraInfo` topics (best-effort `QoS`, realsense-ros
+//! names) paired by header stamp into owned [`CapturedFrame`]s.
+//!
+//! [`FramePairer`] is the logic (no DDS): it validates every message (encodings, sizes against
+//! the latest `CameraInfo`, stamps), pairs colour and depth whose stamps are within a tolerance,
+//! drops frames older than a limit when they arrive or older than the last one delivered, and
+//! queues the rest in a bounded queue that drops its oldest frame when full. Every drop is
+//! counted in [`CaptureStats`]; nothing panics on a bad message. [`Ros2Camera`] feeds it from
+//! the three subscriptions.
+
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use gta_proto::ros::msgs::{CameraInfo, Image};
+use gta_proto::ros::node::{Error as DdsError, sensor_qos, subscription};
+use gta_proto::wire::Timestamp;
+use nalgebra::Isometry3;
+use ros2_client::{Node, Subscription};
+
+use crate::mapping::{CameraIntrinsics, DepthFrame, DepthImage};
+
+/// Depth pixels as they came: `16UC1` millimetres or `32FC1` metres.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DepthData {
+    /// `16UC1`, millimetres; 0 = no measurement.
+    Millimetres(Vec<u16>),
+    /// `32FC1`, metres; non-finite or non-positive = no measurement.
+    Metres(Vec<f32>),
+}
+
+/// One colour + depth pair with the intrinsics it was taken with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CapturedFrame {
+    /// Capture time, from the depth message's header.
+    pub stamp: Timestamp,
+    /// The optical frame the images are in (`camera_color_optical_frame`).
+    pub frame_id: String,
+    /// From the latest `CameraInfo` (depth is aligned to colour, so one set for both).
+    pub intrinsics: CameraIntrinsics,
+    /// Row-major depth, `width · height` values.
+    pub depth: DepthData,
+    /// Row-major RGB8, `3 · width · height` bytes (`bgr8` is swapped on arrival).
+    pub color: Vec<u8>,
+}
+
+impl CapturedFrame {
+    /// The frame as the TSDF integrator takes it, at camera pose `world_from_camera`.
+    pub fn depth_frame(&self, world_from_camera: Isometry3<f64>) -> DepthFrame<'_> {
+        DepthFrame {
+            intrinsics: self.intrinsics,
+            world_from_camera,
+            depth: match &self.depth {
+                DepthData::Millimetres(d) => DepthImage::U16 {
+                    data: d,
+                    metres_per_unit: 0.001,
+                },
+                DepthData::Metres(d) => DepthImage::F32(d),
+            },
+            color: Some(&self.color),
+        }
+    }
+}
+
+/// Why a message or frame was dropped.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum Drop {
+    /// An image before the first valid `CameraInfo`.
+    #[error("no CameraInfo yet")]
+    NoCameraInfo,
+    /// A `CameraInfo` that cannot be used (zero size, non-positive focal length, …).
+    #[error("bad CameraInfo: {0}")]
+    BadInfo(String),
+    /// An image whose encoding, size or step does not fit.
+    #[error("bad image: {0}")]
+    BadImage(String),
+    /// Older than the age limit when it arrived.
+    #[error("frame {age_ms} ms old (limit {limit_ms} ms)")]
+    TooOld {
+        /// Age on arrival, ms.
+        age_ms: i64,
+        /// The limit, ms.
+        limit_ms: i64,
+    },
+    /// Not newer than the last frame delivered.
+    #[error("out of order: stamp {stamp_ns} ns not after {last_ns} ns")]
+    OutOfOrder {
+        /// The frame's stamp.
+        stamp_ns: i64,
+        /// The last delivered stamp.
+        last_ns: i64,
+    },
+}
+
+/// Counters of what the capture did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct CaptureStats {
+    /// Frames queued for the consumer.
+    pub delivered: u64,
+    /// Colour or depth images without a partner (superseded before one came).
+    pub unpaired: u64,
+    /// Images before a valid `CameraInfo`.
+    pub no_info: u64,
+    /// Invalid `CameraInfo` messages.
+    pub bad_info: u64,
+    /// Invalid images.
+    pub bad_image: u64,
+    /// Frames older than the age limit on arrival.
+    pub too_old: u64,
+    /// Frames not newer than the last one delivered.
+    pub out_of_order: u64,
+    /// Frames dropped from the full queue (oldest first).
+    pub queue_overflow: u64,
+}
+
+impl CaptureStats {
+    /// Every frame or message dropped, for whatever reason.
+    pub fn dropped(&self) -> u64 {
+        self.unpaired
+            + self.no_info
+            + self.bad_info
+            + self.bad_image
+            + self.too_old
+            + self.out_of_order
+            + self.queue_overflow
+    }
+}
+
+/// Limits of the pairing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CaptureParams {
+    /// A frame whose stamp is older than this when it is paired is dropped.
+    pub max_age: Duration,
+    /// Colour and depth stamps this close are one frame (0: exact).
+    pub pair_tolerance: Duration,
+    /// Frames held for the consumer; the oldest goes when full.
+    pub queue: usize,
+}
+
+impl Default for CaptureParams {
+    fn default() -> Self {
+        Self {
+            max_age: Duration::from_millis(500),
+            pair_tolerance: Duration::from_millis(5),
+            queue: 4,
+        }
+    }
+}
+
+/// A validated image waiting for its partner.
+#[derive(Debug)]
+struct Pending<T> {
+    stamp: i64,
+    frame_id: String,
+    data: T,
+}
+
+/// Pairs, validates and queues (see the module docs).
+#[derive(Debug)]
+pub struct FramePairer {
+    params: CaptureParams,
+    intrinsics: Option<CameraIntrinsics>,
+    color: VecDeque<Pending<Vec<u8>>>,
+    depth: VecDeque<Pending<DepthData>>,
+    last_delivered: Option<i64>,
+    queue: VecDeque<CapturedFrame>,
+    stats: CaptureStats,
+    last_drop: Option<Drop>,
+}
+
+/// Images of one stream kept while waiting for a partner.
+const PENDING: usize = 4;
+
+fn stamp_ns(img: &Image) -> i64 {
+    img.header.stamp.to_ns()
+}
+
+fn ms(d: Duration) -> i64 {
+    i64::try_from(d.as_millis()).unwrap_or(i64::MAX)
+}
+
+fn nanos(d: Duration) -> i64 {
+    i64::try_from(d.as_nanos()).unwrap_or(i64::MAX)
+}
+
+impl FramePairer {
+    /// An empty pairer.
+    pub fn new(params: CaptureParams) -> Self {
+        Self {
+            params,
+            intrinsics: None,
+            color: VecDeque::new(),
+            depth: VecDeque::new(),
+            last_delivered: None,
+            queue: VecDeque::new(),
+            stats: CaptureStats::default(),
+            last_drop: None,
+        }
+    }
+
+    /// The counters so far.
+    pub fn stats(&self) -> CaptureStats {
+        self.stats
+    }
+
+    /// The latest drop's reason (for the log and the health report).
+    pub fn last_drop(&self) -> Option<&Drop> {
+        self.last_drop.as_ref()
+    }
+
+    /// The intrinsics from the latest valid `CameraInfo`.
+    pub fn intrinsics(&self) -> Option<CameraIntrinsics> {
+        self.intrinsics
+    }
+
+    fn drop_with(&mut self, why: Drop) {
+        match why {
+            Drop::NoCameraInfo => self.stats.no_info += 1,
+            Drop::BadInfo(_) => self.stats.bad_info += 1,
+            Drop::BadImage(_) => self.stats.bad_image += 1,
+            Drop::TooOld { .. } => self.stats.too_old += 1,
+            Drop::OutOfOrder { .. } => self.stats.out_of_order += 1,
+        }
+        self.last_drop = Some(why);
+    }
+
+    /// A `CameraInfo`: its `k` gives the intrinsics of the frames that follow.
+    pub fn push_info(&mut self, info: &CameraInfo) {
+        match intrinsics_from_info(info) {
+            Ok(i) => self.intrinsics = Some(i),
+            Err(why) => self.drop_with(why),
+        }
+    }
+
+    /// A colour image (`rgb8` or `bgr8`) that arrived at `now`.
+    pub fn push_color(&mut self, img: Image, now: Timestamp) {
+        let Some(intr) = self.intrinsics else {
+            return self.drop_with(Drop::NoCameraInfo);
+        };
+        let stamp = stamp_ns(&img);
+        let frame_id = img.header.frame_id.clone();
+        match color_pixels(img, &intr) {
+            Ok(data) => {
+                self.color.push_back(Pending {
+                    stamp,
+                    frame_id,
+                    data,
+                });
+                if self.color.len() > PENDING {
+                    self.color.pop_front();
+                    self.stats.unpaired += 1;
+                }
+                self.pair(now);
+            }
+            Err(why) => self.drop_with(why),
+        }
+    }
+
+    /// A depth image (`16UC1` mm or `32FC1` m) that arrived at `now`.
+    pub fn push_depth(&mut self, img: &Image, now: Timestamp) {
+        let Some(intr) = self.intrinsics else {
+            return self.drop_with(Drop::NoCameraInfo);
+        };
+        let stamp = stamp_ns(img);
+        let frame_id = img.header.frame_id.clone();
+        match depth_pixels(img, &intr) {
+            Ok(data) => {
+                self.depth.push_back(Pending {
+                    stamp,
+                    frame_id,
+                    data,
+                });
+                if self.depth.len() > PENDING {
+                    self.depth.pop_front();
+                    self.stats.unpaired += 1;
+                }
+                self.pair(now);
+            }
+            Err(why) => self.drop_with(why),
+        }
+    }
+
+    /// Matches the pending depth images with colour images within the tolerance; images older
+    /// than a matched pair lost their chance and are counted unpaired.
+    fn pair(&mut self, now: Timestamp) {
+        let tol = nanos(self.params.pair_tolerance);
+        loop {
+            let found = self.depth.iter().enumerate().find_map(|(di, d)| {
+                self.color
+                    .iter()
+                    .position(|c| (c.stamp - d.stamp).abs() <= tol)
+                    .map(|ci| (di, ci))
+            });
+            let Some((di, ci)) = found else { return };
+            // Everything before the pair is superseded.
+            for _ in 0..di {
+                self.depth.pop_front();
+                self.stats.unpaired += 1;
+            }
+            for _ in 0..ci {
+                self.color.pop_front();
+                self.stats.unpaired += 1;
+            }
+            let (Some(d), Some(c)) = (self.depth.pop_front(), self.color.pop_front()) else {
+                return;
+            };
+            self.deliver(d, c.data, now);
+        }
+    }
+
+    fn deliver(&mut self, d: Pending<DepthData>, color: Vec<u8>, now: Timestamp) {
+        let Some(intrinsics) = self.intrinsics else {
+            return self.drop_with(Drop::NoCameraInfo);
+        };
+        let age = now.ns - d.stamp;
+        if age > nanos(self.params.max_age) {
+            return self.drop_with(Drop::TooOld {
+                age_ms: age / 1_000_000,
+                limit_ms: ms(self.params.max_age),
+            });
+        }
+        if let Some(last) = self.last_delivered
+            && d.stamp <= last
+        {
+            return self.drop_with(Drop::OutOfOrder {
+                stamp_ns: d.stamp,
+                last_ns: last,
+            });
+        }
+        self.last_delivered = Some(d.stamp);
+        self.queue.push_back(CapturedFrame {
+            stamp: Timestamp::from_ns(d.stamp),
+            frame_id: d.frame_id,
+            intrinsics,
+            depth: d.data,
+            color,
+        });
+        self.stats.delivered += 1;
+        while self.queue.len() > self.params.queue.max(1) {
+            self.queue.pop_front();
+            self.stats.queue_overflow += 1;
+        }
+    }
+
+    /// The oldest queued frame.
+    pub fn next_frame(&mut self) -> Option<CapturedFrame> {
+        self.queue.pop_front()
+    }
+
+    /// Frames waiting in the queue.
+    pub fn queued(&self) -> usize {
+        self.queue.len()
+    }
+}
+
+/// Pinhole intrinsics from a `CameraInfo` (`k = [fx 0 cx; 0 fy cy; 0 0 1]`).
+pub fn intrinsics_from_info(info: &CameraInfo) -> Result<CameraIntrinsics, Drop> {
+    let [fx, _, cx, _, fy, cy, ..] = info.k;
+    if info.width == 0 || info.height == 0 {
+        return Err(Drop::BadInfo(format!(
+            "size {}x{}",
+            info.width, info.height
+        )));
+    }
+    if !(fx.is_finite() && fy.is_finite() && fx > 0.0 && fy > 0.0) {
+        return Err(Drop::BadInfo(format!("focal length fx {fx}, fy {fy}")));
+    }
+    if !(cx.is_finite() && cy.is_finite()) {
+        return Err(Drop::BadInfo(format!("principal point ({cx}, {cy})")));
+    }
+    Ok(CameraIntrinsics {
+        width: info.width,
+        height: info.height,
+        fx,
+        fy,
+        cx,
+        cy,
+    })
+}
+
+/// Checks the size, step and endianness of an image with `bpp` bytes per pixel.
+fn check_layout(img: &Image, intr: &CameraIntrinsics, bpp: usize) -> Result<(), Drop> {
+    if img.width != intr.width || img.height != intr.height {
+        return Err(Drop::BadImage(format!(
+            "{} is {}x{}, CameraInfo says {}x{}",
+            img.encoding, img.width, img.height, intr.width, intr.height
+        )));
+    }
+    let row = intr.width as usize * bpp;
+    if (img.step as usize) < row {
+        return Err(Drop::BadImage(format!(
+            "{} step {} < {} bytes per row",
+            img.encoding, img.step, row
+        )));
+    }
+    let need = img.step as usize * (intr.height as usize - 1) + row;
+    if img.data.0.len() < need {
+        return Err(Drop::BadImage(format!(
+            "{} has {} bytes, needs {need}",
+            img.encoding,
+            img.data.0.len()
+        )));
+    }
+    if bpp > 1 && img.is_bigendian != 0 {
+        return Err(Drop::BadImage(format!("{} is big-endian", img.encoding)));
+    }
+    Ok(())
+}
+
+/// The rows of an image without their padding.
+fn rows(img: &Image, row: usize) -> impl Iterator<Item = &[u8]> {
+    img.data
+        .0
+        .chunks(img.step as usize)
+        .take(img.height as usize)
+        .map(move |r| &r[..row])
+}
+
+/// RGB8 pixels of a colour image.
+fn color_pixels(img: Image, intr: &CameraIntrinsics) -> Result<Vec<u8>, Drop> {
+    let bgr = match img.encoding.as_str() {
+        "rgb8" => false,
+        "bgr8" => true,
+        other => return Err(Drop::BadImage(format!("colour encoding {other:?}"))),
+    };
+    check_layout(&img, intr, 3)?;
+    let row = intr.width as usize * 3;
+    let mut out = if img.step as usize == row && !bgr {
+        let mut data = img.data.0;
+        data.truncate(row * intr.height as usize);
+        data
+    } else {
+        rows(&img, row).flatten().copied().collect()
+    };
+    if bgr {
+        for px in out.chunks_exact_mut(3) {
+            px.swap(0, 2);
+        }
+    }
+    Ok(out)
+}
+
+/// Depth values of a depth image.
+fn depth_pixels(img: &Image, intr: &CameraIntrinsics) -> Result<DepthData, Drop> {
+    match img.encoding.as_str() {
+        "16UC1" | "mono16" => {
+            check_layout(img, intr, 2)?;
+            let row = intr.width as usize * 2;
+            Ok(DepthData::Millimetres(
+                rows(img, row)
+                    .flat_map(|r| r.chunks_exact(2))
+                    .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                    .collect(),
+            ))
+        }
+        "32FC1" => {
+            check_layout(img, intr, 4)?;
+            let row = intr.width as usize * 4;
+            Ok(DepthData::Metres(
+                rows(img, row)
+                    .flat_map(|r| r.chunks_exact(4))
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect(),
+            ))
+        }
+        other => Err(Drop::BadImage(format!("depth encoding {other:?}"))),
+    }
+}
+
+/// Topic names of the camera.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CameraTopics {
+    /// `sensor_msgs/Image`, `rgb8` or `bgr8`.
+    pub color: String,
+    /// `sensor_msgs/Image`, `16UC1` (mm) or `32FC1` (m), aligned to colour.
+    pub depth: String,
+    /// `sensor_msgs/CameraInfo` of the colour camera.
+    pub info: String,
+}
+
+impl CameraTopics {
+    /// From the `[camera]` section.
+    pub fn from_config(c: &crate::config::Camera) -> Self {
+        Self {
+            color: c.color_topic.clone(),
+            depth: c.depth_topic.clone(),
+            info: c.info_topic.clone(),
+        }
+    }
+}
+
+/// The camera over ROS 2: three best-effort subscriptions feeding a [`FramePairer`].
+pub struct Ros2Camera {
+    color: Subscription<Image>,
+    depth: Subscription<Image>,
+    info: Subscription<CameraInfo>,
+    pairer: FramePairer,
+    decode_errors: u64,
+}
+
+impl std::fmt::Debug for Ros2Camera {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ros2Camera")
+            .field("pairer", &self.pairer)
+            .field("decode_errors", &self.decode_errors)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Ros2Camera {
+    /// Subscribes on `node`.
+    pub fn new(
+        node: &mut Node,
+        topics: &CameraTopics,
+        params: CaptureParams,
+    ) -> Result<Self, DdsError> {
+        let qos = sensor_qos();
+        Ok(Self {
+            color: subscription(node, &topics.color, ("sensor_msgs", "Image"), &qos)?,
+            depth: subscription(node, &topics.depth, ("sensor_msgs", "Image"), &qos)?,
+            info: subscription(node, &topics.info, ("sensor_msgs", "CameraInfo"), &qos)?,
+            pairer: FramePairer::new(params),
+            decode_errors: 0,
+        })
+    }
+
+    /// Takes every message that arrived (`now`: the arrival time, on the clock the stamps are
+    /// on); returns how many frames are queued.
+    pub fn poll(&mut self, now: Timestamp) -> usize {
+        loop {
+            match self.info.take() {
+                Ok(Some((m, _))) => self.pairer.push_info(&m),
+                Ok(None) => break,
+                Err(_) => self.decode_errors += 1,
+            }
+        }
+        // Depth first, then colour, one of each at a time, so pairs form in stamp order.
+        loop {
+            let mut any = false;
+            match self.depth.take() {
+                Ok(Some((m, _))) => {
+                    any = true;
+                    self.pairer.push_depth(&m, now);
+                }
+                Ok(None) => {}
+                Err(_) => {
+                    any = true;
+                    self.decode_errors += 1;
+                }
+            }
+            match self.color.take() {
+                Ok(Some((m, _))) => {
+                    any = true;
+                    self.pairer.push_color(m, now);
+                }
+                Ok(None) => {}
+                Err(_) => {
+                    any = true;
+                    self.decode_errors += 1;
+                }
+            }
+            if !any {
+                break;
+            }
+        }
+        self.pairer.queued()
+    }
+
+    /// The oldest queued frame.
+    pub fn next_frame(&mut self) -> Option<CapturedFrame> {
+        self.pairer.next_frame()
+    }
+
+    /// The counters (messages that failed to decode are counted as bad images).
+    pub fn stats(&self) -> CaptureStats {
+        let mut s = self.pairer.stats();
+        s.bad_image += self.decode_errors;
+        s
+    }
+
+    /// The latest drop's reason.
+    pub fn last_drop(&self) -> Option<&Drop> {
+        self.pairer.last_drop()
+    }
+
+    /// The intrinsics in use.
+    pub fn intrinsics(&self) -> Option<CameraIntrinsics> {
+        self.pairer.intrinsics()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use gta_proto::ros::msgs::{Bytes, Header};
+
+    use super::*;
+
+    const W: u32 = 4;
+    const H: u32 = 3;
+
+    fn info() -> CameraInfo {
+        CameraInfo {
+            header: Header::new(0, "cam"),
+            height: H,
+            width: W,
+            k: [2.0, 0.0, 1.5, 0.0, 2.0, 1.0, 0.0, 0.0, 1.0],
+            ..CameraInfo::default()
+        }
+    }
+
+    fn color(ms: i64) -> Image {
+        Image {
+            header: Header::new(ms * 1_000_000, "cam"),
+            height: H,
+            width: W,
+            encoding: "rgb8".into(),
+            is_bigendian: 0,
+            step: W * 3,
+            data: Bytes((0..W * H * 3).map(|i| i as u8).collect()),
+        }
+    }
+
+    fn depth(ms: i64) -> Image {
+        Image {
+            header: Header::new(ms * 1_000_000, "cam"),
+            height: H,
+            width: W,
+            encoding: "16UC1".into(),
+            is_bigendian: 0,
+            step: W * 2,
+            data: Bytes(
+                (0..W * H)
+                    .flat_map(|i| (1000 + i as u16).to_le_bytes())
+                    .collect(),
+            ),
+        }
+    }
+
+    fn at(ms: i64) -> Timestamp {
+        Timestamp::from_ns(ms * 1_000_000)
+    }
+
+    fn pairer() -> FramePairer {
+        let mut p = FramePairer::new(CaptureParams::default());
+        p.push_info(&info());
+        p
+    }
+
+    #[test]
+    fn colour_and_depth_with_the_same_stamp_make_one_frame_for_the_integrator() {
+        let mut p = pairer();
+        p.push_color(color(100), at(110));
+        assert_eq!(p.queued(), 0);
+        p.push_depth(&depth(100), at(110));
+        let f = p.next_frame().expect("a frame");
+        assert_eq!(f.stamp, at(100));
+        assert_eq!(f.intrinsics.fx, 2.0);
+        assert_eq!(f.intrinsics.cx, 1.5);
+        let DepthData::Millimetres(d) = &f.depth else {
+            panic!("16UC1 stays millimetres")
+        };
+        assert_eq!(d.len(), (W * H) as usize);
+        assert_eq!(d[5], 1005);
+        let df = f.depth_frame(Isometry3::identity());
+        assert_eq!(df.depth.len(), df.intrinsics.pixel_count());
+        assert_eq!(df.color.map(<[u8]>::len), Some((W * H * 3) as usize));
+        assert_eq!(p.stats().delivered, 1);
+        assert_eq!(p.stats().dropped(), 0);
+    }
+
+    #[test]
+    fn padded_rows_bgr_and_32fc1_are_unpacked() {
+        let mut p = pairer();
+        let mut c = color(50);
+        c.encoding = "bgr8".into();
+        c.step = W * 3 + 4;
+        c.data = Bytes(
+            (0..H)
+                .flat_map(|_| {
+                    (0..W)
+                        .flat_map(|_| [1u8, 2, 3])
+                        .chain([9, 9, 9, 9])
+                        .collect::<Vec<_>>()
+                })
+                .collect(),
+        );
+        let mut d = depth(50);
+        d.encoding = "32FC1".into();
+        d.step = W * 4;
+        d.data = Bytes((0..W * H).flat_map(|_| 1.25f32.to_le_bytes()).collect());
+        p.push_depth(&d, at(60));
+        p.push_color(c, at(60));
+        let f = p.next_frame().expect("a frame");
+        assert_eq!(&f.color[..6], &[3, 2, 1, 3, 2, 1]);
+        assert_eq!(f.color.len(), (W * H * 3) as usize);
+        assert_eq!(f.depth, DepthData::Metres(vec![1.25; (W * H) as usize]));
+    }
+
+    #[test]
+    fn bad_messages_are_counted_drops_not_panics() {
+        let mut p = FramePairer::new(CaptureParams::default());
+        p.push_depth(&depth(10), at(10));
+        assert_eq!(p.stats().no_info, 1);
+        let mut bad = info();
+        bad.k[0] = 0.0;
+        p.push_info(&bad);
+        assert_eq!(p.stats().bad_info, 1);
+        p.push_info(&info());
+        let mut wrong_size = depth(20);
+        wrong_size.width = W + 1;
+        p.push_depth(&wrong_size, at(20));
+        let mut short = color(20);
+        short.data.0.truncate(5);
+        p.push_color(short, at(20));
+        let mut enc = depth(20);
+        enc.encoding = "8UC1".into();
+        p.push_depth(&enc, at(20));
+        let mut be = depth(20);
+        be.is_bigendian = 1;
+        p.push_depth(&be, at(20));
+        assert_eq!(p.stats().bad_image, 4);
+        assert!(matches!(p.last_drop(), Some(Drop::BadImage(_))));
+        assert_eq!(p.queued(), 0);
+    }
+
+    #[test]
+    fn old_and_out_of_order_frames_are_dropped_and_counted() {
+        let mut p = pairer();
+        // 600 ms old on arrival (limit 500 ms).
+        p.push_depth(&depth(100), at(700));
+        p.push_color(color(100), at(700));
+        assert_eq!(p.stats().too_old, 1);
+        p.push_depth(&depth(800), at(810));
+        p.push_color(color(800), at(810));
+        assert_eq!(p.stats().delivered, 1);
+        // An older stamp after a delivered one.
+        p.push_depth(&depth(750), at(820));
+        p.push_color(color(750), at(820));
+        assert_eq!(p.stats().out_of_order, 1);
+        assert_eq!(p.queued(), 1);
+    }
+
+    #[test]
+    fn pairs_within_the_tolerance_and_drops_the_unpaired() {
+        let mut p = pairer();
+        p.push_color(color(100), at(100));
+        // 33 ms apart: no pair.
+        p.push_depth(&depth(133), at(133));
+        assert_eq!(p.queued(), 0);
+        // 3 ms apart (tolerance 5 ms): a pair; the older colour is superseded.
+        p.push_color(color(136), at(136));
+        assert_eq!(p.queued(), 1);
+        assert_eq!(p.stats().unpaired, 1);
+        assert_eq!(p.next_frame().map(|f| f.stamp), Some(at(133)));
+    }
+
+    #[test]
+    fn a_full_queue_drops_its_oldest_frame() {
+        let mut p = FramePairer::new(CaptureParams {
+            queue: 2,
+            ..CaptureParams::default()
+        });
+        p.push_info(&info());
+        for ms in [10, 20, 30] {
+            p.push_depth(&depth(ms), at(ms));
+            p.push_color(color(ms), at(ms));
+        }
+        assert_eq!(p.stats().queue_overflow, 1);
+        assert_eq!(p.next_frame().map(|f| f.stamp), Some(at(20)));
+        assert_eq!(p.next_frame().map(|f| f.stamp), Some(at(30)));
+        assert!(p.next_frame().is_none());
+    }
+}

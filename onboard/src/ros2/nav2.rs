@@ -1,0 +1,410 @@
+//! The rover's autopilot: Nav2's `NavigateToPose` action as a client (DESIGN §7), polled, no
+//! async runtime. One goal at a time: [`Nav2Client::send_goal`] sends it (a new goal preempts
+//! the current one, as Nav2 does), [`Nav2Client::poll`] tracks the answer, the feedback and the
+//! result, [`Nav2Client::cancel`] is the Stop. A Nav2 that never answers a goal is
+//! [`Nav2Error::NoServer`], an input for the safety supervisor's autopilot health.
+
+use std::time::Duration;
+
+use gta_proto::ros::msgs::{
+    Header, NavigateToPoseFeedback, NavigateToPoseGoal, NavigateToPoseResultHumble,
+    NavigateToPoseResultJazzy, Point, Pose, PoseStamped, Quaternion,
+};
+use gta_proto::ros::node::{
+    Error as DdsError, action_client_qos, dds, navigate_to_pose_type, ros_name,
+};
+use gta_proto::wire::{AckReason, Timestamp};
+use ros2_client::action::{ActionClient, GoalId, GoalStatusEnum};
+use ros2_client::{Node, RmwRequestId, ServiceMapping};
+
+use crate::config::{Nav2Distro, ServiceMapping as ConfigMapping};
+
+/// Errors of the Nav2 client.
+#[derive(Debug, thiserror::Error)]
+pub enum Nav2Error {
+    /// Making or using a DDS endpoint failed.
+    #[error(transparent)]
+    Dds(#[from] DdsError),
+    /// No action server answered the goal.
+    #[error(
+        "Nav2 did not answer the goal within {waited_ms} ms ({tries} tries): no action server?"
+    )]
+    NoServer {
+        /// How long we waited in all.
+        waited_ms: i64,
+        /// Requests sent.
+        tries: u32,
+    },
+    /// A goal with a non-finite coordinate.
+    #[error("goal ({x}, {y}, yaw {yaw}) is not finite")]
+    NotFinite {
+        /// x, m.
+        x: f64,
+        /// y, m.
+        y: f64,
+        /// Heading, rad.
+        yaw: f64,
+    },
+}
+
+/// How a goal that did not arrive ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Nav2Failure {
+    /// Nav2 refused the goal.
+    Rejected,
+    /// Nav2 gave up (planner or controller failure, goal occupied, preempted…).
+    Aborted,
+    /// Cancelled (our Stop).
+    Canceled,
+}
+
+/// The end of a goal.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Nav2Outcome {
+    /// Nav2 reports success.
+    Reached,
+    /// It did not get there.
+    Failed {
+        /// How.
+        failure: Nav2Failure,
+        /// Nav2's `error_code` (Jazzy; 0 in Humble, whose result carries none).
+        error_code: u16,
+        /// Nav2's `error_msg` (Jazzy), else a description.
+        reason: String,
+    },
+}
+
+impl Nav2Outcome {
+    /// Whether the goal was reached.
+    pub fn reached(&self) -> bool {
+        matches!(self, Self::Reached)
+    }
+
+    /// The reason a `CommandAck` for a refused goal carries (`Unspecified` when reached or
+    /// cancelled).
+    pub fn ack_reason(&self) -> AckReason {
+        match self {
+            Self::Reached
+            | Self::Failed {
+                failure: Nav2Failure::Canceled,
+                ..
+            } => AckReason::Unspecified,
+            Self::Failed { .. } => AckReason::Unreachable,
+        }
+    }
+}
+
+/// The latest feedback of the executing goal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Nav2Feedback {
+    /// The robot's position (x, y) and heading in the goal's frame.
+    pub current: [f64; 3],
+    /// Path length left, m.
+    pub distance_remaining: f64,
+    /// Since the goal started, s.
+    pub navigation_time_s: f64,
+    /// Recoveries so far.
+    pub recoveries: i16,
+}
+
+/// What [`Nav2Client::poll`] saw.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Nav2Event {
+    /// Nav2 accepted the goal.
+    Accepted,
+    /// New feedback.
+    Feedback(Nav2Feedback),
+    /// The goal ended.
+    Done(Nav2Outcome),
+}
+
+/// Timings of the client.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Nav2Params {
+    /// How long to wait for the goal's answer before resending.
+    pub answer_timeout: Duration,
+    /// Goal requests sent before giving up (a first request can be lost while the DDS
+    /// endpoints are still matching).
+    pub tries: u32,
+    /// The frame goals are in.
+    pub frame_id: &'static str,
+}
+
+impl Default for Nav2Params {
+    fn default() -> Self {
+        Self {
+            answer_timeout: Duration::from_secs(3),
+            tries: 3,
+            frame_id: "map",
+        }
+    }
+}
+
+type Client<R> = ActionClient<NavigateToPoseGoal, R, NavigateToPoseFeedback>;
+
+enum AnyClient {
+    Jazzy(Client<NavigateToPoseResultJazzy>),
+    Humble(Client<NavigateToPoseResultHumble>),
+}
+
+macro_rules! each {
+    ($self:expr, $c:ident => $body:expr) => {
+        match $self {
+            AnyClient::Jazzy($c) => $body,
+            AnyClient::Humble($c) => $body,
+        }
+    };
+}
+
+#[derive(Debug)]
+enum State {
+    Idle,
+    Sending {
+        goal: NavigateToPoseGoal,
+        req: RmwRequestId,
+        id: GoalId,
+        since: Timestamp,
+        first: Timestamp,
+        tries: u32,
+    },
+    Active {
+        id: GoalId,
+        result: RmwRequestId,
+        cancel: Option<RmwRequestId>,
+    },
+}
+
+/// The `NavigateToPose` client.
+pub struct Nav2Client {
+    client: AnyClient,
+    params: Nav2Params,
+    state: State,
+    feedback: Option<Nav2Feedback>,
+}
+
+impl std::fmt::Debug for Nav2Client {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Nav2Client")
+            .field("params", &self.params)
+            .field("state", &self.state)
+            .field("feedback", &self.feedback)
+            .finish_non_exhaustive()
+    }
+}
+
+/// ros2-client's mapping for the configured one.
+pub fn service_mapping(m: ConfigMapping) -> ServiceMapping {
+    match m {
+        ConfigMapping::Enhanced => ServiceMapping::Enhanced,
+        ConfigMapping::Cyclone => ServiceMapping::Cyclone,
+    }
+}
+
+fn feedback_of(f: &NavigateToPoseFeedback) -> Nav2Feedback {
+    let p = f.current_pose.pose;
+    Nav2Feedback {
+        current: [
+            p.position.x,
+            p.position.y,
+            p.orientation.yaw().unwrap_or(f64::NAN),
+        ],
+        distance_remaining: f64::from(f.distance_remaining),
+        navigation_time_s: f.navigation_time.to_s(),
+        recoveries: f.number_of_recoveries,
+    }
+}
+
+fn outcome(status: GoalStatusEnum, error_code: u16, error_msg: &str) -> Nav2Outcome {
+    let failure = match status {
+        GoalStatusEnum::Succeeded => return Nav2Outcome::Reached,
+        GoalStatusEnum::Canceled => Nav2Failure::Canceled,
+        _ => Nav2Failure::Aborted,
+    };
+    let reason = if error_msg.is_empty() {
+        format!("Nav2 goal ended {status:?} (error code {error_code})")
+    } else {
+        error_msg.to_owned()
+    };
+    Nav2Outcome::Failed {
+        failure,
+        error_code,
+        reason,
+    }
+}
+
+impl Nav2Client {
+    /// The client of `action_name` in `distro`'s result layout, with `mapping`'s DDS names.
+    pub fn new(
+        node: &mut Node,
+        action_name: &str,
+        distro: Nav2Distro,
+        mapping: ConfigMapping,
+        params: Nav2Params,
+    ) -> Result<Self, Nav2Error> {
+        let name = ros_name(action_name)?;
+        let ty = navigate_to_pose_type();
+        let mapping = service_mapping(mapping);
+        let client = match distro {
+            Nav2Distro::Jazzy => AnyClient::Jazzy(
+                node.create_action_client(mapping, &name, &ty, action_client_qos())
+                    .map_err(dds)?,
+            ),
+            Nav2Distro::Humble => AnyClient::Humble(
+                node.create_action_client(mapping, &name, &ty, action_client_qos())
+                    .map_err(dds)?,
+            ),
+        };
+        Ok(Self {
+            client,
+            params,
+            state: State::Idle,
+            feedback: None,
+        })
+    }
+
+    /// Whether a goal is being sent or executed.
+    pub fn is_active(&self) -> bool {
+        !matches!(self.state, State::Idle)
+    }
+
+    /// The latest feedback of the current goal.
+    pub fn feedback(&self) -> Option<&Nav2Feedback> {
+        self.feedback.as_ref()
+    }
+
+    /// Sends a goal: position `(x, y)` and heading `yaw` in the goal frame, at `now` (the
+    /// client's clock, for the answer timeout). A goal in flight is replaced (Nav2 aborts it).
+    pub fn send_goal(&mut self, x: f64, y: f64, yaw: f64, now: Timestamp) -> Result<(), Nav2Error> {
+        if !(x.is_finite() && y.is_finite() && yaw.is_finite()) {
+            return Err(Nav2Error::NotFinite { x, y, yaw });
+        }
+        let goal = NavigateToPoseGoal {
+            pose: PoseStamped {
+                header: Header::new(now.ns, self.params.frame_id),
+                pose: Pose {
+                    position: Point { x, y, z: 0.0 },
+                    orientation: Quaternion::from_yaw(yaw),
+                },
+            },
+            behavior_tree: String::new(),
+        };
+        let (req, id) = each!(&self.client, c => c.send_goal(goal.clone())).map_err(dds)?;
+        self.feedback = None;
+        self.state = State::Sending {
+            goal,
+            req,
+            id,
+            since: now,
+            first: now,
+            tries: 1,
+        };
+        Ok(())
+    }
+
+    /// Cancels the current goal (Stop); its `Canceled` result comes through [`Self::poll`].
+    /// Returns whether there was a goal to cancel.
+    pub fn cancel(&mut self) -> Result<bool, Nav2Error> {
+        match &mut self.state {
+            State::Idle => Ok(false),
+            State::Sending { id, .. } => {
+                // Not answered yet: cancel it by id (should Nav2 accept it after all) and stop
+                // waiting for it.
+                each!(&self.client, c => c.cancel_goal(*id)).map_err(dds)?;
+                self.state = State::Idle;
+                Ok(true)
+            }
+            State::Active { id, cancel, .. } => {
+                let req = each!(&self.client, c => c.cancel_goal(*id)).map_err(dds)?;
+                *cancel = Some(req);
+                Ok(true)
+            }
+        }
+    }
+
+    /// Tracks the current goal at `now`: its answer (resent after the timeout, then
+    /// [`Nav2Error::NoServer`]), feedback and result.
+    pub fn poll(&mut self, now: Timestamp) -> Result<Vec<Nav2Event>, Nav2Error> {
+        let mut events = Vec::new();
+        if let State::Sending {
+            goal,
+            req,
+            id,
+            since,
+            first,
+            tries,
+        } = &mut self.state
+        {
+            match each!(&self.client, c => c.receive_goal_response(*req)) {
+                Ok(Some(r)) if r.accepted => {
+                    let result = each!(&self.client, c => c.request_result(*id)).map_err(dds)?;
+                    self.state = State::Active {
+                        id: *id,
+                        result,
+                        cancel: None,
+                    };
+                    events.push(Nav2Event::Accepted);
+                }
+                Ok(Some(_)) => {
+                    self.state = State::Idle;
+                    events.push(Nav2Event::Done(Nav2Outcome::Failed {
+                        failure: Nav2Failure::Rejected,
+                        error_code: 0,
+                        reason: "Nav2 rejected the goal".to_owned(),
+                    }));
+                    return Ok(events);
+                }
+                Ok(None) | Err(_) => {
+                    let timeout =
+                        i64::try_from(self.params.answer_timeout.as_nanos()).unwrap_or(i64::MAX);
+                    if now.ns - since.ns > timeout {
+                        if *tries >= self.params.tries {
+                            let err = Nav2Error::NoServer {
+                                waited_ms: (now.ns - first.ns) / 1_000_000,
+                                tries: *tries,
+                            };
+                            self.state = State::Idle;
+                            return Err(err);
+                        }
+                        let (r, i) =
+                            each!(&self.client, c => c.send_goal(goal.clone())).map_err(dds)?;
+                        *req = r;
+                        *id = i;
+                        *since = now;
+                        *tries += 1;
+                    }
+                    return Ok(events);
+                }
+            }
+        }
+        if let State::Active { id, result, cancel } = &mut self.state {
+            let id = *id;
+            if let Some(c) = cancel
+                && let Ok(Some(_)) = each!(&self.client, cl => cl.receive_cancel_response(*c))
+            {
+                *cancel = None;
+            }
+            while let Ok(Some(f)) = each!(&self.client, c => c.receive_feedback(id)) {
+                let f = feedback_of(&f);
+                self.feedback = Some(f);
+                events.push(Nav2Event::Feedback(f));
+            }
+            let done = match &self.client {
+                AnyClient::Jazzy(c) => c
+                    .receive_result(*result)
+                    .ok()
+                    .flatten()
+                    .map(|(s, r)| outcome(s, r.error_code, &r.error_msg)),
+                AnyClient::Humble(c) => c
+                    .receive_result(*result)
+                    .ok()
+                    .flatten()
+                    .map(|(s, _)| outcome(s, 0, "")),
+            };
+            if let Some(o) = done {
+                self.state = State::Idle;
+                events.push(Nav2Event::Done(o));
+            }
+        }
+        Ok(events)
+    }
+}

@@ -1,0 +1,183 @@
+//! The robot's pose and servo angle from ROS 2: `nav_msgs/Odometry` on the odometry topic
+//! (`odom` → `base_link`) into the [`PoseBuffer`], `sensor_msgs/JointState` of the servo into the
+//! [`AngleBuffer`], optionally `/tf`'s `odom` → `base_link`. Samples carry the messages' stamps.
+//! The world frame is the odometry frame.
+
+use gta_proto::ros::msgs::{JointState, Odometry, Quaternion, TfMessage};
+use gta_proto::ros::node::{Error as DdsError, reliable_qos, subscription, topics};
+use gta_proto::wire::Timestamp;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use ros2_client::{Node, Subscription};
+
+use crate::pose::{AngleBuffer, PoseBuffer};
+
+/// Counters of the pose source.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct PoseStats {
+    /// Poses pushed into the buffer.
+    pub poses: u64,
+    /// Servo angles pushed.
+    pub angles: u64,
+    /// Messages refused: undecodable, a non-finite or zero quaternion, a stamp the buffer
+    /// refused (out of order), an empty joint state.
+    pub rejected: u64,
+}
+
+/// `world_from_body` from a ROS pose's parts; `None` for a zero or non-finite quaternion.
+pub fn isometry(p: [f64; 3], q: &Quaternion) -> Option<Isometry3<f64>> {
+    let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
+    if !n.is_finite() || n < 1e-9 || !p.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+    Some(Isometry3::from_parts(
+        Translation3::new(p[0], p[1], p[2]),
+        q,
+    ))
+}
+
+/// `world_from_body` of an odometry message.
+pub fn odom_pose(m: &Odometry) -> Option<Isometry3<f64>> {
+    let p = m.pose.pose.position;
+    isometry([p.x, p.y, p.z], &m.pose.pose.orientation)
+}
+
+/// Where poses and the servo angle come from.
+pub struct Ros2Pose {
+    odom: Subscription<Odometry>,
+    servo: Option<(Subscription<JointState>, String)>,
+    tf: Option<Subscription<TfMessage>>,
+    stats: PoseStats,
+}
+
+impl std::fmt::Debug for Ros2Pose {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ros2Pose")
+            .field("stats", &self.stats)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Ros2Pose {
+    /// Subscribes to `odom_topic`; with `servo_joint`, to `/servo/state` for that joint's angle
+    /// (an empty name takes the first joint); with `use_tf`, also to `/tf` (`odom` → `base_link`
+    /// transforms are used when no odometry arrives).
+    pub fn new(
+        node: &mut Node,
+        odom_topic: &str,
+        servo_joint: Option<&str>,
+        use_tf: bool,
+    ) -> Result<Self, DdsError> {
+        let qos = reliable_qos(10);
+        let odom = subscription(node, odom_topic, ("nav_msgs", "Odometry"), &qos)?;
+        let servo = match servo_joint {
+            Some(j) => Some((
+                subscription(
+                    node,
+                    topics::SERVO_STATE,
+                    ("sensor_msgs", "JointState"),
+                    &qos,
+                )?,
+                j.to_owned(),
+            )),
+            None => None,
+        };
+        let tf = if use_tf {
+            Some(subscription(
+                node,
+                topics::TF,
+                ("tf2_msgs", "TFMessage"),
+                &reliable_qos(100),
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            odom,
+            servo,
+            tf,
+            stats: PoseStats::default(),
+        })
+    }
+
+    /// The counters so far.
+    pub fn stats(&self) -> PoseStats {
+        self.stats
+    }
+
+    /// Moves every message that arrived into the buffers; returns the newest odometry message
+    /// (for its twist).
+    pub fn poll(
+        &mut self,
+        poses: &mut PoseBuffer,
+        mut angles: Option<&mut AngleBuffer>,
+    ) -> Option<Odometry> {
+        let mut newest = None;
+        loop {
+            match self.odom.take() {
+                Ok(Some((m, _))) => {
+                    let stamp = Timestamp::from_ns(m.header.stamp.to_ns());
+                    match odom_pose(&m) {
+                        Some(pose) if poses.push(stamp, pose).is_ok() => self.stats.poses += 1,
+                        _ => self.stats.rejected += 1,
+                    }
+                    newest = Some(m);
+                }
+                Ok(None) => break,
+                Err(_) => self.stats.rejected += 1,
+            }
+        }
+        if let Some(tf) = &self.tf {
+            loop {
+                match tf.take() {
+                    Ok(Some((m, _))) => {
+                        if newest.is_some() {
+                            continue;
+                        }
+                        for t in m.transforms.iter().filter(|t| {
+                            t.header.frame_id == "odom" && t.child_frame_id == "base_link"
+                        }) {
+                            let p = t.transform.translation;
+                            let stamp = Timestamp::from_ns(t.header.stamp.to_ns());
+                            match isometry([p.x, p.y, p.z], &t.transform.rotation) {
+                                Some(pose) if poses.push(stamp, pose).is_ok() => {
+                                    self.stats.poses += 1;
+                                }
+                                _ => self.stats.rejected += 1,
+                            }
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(_) => self.stats.rejected += 1,
+                }
+            }
+        }
+        if let Some((servo, joint)) = &self.servo {
+            loop {
+                match servo.take() {
+                    Ok(Some((m, _))) => {
+                        let i = if joint.is_empty() {
+                            Some(0)
+                        } else {
+                            m.name.iter().position(|n| n == joint)
+                        };
+                        let angle = i.and_then(|i| m.position.get(i)).copied();
+                        let stamp = Timestamp::from_ns(m.header.stamp.to_ns());
+                        let Some(buf) = angles.as_deref_mut() else {
+                            continue;
+                        };
+                        match angle {
+                            Some(a) if a.is_finite() && buf.push(stamp, a).is_ok() => {
+                                self.stats.angles += 1;
+                            }
+                            _ => self.stats.rejected += 1,
+                        }
+                    }
+                    Ok(None) => break,
+                    Err(_) => self.stats.rejected += 1,
+                }
+            }
+        }
+        newest
+    }
+}
