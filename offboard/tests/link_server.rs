@@ -1,6 +1,6 @@
 //! The Link server over real TLS on 127.0.0.1, with generated credentials, driven by a robot
 //! scripted by hand on tonic's own client (each message chosen by the test): refusals,
-//! Welcome + Resync at session start, MapAck flow control, a version gap repaired by a
+//! Welcome + Resync at session start, `MapAck` flow control, a version gap repaired by a
 //! snapshot, several robots with their own mirrors, and commands reaching the right robot.
 
 use std::time::Duration;
@@ -156,7 +156,10 @@ async fn refuses_a_wrong_token_and_a_wrong_version_with_clear_statuses() {
     };
     assert_eq!(bad.code(), tonic::Code::Unauthenticated, "{bad:?}");
     assert!(bad.message().contains("token is not valid"), "{bad:?}");
-    assert!(!bad.message().contains("not-the-token"), "the token leaked: {bad:?}");
+    assert!(
+        !bad.message().contains("not-the-token"),
+        "the token leaked: {bad:?}"
+    );
 
     let Err(other) = open(addr, &creds.cert_pem, hello("r9", &t1, 1)).await else {
         panic!("r1's token opened r9")
@@ -219,8 +222,11 @@ async fn mirror_follows_deltas_and_a_gap_is_repaired_by_a_snapshot() {
     // Snapshot, then two deltas, each acknowledged.
     let mut map = VoxelMap::new(params());
     grow(&mut map, 0, 3, 1);
-    r.send(uplink::Body::MapDelta(to_msg(&map.snapshot().expect("snap"), 1)))
-        .await;
+    r.send(uplink::Body::MapDelta(to_msg(
+        &map.snapshot().expect("snap"),
+        1,
+    )))
+    .await;
     let downlink::Body::MapAck(a) = r.recv().await else {
         panic!("MapAck")
     };
@@ -258,9 +264,15 @@ async fn mirror_follows_deltas_and_a_gap_is_repaired_by_a_snapshot() {
     assert_eq!(rs.reason(), ResyncReason::VersionGap, "{rs:?}");
     assert!(matches!(r.recv().await, downlink::Body::MapAck(a) if a.acked_delta_seq == 4));
     // Incremental deltas are dropped (and acked) until the snapshot.
-    assert!(hub.with_mirror("r1", link::Mirror::awaiting_snapshot).expect("r1"));
-    r.send(uplink::Body::MapDelta(to_msg(&map.snapshot().expect("snap"), 5)))
-        .await;
+    assert!(
+        hub.with_mirror("r1", link::Mirror::awaiting_snapshot)
+            .expect("r1")
+    );
+    r.send(uplink::Body::MapDelta(to_msg(
+        &map.snapshot().expect("snap"),
+        5,
+    )))
+    .await;
     let downlink::Body::MapAck(a) = r.recv().await else {
         panic!("MapAck")
     };
@@ -286,10 +298,12 @@ async fn mirror_follows_deltas_and_a_gap_is_repaired_by_a_snapshot() {
         yaw_rad: None,
         speed_mps: 0.5,
     };
-    hub.send("r2", downlink::Body::GoTo(goto.clone()))
-        .expect("queued");
+    hub.send("r2", downlink::Body::GoTo(goto)).expect("queued");
     assert_eq!(r2.recv().await, downlink::Body::GoTo(goto));
-    assert!(hub.send("r3", downlink::Body::Hold(wire::Hold { command_id: 1 })).is_err());
+    assert!(
+        hub.send("r3", downlink::Body::Hold(wire::Hold { command_id: 1 }))
+            .is_err()
+    );
     let robots = hub.robots();
     assert_eq!(robots.len(), 2);
     assert_eq!(robots[0].map_version, map.version());
@@ -313,7 +327,10 @@ async fn mirror_follows_deltas_and_a_gap_is_repaired_by_a_snapshot() {
     .await;
     let mut saw = (false, false);
     while saw != (true, true) {
-        match tokio::time::timeout(STEP, events.recv()).await.expect("event in time") {
+        match tokio::time::timeout(STEP, events.recv())
+            .await
+            .expect("event in time")
+        {
             Ok(link::Event::Keyframe { robot_id, .. }) if robot_id == "r1" => saw.0 = true,
             Ok(link::Event::CommandAck { robot_id, ack }) if robot_id == "r1" => {
                 assert_eq!(ack.command_id, 3);
@@ -336,7 +353,10 @@ async fn mirror_follows_deltas_and_a_gap_is_repaired_by_a_snapshot() {
     })
     .await
     .expect("r1 disconnected");
-    assert!(hub.send("r1", downlink::Body::Hold(wire::Hold { command_id: 2 })).is_err());
+    assert!(
+        hub.send("r1", downlink::Body::Hold(wire::Hold { command_id: 2 }))
+            .is_err()
+    );
     drop(r2);
     server.shutdown().await.expect("shutdown");
 }

@@ -1,6 +1,6 @@
 //! The robot's uplink (gta-onboard) against the Link server (gta-offboard) over real TLS on
 //! 127.0.0.1 with generated credentials: the map streamed in deltas ends with equal content
-//! hashes, a GoTo reaches the robot's command channel, a wrong token is refused, a wrong pinned
+//! hashes, a `GoTo` reaches the robot's command channel, a wrong token is refused, a wrong pinned
 //! fingerprint makes the robot refuse the server, the byte budget bounds the uplink, and a
 //! server restart is followed by a reconnect and a resync.
 
@@ -111,12 +111,7 @@ async fn synced(hub: &link::Hub, map: &SharedMap) {
         }
     })
     .await
-    .unwrap_or_else(|_| {
-        panic!(
-            "mirror never reached version {version}: {:?}",
-            hub.robots()
-        )
-    });
+    .unwrap_or_else(|_| panic!("mirror never reached version {version}: {:?}", hub.robots()));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -130,9 +125,12 @@ async fn map_streams_in_deltas_and_a_goto_reaches_the_robot() {
     .await
     .expect("serve");
     let map = shared_map();
-    let (up, mut commands) =
-        uplink::start(config(&s, server.addr), map.clone(), Arc::new(SystemClock::new()))
-            .expect("uplink");
+    let (up, mut commands) = uplink::start(
+        config(&s, server.addr),
+        map.clone(),
+        Arc::new(SystemClock::new()),
+    )
+    .expect("uplink");
     for k in 0..6 {
         grow(&map, k, 5, k as u32);
         up.map_changed();
@@ -158,7 +156,7 @@ async fn map_streams_in_deltas_and_a_goto_reaches_the_robot() {
     };
     server
         .hub
-        .send("drone1", downlink::Body::GoTo(goto.clone()))
+        .send("drone1", downlink::Body::GoTo(goto))
         .expect("queued");
     let got = tokio::time::timeout(WAIT, async {
         loop {
@@ -264,11 +262,7 @@ async fn the_byte_budget_bounds_the_uplink_and_the_flush_matches() {
     for k in 0..15 {
         grow(&map, k, 40, 100 + k as u32);
         tokio::time::sleep(Duration::from_millis(100)).await;
-        let received = server
-            .hub
-            .robots()
-            .first()
-            .map_or(0, |r| r.uplink_bytes) as f64;
+        let received = server.hub.robots().first().map_or(0, |r| r.uplink_bytes) as f64;
         let t = t0.elapsed().as_secs_f64();
         let allowed = RATE as f64 * t + BURST as f64 + up.stats().largest_delta_bytes as f64;
         worst = worst.max(received / allowed);
@@ -289,7 +283,13 @@ async fn the_byte_budget_bounds_the_uplink_and_the_flush_matches() {
         (stats.bytes_sent as f64) <= RATE as f64 * t + (BURST + stats.largest_delta_bytes) as f64,
         "{stats:?} in {t:.2} s"
     );
-    assert!(server.hub.mirror_snapshot("drone1").expect("mirror").hash_matches());
+    assert!(
+        server
+            .hub
+            .mirror_snapshot("drone1")
+            .expect("mirror")
+            .hash_matches()
+    );
     println!(
         "budget {RATE} B/s: {} bytes in {t:.2} s ({:.0} B/s), {} deltas, largest {} B, peak use {:.2} of the bound",
         stats.bytes_sent,
@@ -333,7 +333,13 @@ async fn a_server_restart_is_followed_by_reconnect_and_resync() {
     let stats = up.stats();
     assert_eq!(stats.sessions, 2, "{stats:?}");
     assert!(stats.snapshots_sent >= 2, "{stats:?}");
-    assert!(server.hub.mirror_snapshot("drone1").expect("mirror").hash_matches());
+    assert!(
+        server
+            .hub
+            .mirror_snapshot("drone1")
+            .expect("mirror")
+            .hash_matches()
+    );
     up.stop().expect("stopped");
     server.shutdown().await.expect("shutdown");
 }

@@ -282,7 +282,10 @@ mod tests {
         let c = ServerCredentials::generate_localhost().expect("generate");
         c.write_to(&dir).expect("write");
         for name in ["server.crt", "server.key"] {
-            let mode = std::fs::metadata(dir.join(name)).expect("meta").permissions().mode();
+            let mode = std::fs::metadata(dir.join(name))
+                .expect("meta")
+                .permissions()
+                .mode();
             assert_eq!(mode & 0o777, 0o600, "{name}");
         }
         let back = ServerCredentials::read_from(&dir).expect("read");

@@ -26,8 +26,7 @@ use std::time::Duration;
 
 use gta_proto::wire::link_server::{Link, LinkServer};
 use gta_proto::wire::{
-    self, Downlink, MapAck, Resync, ResyncReason, Timestamp, Uplink, VehicleKind, downlink,
-    uplink,
+    self, Downlink, MapAck, Resync, ResyncReason, Timestamp, Uplink, VehicleKind, downlink, uplink,
 };
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_stream::Stream;
@@ -342,9 +341,8 @@ impl Hub {
                 hello.robot_id
             )));
         }
-        wire::check_hello(&hello).map_err(|e| {
-            Status::failed_precondition(format!("robot {:?}: {e}", hello.robot_id))
-        })?;
+        wire::check_hello(&hello)
+            .map_err(|e| Status::failed_precondition(format!("robot {:?}: {e}", hello.robot_id)))?;
         if hello.vehicle_kind() == VehicleKind::Unspecified {
             return Err(Status::invalid_argument(format!(
                 "robot {:?}: vehicle_kind is not set",
@@ -380,19 +378,18 @@ impl Hub {
             }
             {
                 let mut m = lock(&slot.mirror);
-                if m.hello().map_params != hello.map_params {
+                if m.hello().map_params == hello.map_params {
+                    m.reconnected(hello);
+                } else {
                     *m = Mirror::new(hello, self.inner.config.mirror_limits)
                         .map_err(|e| Status::invalid_argument(e.to_string()))?;
-                } else {
-                    m.reconnected(hello);
                 }
             }
             slot.session = Some((id, tx));
             return Ok((id, slot.mirror.clone()));
         }
-        let mirror = Mirror::new(hello, self.inner.config.mirror_limits).map_err(|e| {
-            Status::invalid_argument(format!("robot {:?}: {e}", hello.robot_id))
-        })?;
+        let mirror = Mirror::new(hello, self.inner.config.mirror_limits)
+            .map_err(|e| Status::invalid_argument(format!("robot {:?}: {e}", hello.robot_id)))?;
         let mirror = Arc::new(Mutex::new(mirror));
         robots.insert(
             hello.robot_id.clone(),

@@ -142,7 +142,11 @@ fn hex(bytes: &[u8]) -> String {
 /// Parses a SHA-256 fingerprint: 64 hex digits, optionally separated by `:`.
 pub fn parse_fingerprint(text: &str) -> Result<[u8; 32], UplinkError> {
     let digits: Vec<u8> = text.bytes().filter(|&c| c != b':').collect();
-    let bad = || UplinkError::Config(format!("{text:?} is not a SHA-256 fingerprint (64 hex digits)"));
+    let bad = || {
+        UplinkError::Config(format!(
+            "{text:?} is not a SHA-256 fingerprint (64 hex digits)"
+        ))
+    };
     if digits.len() != 64 {
         return Err(bad());
     }
@@ -350,7 +354,9 @@ impl UplinkHandle {
 
     /// The uplink has ended (refused, or stopped).
     pub fn is_finished(&self) -> bool {
-        self.thread.as_ref().is_none_or(std::thread::JoinHandle::is_finished)
+        self.thread
+            .as_ref()
+            .is_none_or(std::thread::JoinHandle::is_finished)
     }
 
     /// Stops the uplink and waits for its thread; the error that ended it, if any.
@@ -536,7 +542,10 @@ fn refused(status: &tonic::Status) -> Option<UplinkError> {
     use tonic::Code;
     matches!(
         status.code(),
-        Code::Unauthenticated | Code::FailedPrecondition | Code::InvalidArgument | Code::PermissionDenied
+        Code::Unauthenticated
+            | Code::FailedPrecondition
+            | Code::InvalidArgument
+            | Code::PermissionDenied
     )
     .then(|| UplinkError::Refused {
         code: format!("{:?}", status.code()),
@@ -608,11 +617,16 @@ impl Runner {
     async fn session(&mut self, bucket: &mut Bucket) -> (End, bool) {
         let endpoint = match Endpoint::from_shared(format!("https://{}", self.config.address)) {
             Ok(e) => e,
-            Err(e) => return (End::Refused(UplinkError::Config(format!("server address: {e}"))), false),
+            Err(e) => {
+                return (
+                    End::Refused(UplinkError::Config(format!("server address: {e}"))),
+                    false,
+                );
+            }
         };
         #[allow(
             deprecated,
-            reason = "ring is our provider (never aws-lc-rs); only its signature algorithms are used"
+            reason = "ring is our provider (never aws-lc-rs); only its signature algorithms"
         )]
         let algs = rustls::crypto::ring::default_provider().signature_verification_algorithms;
         let verifier = Arc::new(PinnedCert {
@@ -625,12 +639,20 @@ impl Runner {
             .tls_config_with_verifier(tls, verifier)
         {
             Ok(e) => e,
-            Err(e) => return (End::Refused(UplinkError::Config(format!("TLS: {e}"))), false),
+            Err(e) => {
+                return (
+                    End::Refused(UplinkError::Config(format!("TLS: {e}"))),
+                    false,
+                );
+            }
         };
         let channel = tokio::select! {
             c = endpoint.connect() => match c {
                 Ok(c) => c,
-                Err(e) => return (End::Lost(format!("connecting to {}: {}", self.config.address, error_chain(&e))), false),
+                Err(e) => {
+                    let why = format!("connecting to {}: {}", self.config.address, error_chain(&e));
+                    return (End::Lost(why), false);
+                }
             },
             _ = self.stop.changed() => return (End::Stopped, false),
         };
@@ -642,6 +664,9 @@ impl Runner {
         let mut hello = self.config.hello.clone();
         hello.auth_token.clone_from(&self.config.token);
         let hello = self.uplink(&mut msg_seq, uplink::Body::Hello(hello));
+        bucket.refill(self.clock.now());
+        bucket.spend(hello.encoded_len());
+        lock(&self.shared.stats).bytes_sent += hello.encoded_len() as u64;
         if tx.send(hello).await.is_err() {
             return (End::Lost("the uplink stream closed".into()), false);
         }
@@ -654,7 +679,14 @@ impl Runner {
             Err(status) => {
                 return match refused(&status) {
                     Some(e) => (End::Refused(e), false),
-                    None => (End::Lost(format!("session refused: {:?}: {}", status.code(), status.message())), false),
+                    None => (
+                        End::Lost(format!(
+                            "session refused: {:?}: {}",
+                            status.code(),
+                            status.message()
+                        )),
+                        false,
+                    ),
                 };
             }
         };
@@ -673,11 +705,19 @@ impl Runner {
                     );
                 }
             }
-            Ok(_) => return (End::Lost("the server's first message is not a Welcome".into()), false),
+            Ok(_) => {
+                return (
+                    End::Lost("the server's first message is not a Welcome".into()),
+                    false,
+                );
+            }
             Err(status) => {
                 return match refused(&status) {
                     Some(e) => (End::Refused(e), false),
-                    None => (End::Lost(format!("{:?}: {}", status.code(), status.message())), false),
+                    None => (
+                        End::Lost(format!("{:?}: {}", status.code(), status.message())),
+                        false,
+                    ),
                 };
             }
         }
@@ -700,7 +740,10 @@ impl Runner {
                 m = inbound.message() => match m {
                     Ok(Some(d)) => self.on_downlink(d, &mut link, bucket, &mut msg_seq, &tx).await,
                     Ok(None) => return (End::Lost("the server closed the session".into()), true),
-                    Err(status) => return (End::Lost(format!("{:?}: {}", status.code(), status.message())), true),
+                    Err(status) => {
+                        let why = format!("{:?}: {}", status.code(), status.message());
+                        return (End::Lost(why), true);
+                    }
                 },
                 _ = tick.tick() => {}
                 () = shared.wake.notified() => {}
@@ -808,8 +851,8 @@ impl Runner {
             }
             let body = {
                 let mut q = lock(&self.shared.queues);
-                let state_due = last_state
-                    .is_none_or(|t| duration_between(t, now) >= self.config.state_period);
+                let state_due =
+                    last_state.is_none_or(|t| duration_between(t, now) >= self.config.state_period);
                 if let Some(a) = q.acks.pop_front() {
                     Some(uplink::Body::CommandAck(a))
                 } else if let Some(a) = q.alerts.pop_front() {
@@ -817,10 +860,8 @@ impl Runner {
                 } else if state_due && q.state.is_some() {
                     *last_state = Some(now);
                     q.state.take().map(uplink::Body::State)
-                } else if let Some(g) = q.topo.take() {
-                    Some(uplink::Body::TopoGraph(g))
                 } else {
-                    None
+                    q.topo.take().map(uplink::Body::TopoGraph)
                 }
             };
             let body = match body {
