@@ -323,7 +323,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
                     && s0 < 0.0
                     && s >= 0.0
                 {
-                    let zc = (z0 + z) / 2.0;
+                    let zc = f64::midpoint(z0, z);
                     assert!(
                         zc.abs() < 0.08,
                         "floor surface at z = {zc} at {ahead} m ahead"
