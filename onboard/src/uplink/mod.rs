@@ -907,3 +907,78 @@ fn error_chain(e: &dyn std::error::Error) -> String {
     }
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fingerprints_parse_with_or_without_colons() {
+        let hex64 = "00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff";
+        let a = parse_fingerprint(hex64).expect("plain");
+        assert_eq!(a[1], 0x11);
+        assert_eq!(a[31], 0xff);
+        let colons: Vec<String> = a.iter().map(|b| format!("{b:02X}")).collect();
+        assert_eq!(parse_fingerprint(&colons.join(":")).expect("colons"), a);
+        assert!(parse_fingerprint(&hex64[..62]).is_err());
+        assert!(parse_fingerprint(&hex64.replace('0', "g")).is_err());
+    }
+
+    #[test]
+    fn the_bucket_lets_one_message_into_debt_then_waits_for_the_rate() {
+        let t0 = Timestamp::from_ns(0);
+        let mut b = Bucket::new(
+            Budget {
+                bytes_per_s: 1000,
+                burst_bytes: 100,
+            },
+            t0,
+        );
+        assert!(b.open());
+        b.spend(600); // one large message: tokens 100 → −500
+        assert!(!b.open());
+        b.refill(Timestamp::from_ns(400_000_000)); // +400
+        assert!(!b.open());
+        b.refill(Timestamp::from_ns(500_000_000)); // +100 → 0
+        assert!(b.open());
+        // A long quiet time refills to the burst only.
+        b.refill(Timestamp::from_ns(60_000_000_000));
+        b.spend(100);
+        assert!(b.open());
+        b.spend(1);
+        assert!(!b.open());
+        // No limit.
+        let mut free = Bucket::new(Budget::default(), t0);
+        free.rate = 0;
+        free.spend(1 << 30);
+        assert!(free.open());
+    }
+
+    #[test]
+    fn queues_drop_the_oldest() {
+        let mut q = VecDeque::new();
+        assert!(!push_bounded(&mut q, 2, 1));
+        assert!(!push_bounded(&mut q, 2, 2));
+        assert!(push_bounded(&mut q, 2, 3));
+        assert_eq!(q, [2, 3]);
+    }
+
+    #[test]
+    fn server_config_needs_a_pin_and_a_token() {
+        let server = crate::config::Server {
+            token_env: "GTA_UPLINK_TEST_TOKEN_UNSET".into(),
+            ..crate::config::Server::default()
+        };
+        let err = UplinkConfig::from_server_config(&server, Hello::default()).unwrap_err();
+        assert!(err.to_string().contains("pin the server"), "{err}");
+        let server = crate::config::Server {
+            fingerprint: Some("ab".repeat(32)),
+            ..server
+        };
+        let err = UplinkConfig::from_server_config(&server, Hello::default()).unwrap_err();
+        assert!(
+            err.to_string().contains("GTA_UPLINK_TEST_TOKEN_UNSET"),
+            "{err}"
+        );
+    }
+}
