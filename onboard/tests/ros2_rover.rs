@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use gta_onboard::config::{Nav2Distro, ServiceMapping};
 use gta_onboard::hal::{Clock, SystemClock};
 use gta_onboard::mapping::{IntegratorConfig, TsdfIntegrator};
-use gta_onboard::pose::{BufferParams, PoseBuffer};
+use gta_onboard::pose::{AngleBuffer, BufferParams, PoseBuffer};
 use gta_onboard::ros2::capture::{CameraTopics, CaptureParams};
 use gta_onboard::ros2::nav2::Nav2Failure;
 use gta_onboard::ros2::odom::isometry;
@@ -252,7 +252,8 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
         info: topics::CAMERA_INFO.into(),
     };
     let mut camera = Ros2Camera::new(&mut n, &topics, CaptureParams::default()).unwrap();
-    let mut pose = Ros2Pose::new(&mut n, topics::ODOM, None, false).unwrap();
+    let mut pose = Ros2Pose::new(&mut n, topics::ODOM, Some(""), false).unwrap();
+    let mut angles = AngleBuffer::servo_angles(BufferParams::default());
     let tf = subscription::<TfMessage>(
         &mut n,
         topics::TF,
@@ -269,7 +270,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     let end = deadline(60.0);
     while integrated < 8 && before(end) {
         let now = clock.poll();
-        pose.poll(&mut poses, None);
+        pose.poll(&mut poses, Some(&mut angles));
         while let Ok(Some((m, _))) = tf.take() {
             for t in m.transforms {
                 if t.child_frame_id == "camera_color_optical_frame" {
@@ -306,6 +307,9 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     );
     assert!(clock.received(), "no /clock");
     assert!(pose.stats().poses >= 10, "{:?}", pose.stats());
+    // The servo's joint state: the camera looks ahead (angle 0) at the start.
+    assert!(pose.stats().angles >= 5, "{:?}", pose.stats());
+    assert!(angles.latest().unwrap().value.abs() < 0.01);
     assert_eq!(stats.bad_image + stats.bad_info, 0, "{stats:?}");
     let intr = camera.intrinsics().unwrap();
     assert_eq!((intr.width, intr.height), (320, 240));
@@ -433,6 +437,10 @@ fn ros2_nav2_goto_arrives_and_a_goal_inside_a_wall_fails() {
         .unwrap();
     let (o, feedback) = until_done(&mut client, &mut pose, &mut poses, 60.0, |_, _| {});
     assert_eq!(o, Nav2Outcome::Reached);
+    assert!(
+        client.last_heard().is_some(),
+        "Nav2 answered, so it was heard"
+    );
     assert!(feedback > 0, "no feedback");
     assert!(!client.is_active());
     std::thread::sleep(Duration::from_millis(300));
@@ -522,5 +530,6 @@ fn ros2_nav2_that_is_not_there_is_a_typed_error() {
         std::thread::sleep(Duration::from_millis(10));
     };
     assert!(matches!(err, Nav2Error::NoServer { tries: 2, .. }), "{err}");
+    assert_eq!(client.last_heard(), None);
     assert!(!client.is_active());
 }

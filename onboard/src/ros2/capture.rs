@@ -523,6 +523,17 @@ impl Ros2Camera {
         })
     }
 
+    /// The camera of the `[camera]` section (its topics; frames older than `max_frame_age_s`
+    /// are dropped).
+    pub fn from_config(node: &mut Node, c: &crate::config::Camera) -> Result<Self, DdsError> {
+        let params = CaptureParams {
+            max_age: Duration::try_from_secs_f64(c.max_frame_age_s)
+                .unwrap_or(CaptureParams::default().max_age),
+            ..CaptureParams::default()
+        };
+        Self::new(node, &CameraTopics::from_config(c), params)
+    }
+
     /// Takes every message that arrived (`now`: the arrival time, on the clock the stamps are
     /// on); returns how many frames are queued.
     pub fn poll(&mut self, now: Timestamp) -> usize {

@@ -180,6 +180,7 @@ pub struct Nav2Client {
     params: Nav2Params,
     state: State,
     feedback: Option<Nav2Feedback>,
+    last_heard: Option<Timestamp>,
 }
 
 impl std::fmt::Debug for Nav2Client {
@@ -188,6 +189,7 @@ impl std::fmt::Debug for Nav2Client {
             .field("params", &self.params)
             .field("state", &self.state)
             .field("feedback", &self.feedback)
+            .field("last_heard", &self.last_heard)
             .finish_non_exhaustive()
     }
 }
@@ -259,7 +261,23 @@ impl Nav2Client {
             params,
             state: State::Idle,
             feedback: None,
+            last_heard: None,
         })
+    }
+
+    /// The client of the `[autopilot]` section (`action_name`, `distro`, `service_mapping`).
+    pub fn from_config(
+        node: &mut Node,
+        c: &crate::config::Autopilot,
+        params: Nav2Params,
+    ) -> Result<Self, Nav2Error> {
+        Self::new(node, &c.action_name, c.distro, c.service_mapping, params)
+    }
+
+    /// When Nav2 last said anything (a goal answer, feedback, a result, a status array): the
+    /// rover's autopilot heartbeat for the safety supervisor, together with the odometry.
+    pub fn last_heard(&self) -> Option<Timestamp> {
+        self.last_heard
     }
 
     /// Whether a goal is being sent or executed.
@@ -325,6 +343,9 @@ impl Nav2Client {
     /// [`Nav2Error::NoServer`]), feedback and result.
     pub fn poll(&mut self, now: Timestamp) -> Result<Vec<Nav2Event>, Nav2Error> {
         let mut events = Vec::new();
+        while let Ok(Some(_)) = each!(&self.client, c => c.receive_status()) {
+            self.last_heard = Some(now);
+        }
         if let State::Sending {
             goal,
             req,
@@ -336,6 +357,7 @@ impl Nav2Client {
         {
             match each!(&self.client, c => c.receive_goal_response(*req)) {
                 Ok(Some(r)) if r.accepted => {
+                    self.last_heard = Some(now);
                     let result = each!(&self.client, c => c.request_result(*id)).map_err(dds)?;
                     self.state = State::Active {
                         id: *id,
@@ -345,6 +367,7 @@ impl Nav2Client {
                     events.push(Nav2Event::Accepted);
                 }
                 Ok(Some(_)) => {
+                    self.last_heard = Some(now);
                     self.state = State::Idle;
                     events.push(Nav2Event::Done(Nav2Outcome::Failed {
                         failure: Nav2Failure::Rejected,
@@ -385,6 +408,7 @@ impl Nav2Client {
             }
             while let Ok(Some(f)) = each!(&self.client, c => c.receive_feedback(id)) {
                 let f = feedback_of(&f);
+                self.last_heard = Some(now);
                 self.feedback = Some(f);
                 events.push(Nav2Event::Feedback(f));
             }
@@ -401,6 +425,7 @@ impl Nav2Client {
                     .map(|(s, _)| outcome(s, 0, "")),
             };
             if let Some(o) = done {
+                self.last_heard = Some(now);
                 self.state = State::Idle;
                 events.push(Nav2Event::Done(o));
             }
