@@ -941,3 +941,87 @@ fn send_loop(
 pub fn age_s(now: Timestamp, then: Option<Timestamp>) -> Option<f64> {
     then.map(|t| since_s(now, t))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flight_modes_round_trip_through_the_heartbeat_custom_mode() {
+        for mode in [
+            FlightMode::Offboard,
+            FlightMode::Hold,
+            FlightMode::Takeoff,
+            FlightMode::Land,
+        ] {
+            let custom = mode.px4_custom_mode().expect("a PX4 mode");
+            assert_eq!(FlightMode::decode(MavlinkFlavor::Px4, custom), mode);
+            let [base, main, sub] = mode.set_mode_params(MavlinkFlavor::Px4).expect("settable");
+            assert_eq!(base, 1.0, "CUSTOM_MODE_ENABLED");
+            assert_eq!(px4_mode(main as u8, sub as u8), custom);
+        }
+        for (mode, number) in [
+            (FlightMode::Guided, 4),
+            (FlightMode::Hold, 5),
+            (FlightMode::Land, 9),
+        ] {
+            assert_eq!(FlightMode::decode(MavlinkFlavor::Ardupilot, number), mode);
+            let p = mode
+                .set_mode_params(MavlinkFlavor::Ardupilot)
+                .expect("settable");
+            assert_eq!(p[1], number as f32);
+        }
+        assert_eq!(
+            FlightMode::decode(MavlinkFlavor::Ardupilot, 0),
+            FlightMode::Other(0)
+        );
+        assert!(
+            FlightMode::Offboard
+                .set_mode_params(MavlinkFlavor::Ardupilot)
+                .is_none()
+        );
+        assert!(
+            FlightMode::Guided
+                .set_mode_params(MavlinkFlavor::Px4)
+                .is_none()
+        );
+    }
+
+    #[test]
+    fn setpoints_go_out_in_local_ned_with_the_yaw_mirrored() {
+        let sp = Setpoint {
+            position_m: [1.0, 2.0, 1.5],
+            yaw_rad: Some(0.5),
+        };
+        let MavMessage::SET_POSITION_TARGET_LOCAL_NED(m) = setpoint_message(&sp, (1, 1), 7) else {
+            panic!("not a position target");
+        };
+        assert_eq!((m.x, m.y, m.z), (1.0, -2.0, -1.5));
+        assert!((m.yaw + 0.5).abs() < 1e-6);
+        assert_eq!(m.coordinate_frame, MavFrame::MAV_FRAME_LOCAL_NED);
+        assert!(
+            !m.type_mask
+                .contains(PositionTargetTypemask::POSITION_TARGET_TYPEMASK_X_IGNORE)
+        );
+        assert!(
+            !m.type_mask
+                .contains(PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+        );
+        assert!(
+            m.type_mask
+                .contains(PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VX_IGNORE)
+        );
+        let keep = Setpoint {
+            yaw_rad: None,
+            ..sp
+        };
+        let MavMessage::SET_POSITION_TARGET_LOCAL_NED(m) = setpoint_message(&keep, (1, 1), 7)
+        else {
+            panic!("not a position target");
+        };
+        assert!(
+            m.type_mask
+                .contains(PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+        );
+    }
+}

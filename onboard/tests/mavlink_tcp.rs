@@ -1,0 +1,154 @@
+//! The `tcpout:` link over a real loopback TCP socket (the simulator speaks UDP only): a peer
+//! on the other end of the socket writes flight-controller frames with the `mavlink` crate and
+//! reads what the backend sends — its heartbeat, the stream requests, a command whose refusal
+//! it answers.
+
+#![allow(
+    clippy::unwrap_used,
+    clippy::expect_used,
+    reason = "test code: a failed unwrap is a failed test"
+)]
+
+use std::io::Write as _;
+use std::net::{TcpListener, TcpStream};
+use std::sync::Arc;
+use std::time::Duration;
+
+use gta_onboard::config::{Autopilot, MavlinkFlavor};
+use gta_onboard::hal::{Clock, SystemClock};
+use gta_onboard::mavlink::{Error, FlightMode, LinkParams, MavlinkAutopilot};
+use mavlink::MavHeader;
+use mavlink::dialects::common::{
+    ATTITUDE_QUATERNION_DATA, COMMAND_ACK_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA,
+    MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult, MavSeverity, MavState, MavType,
+    STATUSTEXT_DATA,
+};
+
+fn write(stream: &mut TcpStream, seq: &mut u8, msg: &MavMessage) {
+    let header = MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: *seq,
+    };
+    *seq = seq.wrapping_add(1);
+    let mut buf = Vec::new();
+    mavlink::write_v2_msg(&mut buf, header, msg).unwrap();
+    stream.write_all(&buf).unwrap();
+}
+
+#[test]
+fn tcp_link_telemetry_heartbeat_stream_requests_and_a_refused_arm() {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
+    let config = Autopilot {
+        flavor: MavlinkFlavor::Px4,
+        url: format!("tcpout:127.0.0.1:{port}"),
+        ..Autopilot::default()
+    };
+    let params = LinkParams {
+        ack_timeout: Duration::from_secs(3),
+        stream_silence: Duration::from_millis(500),
+    };
+    let ap = Arc::new(MavlinkAutopilot::connect(&config, clock, params).unwrap());
+    let (mut stream, _) = listener.accept().unwrap();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .unwrap();
+    let mut seq = 0;
+    // The flight controller: heartbeat in AUTO.LOITER, one pose.
+    write(
+        &mut stream,
+        &mut seq,
+        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: (4 << 16) | (3 << 24),
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_STANDBY,
+            mavlink_version: 3,
+        }),
+    );
+    write(
+        &mut stream,
+        &mut seq,
+        &MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+            time_boot_ms: 1000,
+            q1: 1.0,
+            ..ATTITUDE_QUATERNION_DATA::DEFAULT
+        }),
+    );
+    write(
+        &mut stream,
+        &mut seq,
+        &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            time_boot_ms: 1010,
+            x: 1.0,
+            y: 2.0,
+            z: -3.0,
+            ..LOCAL_POSITION_NED_DATA::DEFAULT
+        }),
+    );
+    let t = ap.wait_ready(Duration::from_secs(5)).unwrap();
+    assert_eq!(t.mode(), Some(FlightMode::Hold));
+    assert!(!t.armed());
+    let p = t.pose.unwrap();
+    assert_eq!(p.time_boot_ms, 1010);
+    let v = p.world_from_body.translation.vector;
+    assert_eq!([v.x, v.y, v.z], [1.0, -2.0, 3.0], "NED to z-up world");
+
+    // What the backend sends: its own heartbeat and, with no pose for 0.5 s, the stream
+    // requests; then the arm command, refused.
+    let arm = {
+        let ap = ap.clone();
+        std::thread::spawn(move || ap.arm())
+    };
+    let mut reader = mavlink::MavlinkReader::new(stream.try_clone().unwrap());
+    let (mut heartbeat, mut intervals, mut arm_seen) = (false, 0, false);
+    while !(heartbeat && intervals >= 4 && arm_seen) {
+        let (h, msg) = reader
+            .read_any_message::<MavMessage>()
+            .expect("the backend keeps sending");
+        match msg {
+            MavMessage::HEARTBEAT(hb) => {
+                assert_eq!(hb.mavtype, MavType::MAV_TYPE_ONBOARD_CONTROLLER);
+                assert_eq!((h.system_id, h.component_id), (1, 191));
+                heartbeat = true;
+            }
+            MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                intervals += 1;
+            }
+            MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
+                assert_eq!((c.param1, c.target_system, c.target_component), (1.0, 1, 1));
+                if !arm_seen {
+                    arm_seen = true;
+                    write(
+                        &mut stream,
+                        &mut seq,
+                        &MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                            command: c.command,
+                            result: MavResult::MAV_RESULT_DENIED,
+                        }),
+                    );
+                    write(
+                        &mut stream,
+                        &mut seq,
+                        &MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+                            severity: MavSeverity::MAV_SEVERITY_WARNING,
+                            text: "Arming denied: test".into(),
+                        }),
+                    );
+                }
+            }
+            _ => {}
+        }
+    }
+    match arm.join().unwrap() {
+        Err(Error::Refused {
+            command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            result: MavResult::MAV_RESULT_DENIED,
+            reason: Some(r),
+        }) => assert_eq!(r, "Arming denied: test"),
+        other => panic!("expected the refusal, got {other:?}"),
+    }
+}
