@@ -27,7 +27,7 @@ use crate::world::{Object, Scene};
 
 /// The version of the episode generator; bumped whenever the same scene and seed would give
 /// other episodes.
-pub const EPISODE_GENERATOR_VERSION: u32 = 3;
+pub const EPISODE_GENERATOR_VERSION: u32 = 4;
 /// Episodes shorter than this (geodesic) are rejected.
 pub const MIN_GEODESIC_M: f64 = 3.0;
 /// A path at least this long is long-horizon whatever rooms it crosses.
@@ -481,7 +481,11 @@ fn attempt(
     rng: &mut Rng,
     used: &[(String, String)],
 ) -> Option<(EpisodeSpec, (String, String))> {
+    // Positions are rounded before any distance is measured from them, so what the file says is
+    // exactly what was measured (line of sight through cell corners is sensitive to the last
+    // bit of a coordinate).
     let (start, start_room) = random_start(scene, grid, rng)?;
+    let start = start.map(round_m);
     let start_yaw_rad = round_to((rng.below(24) as f64 * 15.0).to_radians(), 1e9);
     let from_start = grid.distance_field(start)?;
     let room_goal =
@@ -501,7 +505,9 @@ fn attempt(
                 Some(o),
             ),
         };
-        let Some(goal) = goal else { continue };
+        let Some(goal) = goal.map(|g| g.map(round_m)) else {
+            continue;
+        };
         let key = (
             start_room.to_owned(),
             object.map_or_else(|| goal_room.to_owned(), |o| o.id.clone()),
