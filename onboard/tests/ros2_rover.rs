@@ -16,19 +16,19 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use gta_onboard::config::{Nav2Distro, ServiceMapping};
+use gta_onboard::config::{Config, Nav2Distro};
 use gta_onboard::hal::{Clock, SystemClock};
 use gta_onboard::mapping::{IntegratorConfig, TsdfIntegrator};
 use gta_onboard::pose::{AngleBuffer, BufferParams, PoseBuffer};
-use gta_onboard::ros2::capture::{CameraTopics, CaptureParams};
 use gta_onboard::ros2::nav2::Nav2Failure;
 use gta_onboard::ros2::odom::isometry;
 use gta_onboard::ros2::{
-    Nav2Client, Nav2Error, Nav2Event, Nav2Outcome, Nav2Params, Ros2Camera, Ros2Pose, SimClock, node,
+    Nav2Client, Nav2Error, Nav2Event, Nav2Outcome, Nav2Params, Ros2Camera, Ros2Pose, SimClock,
+    context_from_config, node,
 };
 use gta_proto::map::{MapParams, VoxelMap};
 use gta_proto::ros::msgs::TfMessage;
-use gta_proto::ros::node::{loopback_context, reliable_qos, subscription, topics};
+use gta_proto::ros::node::{reliable_qos, subscription, topics};
 use nalgebra::Isometry3;
 
 /// A domain id private to this test process and test.
@@ -243,16 +243,13 @@ fn before(t: Instant) -> bool {
 fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometry_arrives() {
     let d = domain(0);
     let sim = Sim::start(d, "camera", &["--camera", "320x240@10", "--speed", "1"]);
-    let ctx = loopback_context(d).unwrap();
+    // The shipped rover configuration, on the test's domain.
+    let config = rover_config(d);
+    let ctx = context_from_config(&config.ros2).unwrap();
     let mut n = node(&ctx, "gta_onboard_test_camera").unwrap();
     let mut clock = SimClock::new(&mut n).unwrap();
-    let topics = CameraTopics {
-        color: topics::COLOR.into(),
-        depth: topics::DEPTH.into(),
-        info: topics::CAMERA_INFO.into(),
-    };
-    let mut camera = Ros2Camera::new(&mut n, &topics, CaptureParams::default()).unwrap();
-    let mut pose = Ros2Pose::new(&mut n, topics::ODOM, Some(""), false).unwrap();
+    let mut camera = Ros2Camera::from_config(&mut n, &config.camera).unwrap();
+    let mut pose = Ros2Pose::new(&mut n, &config.autopilot.odom_topic, Some(""), false).unwrap();
     let mut angles = AngleBuffer::servo_angles(BufferParams::default());
     let tf = subscription::<TfMessage>(
         &mut n,
@@ -343,22 +340,27 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     drop(sim);
 }
 
+/// `onboard/config/sim-rover.toml` on domain `d`.
+fn rover_config(d: u16) -> Config {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/sim-rover.toml");
+    let mut config = Config::load(&path).unwrap();
+    config.ros2.domain_id = Some(d);
+    assert!(config.ros2.loopback_only, "tests keep DDS on 127.0.0.1");
+    config
+}
+
+/// The Nav2 client and odometry of the rover configuration (`distro` switched).
 fn nav2(
     d: u16,
     distro: Nav2Distro,
     params: Nav2Params,
 ) -> (ros2_client::Node, Nav2Client, Ros2Pose) {
-    let ctx = loopback_context(d).unwrap();
+    let mut config = rover_config(d);
+    config.autopilot.distro = distro;
+    let ctx = context_from_config(&config.ros2).unwrap();
     let mut n = node(&ctx, "gta_onboard_test_nav2").unwrap();
-    let client = Nav2Client::new(
-        &mut n,
-        topics::NAVIGATE_TO_POSE,
-        distro,
-        ServiceMapping::Enhanced,
-        params,
-    )
-    .unwrap();
-    let pose = Ros2Pose::new(&mut n, topics::ODOM, None, false).unwrap();
+    let client = Nav2Client::from_config(&mut n, &config.autopilot, params).unwrap();
+    let pose = Ros2Pose::new(&mut n, &config.autopilot.odom_topic, None, false).unwrap();
     (n, client, pose)
 }
 
