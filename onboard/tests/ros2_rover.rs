@@ -31,9 +31,11 @@ use gta_proto::ros::msgs::TfMessage;
 use gta_proto::ros::node::{reliable_qos, subscription, topics};
 use nalgebra::Isometry3;
 
-/// A domain id private to this test process and test.
+/// A domain id private to this test process and test, outside the ranges gta-sim's own ROS 2
+/// tests use (10..=89, 100..=219, 220..=231) so the two suites can run side by side.
 fn domain(test: u16) -> u16 {
-    20 + (std::process::id() % 20) as u16 * 4 + test
+    const BASES: [u16; 4] = [2, 6, 90, 94];
+    BASES[(std::process::id() % 4) as usize] + test
 }
 
 /// The simulator binary: `GTA_SIM` or the workspace's `target/debug/gta-sim` (built by
