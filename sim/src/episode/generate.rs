@@ -411,20 +411,22 @@ fn adjacent(scene: &Scene, a: &str, b: &str) -> bool {
 }
 
 /// The rooms along a path if it suits `group` and ends in `goal_room` without entering a room
-/// twice.
+/// twice; `length_m` is its geodesic length (the path's own when `None`).
 fn suitable(
     scene: &Scene,
     path: &[[f64; 2]],
+    length_m: Option<f64>,
     group: Group,
     goal_room: &str,
 ) -> Option<Vec<String>> {
     let geometry = PathGeometry::new(scene, path)?;
+    let length_m = length_m.unwrap_or_else(|| geometry.length_m());
     let rooms: Vec<String> = geometry.runs.iter().map(|r| r.room.clone()).collect();
     let mut seen = std::collections::BTreeSet::new();
     let ok = rooms.iter().all(|r| seen.insert(r.as_str()))
         && rooms.last().is_some_and(|r| r == goal_room)
-        && geometry.length_m() >= MIN_GEODESIC_M
-        && group.admits(rooms.len(), geometry.length_m());
+        && length_m >= MIN_GEODESIC_M
+        && group.admits(rooms.len(), length_m);
     ok.then_some(rooms)
 }
 
@@ -521,7 +523,7 @@ fn attempt(
             continue;
         };
         screen.reverse();
-        if suitable(scene, &screen, group, goal_room).is_none() {
+        if suitable(scene, &screen, None, group, goal_room).is_none() {
             continue;
         }
         let to_goal = grid.distance_field(goal)?;
@@ -531,10 +533,7 @@ fn attempt(
             .into_iter()
             .map(|p| p.map(round_m))
             .collect();
-        if distance < MIN_GEODESIC_M {
-            continue;
-        }
-        let Some(rooms) = suitable(scene, &path, group, goal_room) else {
+        let Some(rooms) = suitable(scene, &path, Some(round_m(distance)), group, goal_room) else {
             continue;
         };
         let target = match (candidate, group) {
