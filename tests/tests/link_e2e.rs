@@ -175,7 +175,7 @@ async fn map_streams_in_deltas_and_a_goto_reaches_the_robot() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_wrong_token_is_refused_and_a_wrong_fingerprint_refuses_the_server() {
+async fn a_wrong_token_or_version_is_refused_and_a_wrong_fingerprint_refuses_the_server() {
     let s = setup();
     let server = link::serve(
         "127.0.0.1:0".parse().expect("addr"),
@@ -200,6 +200,25 @@ async fn a_wrong_token_is_refused_and_a_wrong_fingerprint_refuses_the_server() {
         Err(UplinkError::Refused { code, message }) => {
             assert_eq!(code, "Unauthenticated");
             assert!(message.contains("token is not valid"), "{message}");
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+
+    // Another protocol version: refused, naming both.
+    let mut old = config(&s, server.addr);
+    old.hello.protocol_version = wire::PROTOCOL_VERSION + 1;
+    let (up, _c) = uplink::start(old, shared_map(), Arc::new(SystemClock::new())).expect("uplink");
+    tokio::time::timeout(WAIT, async {
+        while !up.is_finished() {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await
+    .expect("the uplink gives up on a refusal");
+    match up.stop() {
+        Err(UplinkError::Refused { code, message }) => {
+            assert_eq!(code, "FailedPrecondition");
+            assert!(message.contains("version"), "{message}");
         }
         other => panic!("expected a refusal, got {other:?}"),
     }

@@ -664,7 +664,11 @@ pub async fn serve(
     })?;
     let hub = Hub::new(config);
     let identity = Identity::from_pem(&credentials.cert_pem, &credentials.key_pem);
+    // HTTP/2 keepalive: a robot gone without closing (Wi-Fi lost) is noticed within ~15 s, so
+    // its reconnect is not refused as a duplicate for long.
     let builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(5)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
         .tls_config(ServerTlsConfig::new().identity(identity))?;
     let service = hub.service();
     let mut stop = hub.inner.shutdown.subscribe();

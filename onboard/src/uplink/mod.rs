@@ -636,6 +636,10 @@ impl Runner {
         let tls = ClientTlsConfig::new().domain_name(self.config.server_name.clone());
         let endpoint = match endpoint
             .connect_timeout(self.config.connect_timeout)
+            // A server gone without closing (link lost) ends the session within ~15 s.
+            .http2_keep_alive_interval(Duration::from_secs(5))
+            .keep_alive_timeout(Duration::from_secs(10))
+            .keep_alive_while_idle(true)
             .tls_config_with_verifier(tls, verifier)
         {
             Ok(e) => e,
