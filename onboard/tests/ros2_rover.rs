@@ -23,8 +23,8 @@ use gta_onboard::pose::{AngleBuffer, BufferParams, PoseBuffer};
 use gta_onboard::ros2::nav2::Nav2Failure;
 use gta_onboard::ros2::odom::isometry;
 use gta_onboard::ros2::{
-    Nav2Client, Nav2Error, Nav2Event, Nav2Outcome, Nav2Params, Ros2Camera, Ros2Pose, SimClock,
-    context_from_config, node,
+    Nav2Client, Nav2Error, Nav2Event, Nav2Outcome, Nav2Params, PoseSource, Ros2Camera, Ros2Pose,
+    SimClock, context_from_config, node,
 };
 use gta_proto::map::{MapParams, VoxelMap};
 use gta_proto::ros::msgs::TfMessage;
@@ -251,7 +251,23 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     let mut n = node(&ctx, "gta_onboard_test_camera").unwrap();
     let mut clock = SimClock::new(&mut n).unwrap();
     let mut camera = Ros2Camera::from_config(&mut n, &config.camera).unwrap();
-    let mut pose = Ros2Pose::new(&mut n, &config.autopilot.odom_topic, Some(""), false).unwrap();
+    let mut pose = Ros2Pose::new(
+        &mut n,
+        &PoseSource::Odometry(config.autopilot.odom_topic.clone()),
+        Some(""),
+    )
+    .unwrap();
+    // The same pose from /tf.
+    let mut tf_pose = Ros2Pose::new(
+        &mut n,
+        &PoseSource::Tf {
+            parent: "odom".into(),
+            child: "base_link".into(),
+        },
+        None,
+    )
+    .unwrap();
+    let mut tf_poses = PoseBuffer::poses(BufferParams::default());
     let mut angles = AngleBuffer::servo_angles(BufferParams::default());
     let tf = subscription::<TfMessage>(
         &mut n,
@@ -270,6 +286,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     while integrated < 8 && before(end) {
         let now = clock.poll();
         pose.poll(&mut poses, Some(&mut angles));
+        tf_pose.poll(&mut tf_poses, None);
         while let Ok(Some((m, _))) = tf.take() {
             for t in m.transforms {
                 if t.child_frame_id == "camera_color_optical_frame" {
@@ -309,6 +326,14 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     // The servo's joint state: the camera looks ahead (angle 0) at the start.
     assert!(pose.stats().angles >= 5, "{:?}", pose.stats());
     assert!(angles.latest().unwrap().value.abs() < 0.01);
+    // /tf's odom -> base_link agrees with /odom.
+    assert!(tf_pose.stats().poses >= 10, "{:?}", tf_pose.stats());
+    let (a, b) = (poses.latest().unwrap(), tf_poses.latest().unwrap());
+    let at_b = poses.at(b.stamp).unwrap_or(a.value);
+    assert!(
+        (at_b.translation.vector - b.value.translation.vector).norm() < 0.01,
+        "{at_b:?} vs {b:?}"
+    );
     assert_eq!(stats.bad_image + stats.bad_info, 0, "{stats:?}");
     let intr = camera.intrinsics().unwrap();
     assert_eq!((intr.width, intr.height), (320, 240));
@@ -362,7 +387,12 @@ fn nav2(
     let ctx = context_from_config(&config.ros2).unwrap();
     let mut n = node(&ctx, "gta_onboard_test_nav2").unwrap();
     let client = Nav2Client::from_config(&mut n, &config.autopilot, params).unwrap();
-    let pose = Ros2Pose::new(&mut n, &config.autopilot.odom_topic, None, false).unwrap();
+    let pose = Ros2Pose::new(
+        &mut n,
+        &PoseSource::Odometry(config.autopilot.odom_topic.clone()),
+        None,
+    )
+    .unwrap();
     (n, client, pose)
 }
 

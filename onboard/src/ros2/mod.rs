@@ -25,7 +25,7 @@ use crate::hal::ManualClock;
 
 pub use capture::{CaptureParams, CaptureStats, CapturedFrame, FramePairer, Ros2Camera};
 pub use nav2::{Nav2Client, Nav2Error, Nav2Event, Nav2Outcome, Nav2Params};
-pub use odom::Ros2Pose;
+pub use odom::{PoseSource, Ros2Pose};
 
 /// The participant of the `[ros2]` section: its domain (else `ROS_DOMAIN_ID`, else 0), on
 /// 127.0.0.1 only when `loopback_only`.

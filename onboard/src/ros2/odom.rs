@@ -1,7 +1,7 @@
 //! The robot's pose and servo angle from ROS 2: `nav_msgs/Odometry` on the odometry topic
-//! (`odom` → `base_link`) into the [`PoseBuffer`], `sensor_msgs/JointState` of the servo into the
-//! [`AngleBuffer`], optionally `/tf`'s `odom` → `base_link`. Samples carry the messages' stamps.
-//! The world frame is the odometry frame.
+//! (`odom` → `base_link`), or one transform of `/tf`, into the [`PoseBuffer`];
+//! `sensor_msgs/JointState` of the servo into the [`AngleBuffer`]. Samples carry the messages'
+//! stamps. The world frame is the odometry (or the transform's parent) frame.
 
 use gta_proto::ros::msgs::{JointState, Odometry, Quaternion, TfMessage};
 use gta_proto::ros::node::{Error as DdsError, reliable_qos, subscription, topics};
@@ -42,11 +42,33 @@ pub fn odom_pose(m: &Odometry) -> Option<Isometry3<f64>> {
     isometry([p.x, p.y, p.z], &m.pose.pose.orientation)
 }
 
+/// Where poses come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum PoseSource {
+    /// `nav_msgs/Odometry` on this topic.
+    Odometry(String),
+    /// The `parent` → `child` transform on `/tf` (`odom` → `base_link`).
+    Tf {
+        /// The world frame.
+        parent: String,
+        /// The body frame.
+        child: String,
+    },
+}
+
+enum Source {
+    Odometry(Subscription<Odometry>),
+    Tf {
+        sub: Subscription<TfMessage>,
+        parent: String,
+        child: String,
+    },
+}
+
 /// Where poses and the servo angle come from.
 pub struct Ros2Pose {
-    odom: Subscription<Odometry>,
+    source: Source,
     servo: Option<(Subscription<JointState>, String)>,
-    tf: Option<Subscription<TfMessage>>,
     stats: PoseStats,
 }
 
@@ -59,17 +81,29 @@ impl std::fmt::Debug for Ros2Pose {
 }
 
 impl Ros2Pose {
-    /// Subscribes to `odom_topic`; with `servo_joint`, to `/servo/state` for that joint's angle
-    /// (an empty name takes the first joint); with `use_tf`, also to `/tf` (`odom` → `base_link`
-    /// transforms are used when no odometry arrives).
+    /// Subscribes to the pose `source`; with `servo_joint`, to `/servo/state` for that joint's
+    /// angle (an empty name takes the first joint).
     pub fn new(
         node: &mut Node,
-        odom_topic: &str,
+        source: &PoseSource,
         servo_joint: Option<&str>,
-        use_tf: bool,
     ) -> Result<Self, DdsError> {
         let qos = reliable_qos(10);
-        let odom = subscription(node, odom_topic, ("nav_msgs", "Odometry"), &qos)?;
+        let source = match source {
+            PoseSource::Odometry(topic) => {
+                Source::Odometry(subscription(node, topic, ("nav_msgs", "Odometry"), &qos)?)
+            }
+            PoseSource::Tf { parent, child } => Source::Tf {
+                sub: subscription(
+                    node,
+                    topics::TF,
+                    ("tf2_msgs", "TFMessage"),
+                    &reliable_qos(100),
+                )?,
+                parent: parent.clone(),
+                child: child.clone(),
+            },
+        };
         let servo = match servo_joint {
             Some(j) => Some((
                 subscription(
@@ -82,20 +116,9 @@ impl Ros2Pose {
             )),
             None => None,
         };
-        let tf = if use_tf {
-            Some(subscription(
-                node,
-                topics::TF,
-                ("tf2_msgs", "TFMessage"),
-                &reliable_qos(100),
-            )?)
-        } else {
-            None
-        };
         Ok(Self {
-            odom,
+            source,
             servo,
-            tf,
             stats: PoseStats::default(),
         })
     }
@@ -106,36 +129,36 @@ impl Ros2Pose {
     }
 
     /// Moves every message that arrived into the buffers; returns the newest odometry message
-    /// (for its twist).
+    /// (for its twist; `None` with a `/tf` source).
     pub fn poll(
         &mut self,
         poses: &mut PoseBuffer,
         mut angles: Option<&mut AngleBuffer>,
     ) -> Option<Odometry> {
         let mut newest = None;
-        loop {
-            match self.odom.take() {
-                Ok(Some((m, _))) => {
-                    let stamp = Timestamp::from_ns(m.header.stamp.to_ns());
-                    match odom_pose(&m) {
-                        Some(pose) if poses.push(stamp, pose).is_ok() => self.stats.poses += 1,
-                        _ => self.stats.rejected += 1,
-                    }
-                    newest = Some(m);
-                }
-                Ok(None) => break,
-                Err(_) => self.stats.rejected += 1,
-            }
-        }
-        if let Some(tf) = &self.tf {
-            loop {
-                match tf.take() {
+        match &self.source {
+            Source::Odometry(sub) => loop {
+                match sub.take() {
                     Ok(Some((m, _))) => {
-                        if newest.is_some() {
-                            continue;
+                        let stamp = Timestamp::from_ns(m.header.stamp.to_ns());
+                        match odom_pose(&m) {
+                            Some(pose) if poses.push(stamp, pose).is_ok() => {
+                                self.stats.poses += 1;
+                            }
+                            _ => self.stats.rejected += 1,
                         }
+                        newest = Some(m);
+                    }
+                    Ok(None) => break,
+                    Err(_) => self.stats.rejected += 1,
+                }
+            },
+            Source::Tf { sub, parent, child } => loop {
+                match sub.take() {
+                    Ok(Some((m, _))) => {
                         for t in m.transforms.iter().filter(|t| {
-                            t.header.frame_id == "odom" && t.child_frame_id == "base_link"
+                            t.header.frame_id.trim_start_matches('/') == parent
+                                && t.child_frame_id.trim_start_matches('/') == child
                         }) {
                             let p = t.transform.translation;
                             let stamp = Timestamp::from_ns(t.header.stamp.to_ns());
@@ -150,7 +173,7 @@ impl Ros2Pose {
                     Ok(None) => break,
                     Err(_) => self.stats.rejected += 1,
                 }
-            }
+            },
         }
         if let Some((servo, joint)) = &self.servo {
             loop {
