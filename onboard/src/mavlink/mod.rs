@@ -716,8 +716,12 @@ fn read_loop(conn: &Connection, shared: &Shared, clock: &dyn Clock, flavor: Mavl
                 handle(shared, flavor, now, h, &msg);
                 shared.changed.notify_all();
             }
+            // Nothing there yet (UDP/TCP non-blocking reads; serial reads time out).
             Err(::mavlink::error::MessageReadError::Io(e))
-                if e.kind() == std::io::ErrorKind::WouldBlock =>
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
             {
                 std::thread::sleep(Duration::from_millis(1));
             }
