@@ -9,6 +9,7 @@
     reason = "test code: a failed unwrap is a failed test"
 )]
 
+use std::fmt::Write as _;
 use std::io::{BufRead as _, BufReader, Write as _};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
@@ -31,7 +32,12 @@ fn hex(msg: &MavMessage, seq: u8) -> String {
     };
     let mut buf = Vec::new();
     mavlink::write_v2_msg(&mut buf, header, msg).unwrap();
-    buf.iter().map(|b| format!("{b:02x}")).collect::<String>() + "\n"
+    let mut s = String::with_capacity(2 * buf.len() + 1);
+    for b in &buf {
+        let _ = write!(s, "{b:02x}");
+    }
+    s.push('\n');
+    s
 }
 
 fn unhex(line: &str) -> Vec<u8> {
