@@ -14,6 +14,7 @@
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use gta_onboard::config::{Config, Nav2Distro};
@@ -24,7 +25,7 @@ use gta_onboard::ros2::nav2::Nav2Failure;
 use gta_onboard::ros2::odom::isometry;
 use gta_onboard::ros2::{
     Nav2Client, Nav2Error, Nav2Event, Nav2Outcome, Nav2Params, PoseSource, Ros2Camera, Ros2Pose,
-    SimClock, context_from_config, node,
+    SimClock, capture, context_from_config, node,
 };
 use gta_proto::map::{MapParams, VoxelMap};
 use gta_proto::ros::msgs::TfMessage;
@@ -250,7 +251,10 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     let ctx = context_from_config(&config.ros2).unwrap();
     let mut n = node(&ctx, "gta_onboard_test_camera").unwrap();
     let mut clock = SimClock::new(&mut n).unwrap();
-    let mut camera = Ros2Camera::from_config(&mut n, &config.camera).unwrap();
+    let camera = Ros2Camera::from_config(&mut n, &config.camera).unwrap();
+    // Capture on its own thread, arrival times on the simulation clock.
+    let (frames, capture) =
+        capture::spawn(camera, Arc::new(clock.clock()), 4, Duration::from_millis(2)).unwrap();
     let mut pose = Ros2Pose::new(
         &mut n,
         &PoseSource::Odometry(config.autopilot.odom_topic.clone()),
@@ -284,7 +288,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     let mut waiting = Vec::new();
     let end = deadline(60.0);
     while integrated < 8 && before(end) {
-        let now = clock.poll();
+        clock.poll();
         pose.poll(&mut poses, Some(&mut angles));
         tf_pose.poll(&mut tf_poses, None);
         while let Ok(Some((m, _))) = tf.take() {
@@ -295,8 +299,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
                 }
             }
         }
-        camera.poll(now);
-        while let Some(f) = camera.next_frame() {
+        while let Some(f) = frames.try_recv() {
             waiting.push(f);
         }
         // Integrate each frame once the pose buffer reaches its stamp.
@@ -315,7 +318,8 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
         });
         std::thread::sleep(Duration::from_millis(5));
     }
-    let stats = camera.stats();
+    let stats = frames.stats();
+    let camera = capture.stop().expect("the capture thread ended cleanly");
     println!("capture {stats:?}, poses {:?}", pose.stats());
     assert!(
         integrated >= 8,

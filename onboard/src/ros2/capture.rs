@@ -6,9 +6,13 @@
 //! drops frames older than a limit when they arrive or older than the last one delivered, and
 //! queues the rest in a bounded queue that drops its oldest frame when full. Every drop is
 //! counted in [`CaptureStats`]; nothing panics on a bad message. [`Ros2Camera`] feeds it from
-//! the three subscriptions.
+//! the three subscriptions; [`spawn`] runs it on a thread that hands frames to a
+//! [`FrameReceiver`], a bounded channel that drops its oldest frame when full.
 
 use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
 use std::time::Duration;
 
 use gta_proto::ros::msgs::{CameraInfo, Image};
@@ -17,6 +21,7 @@ use gta_proto::wire::Timestamp;
 use nalgebra::Isometry3;
 use ros2_client::{Node, Subscription};
 
+use crate::hal::Clock;
 use crate::mapping::{CameraIntrinsics, DepthFrame, DepthImage};
 
 /// Depth pixels as they came: `16UC1` millimetres or `32FC1` metres.
@@ -63,7 +68,7 @@ impl CapturedFrame {
 
 /// Why a message or frame was dropped.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum Drop {
+pub enum DropReason {
     /// An image before the first valid `CameraInfo`.
     #[error("no CameraInfo yet")]
     NoCameraInfo,
@@ -164,7 +169,7 @@ pub struct FramePairer {
     last_delivered: Option<i64>,
     queue: VecDeque<CapturedFrame>,
     stats: CaptureStats,
-    last_drop: Option<Drop>,
+    last_drop: Option<DropReason>,
 }
 
 /// Images of one stream kept while waiting for a partner.
@@ -203,7 +208,7 @@ impl FramePairer {
     }
 
     /// The latest drop's reason (for the log and the health report).
-    pub fn last_drop(&self) -> Option<&Drop> {
+    pub fn last_drop(&self) -> Option<&DropReason> {
         self.last_drop.as_ref()
     }
 
@@ -212,13 +217,13 @@ impl FramePairer {
         self.intrinsics
     }
 
-    fn drop_with(&mut self, why: Drop) {
+    fn drop_with(&mut self, why: DropReason) {
         match why {
-            Drop::NoCameraInfo => self.stats.no_info += 1,
-            Drop::BadInfo(_) => self.stats.bad_info += 1,
-            Drop::BadImage(_) => self.stats.bad_image += 1,
-            Drop::TooOld { .. } => self.stats.too_old += 1,
-            Drop::OutOfOrder { .. } => self.stats.out_of_order += 1,
+            DropReason::NoCameraInfo => self.stats.no_info += 1,
+            DropReason::BadInfo(_) => self.stats.bad_info += 1,
+            DropReason::BadImage(_) => self.stats.bad_image += 1,
+            DropReason::TooOld { .. } => self.stats.too_old += 1,
+            DropReason::OutOfOrder { .. } => self.stats.out_of_order += 1,
         }
         self.last_drop = Some(why);
     }
@@ -234,7 +239,7 @@ impl FramePairer {
     /// A colour image (`rgb8` or `bgr8`) that arrived at `now`.
     pub fn push_color(&mut self, img: Image, now: Timestamp) {
         let Some(intr) = self.intrinsics else {
-            return self.drop_with(Drop::NoCameraInfo);
+            return self.drop_with(DropReason::NoCameraInfo);
         };
         let stamp = stamp_ns(&img);
         let frame_id = img.header.frame_id.clone();
@@ -258,7 +263,7 @@ impl FramePairer {
     /// A depth image (`16UC1` mm or `32FC1` m) that arrived at `now`.
     pub fn push_depth(&mut self, img: &Image, now: Timestamp) {
         let Some(intr) = self.intrinsics else {
-            return self.drop_with(Drop::NoCameraInfo);
+            return self.drop_with(DropReason::NoCameraInfo);
         };
         let stamp = stamp_ns(img);
         let frame_id = img.header.frame_id.clone();
@@ -309,11 +314,11 @@ impl FramePairer {
 
     fn deliver(&mut self, d: Pending<DepthData>, color: Vec<u8>, now: Timestamp) {
         let Some(intrinsics) = self.intrinsics else {
-            return self.drop_with(Drop::NoCameraInfo);
+            return self.drop_with(DropReason::NoCameraInfo);
         };
         let age = now.ns - d.stamp;
         if age > nanos(self.params.max_age) {
-            return self.drop_with(Drop::TooOld {
+            return self.drop_with(DropReason::TooOld {
                 age_ms: age / 1_000_000,
                 limit_ms: ms(self.params.max_age),
             });
@@ -321,7 +326,7 @@ impl FramePairer {
         if let Some(last) = self.last_delivered
             && d.stamp <= last
         {
-            return self.drop_with(Drop::OutOfOrder {
+            return self.drop_with(DropReason::OutOfOrder {
                 stamp_ns: d.stamp,
                 last_ns: last,
             });
@@ -353,19 +358,21 @@ impl FramePairer {
 }
 
 /// Pinhole intrinsics from a `CameraInfo` (`k = [fx 0 cx; 0 fy cy; 0 0 1]`).
-pub fn intrinsics_from_info(info: &CameraInfo) -> Result<CameraIntrinsics, Drop> {
+pub fn intrinsics_from_info(info: &CameraInfo) -> Result<CameraIntrinsics, DropReason> {
     let [fx, _, cx, _, fy, cy, ..] = info.k;
     if info.width == 0 || info.height == 0 {
-        return Err(Drop::BadInfo(format!(
+        return Err(DropReason::BadInfo(format!(
             "size {}x{}",
             info.width, info.height
         )));
     }
     if !(fx.is_finite() && fy.is_finite() && fx > 0.0 && fy > 0.0) {
-        return Err(Drop::BadInfo(format!("focal length fx {fx}, fy {fy}")));
+        return Err(DropReason::BadInfo(format!(
+            "focal length fx {fx}, fy {fy}"
+        )));
     }
     if !(cx.is_finite() && cy.is_finite()) {
-        return Err(Drop::BadInfo(format!("principal point ({cx}, {cy})")));
+        return Err(DropReason::BadInfo(format!("principal point ({cx}, {cy})")));
     }
     Ok(CameraIntrinsics {
         width: info.width,
@@ -378,30 +385,33 @@ pub fn intrinsics_from_info(info: &CameraInfo) -> Result<CameraIntrinsics, Drop>
 }
 
 /// Checks the size, step and endianness of an image with `bpp` bytes per pixel.
-fn check_layout(img: &Image, intr: &CameraIntrinsics, bpp: usize) -> Result<(), Drop> {
+fn check_layout(img: &Image, intr: &CameraIntrinsics, bpp: usize) -> Result<(), DropReason> {
     if img.width != intr.width || img.height != intr.height {
-        return Err(Drop::BadImage(format!(
+        return Err(DropReason::BadImage(format!(
             "{} is {}x{}, CameraInfo says {}x{}",
             img.encoding, img.width, img.height, intr.width, intr.height
         )));
     }
     let row = intr.width as usize * bpp;
     if (img.step as usize) < row {
-        return Err(Drop::BadImage(format!(
+        return Err(DropReason::BadImage(format!(
             "{} step {} < {} bytes per row",
             img.encoding, img.step, row
         )));
     }
     let need = img.step as usize * (intr.height as usize - 1) + row;
     if img.data.0.len() < need {
-        return Err(Drop::BadImage(format!(
+        return Err(DropReason::BadImage(format!(
             "{} has {} bytes, needs {need}",
             img.encoding,
             img.data.0.len()
         )));
     }
     if bpp > 1 && img.is_bigendian != 0 {
-        return Err(Drop::BadImage(format!("{} is big-endian", img.encoding)));
+        return Err(DropReason::BadImage(format!(
+            "{} is big-endian",
+            img.encoding
+        )));
     }
     Ok(())
 }
@@ -416,11 +426,11 @@ fn rows(img: &Image, row: usize) -> impl Iterator<Item = &[u8]> {
 }
 
 /// RGB8 pixels of a colour image.
-fn color_pixels(img: Image, intr: &CameraIntrinsics) -> Result<Vec<u8>, Drop> {
+fn color_pixels(img: Image, intr: &CameraIntrinsics) -> Result<Vec<u8>, DropReason> {
     let bgr = match img.encoding.as_str() {
         "rgb8" => false,
         "bgr8" => true,
-        other => return Err(Drop::BadImage(format!("colour encoding {other:?}"))),
+        other => return Err(DropReason::BadImage(format!("colour encoding {other:?}"))),
     };
     check_layout(&img, intr, 3)?;
     let row = intr.width as usize * 3;
@@ -440,7 +450,7 @@ fn color_pixels(img: Image, intr: &CameraIntrinsics) -> Result<Vec<u8>, Drop> {
 }
 
 /// Depth values of a depth image.
-fn depth_pixels(img: &Image, intr: &CameraIntrinsics) -> Result<DepthData, Drop> {
+fn depth_pixels(img: &Image, intr: &CameraIntrinsics) -> Result<DepthData, DropReason> {
     match img.encoding.as_str() {
         "16UC1" | "mono16" => {
             check_layout(img, intr, 2)?;
@@ -462,7 +472,7 @@ fn depth_pixels(img: &Image, intr: &CameraIntrinsics) -> Result<DepthData, Drop>
                     .collect(),
             ))
         }
-        other => Err(Drop::BadImage(format!("depth encoding {other:?}"))),
+        other => Err(DropReason::BadImage(format!("depth encoding {other:?}"))),
     }
 }
 
@@ -589,7 +599,7 @@ impl Ros2Camera {
     }
 
     /// The latest drop's reason.
-    pub fn last_drop(&self) -> Option<&Drop> {
+    pub fn last_drop(&self) -> Option<&DropReason> {
         self.pairer.last_drop()
     }
 
@@ -597,6 +607,137 @@ impl Ros2Camera {
     pub fn intrinsics(&self) -> Option<CameraIntrinsics> {
         self.pairer.intrinsics()
     }
+}
+
+/// What the capture thread and the consumer share.
+#[derive(Debug, Default)]
+struct Shared {
+    frames: VecDeque<CapturedFrame>,
+    capacity: usize,
+    overflow: u64,
+    stats: CaptureStats,
+    closed: bool,
+}
+
+type SharedQueue = Arc<(Mutex<Shared>, Condvar)>;
+
+fn lock(q: &SharedQueue) -> MutexGuard<'_, Shared> {
+    // A poisoned lock means the capture thread panicked; its data is still consistent (every
+    // update is a single push or counter copy), so keep going.
+    q.0.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// The consumer's end of the capture: a bounded queue that drops its oldest frame when full
+/// (counted in [`CaptureStats::queue_overflow`]).
+#[derive(Debug, Clone)]
+pub struct FrameReceiver {
+    shared: SharedQueue,
+}
+
+impl FrameReceiver {
+    /// The oldest frame, waiting up to `timeout` for one; `None` on timeout or once the capture
+    /// thread stopped and the queue is empty.
+    pub fn recv_timeout(&self, timeout: Duration) -> Option<CapturedFrame> {
+        let guard = lock(&self.shared);
+        let (mut guard, _) = self
+            .shared
+            .1
+            .wait_timeout_while(guard, timeout, |s| s.frames.is_empty() && !s.closed)
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        guard.frames.pop_front()
+    }
+
+    /// The oldest frame, if one is waiting.
+    pub fn try_recv(&self) -> Option<CapturedFrame> {
+        lock(&self.shared).frames.pop_front()
+    }
+
+    /// The capture's counters, the channel's overflow included.
+    pub fn stats(&self) -> CaptureStats {
+        let s = lock(&self.shared);
+        let mut stats = s.stats;
+        stats.queue_overflow += s.overflow;
+        stats
+    }
+}
+
+/// The capture thread; dropping it stops the thread.
+#[derive(Debug)]
+pub struct CaptureThread {
+    stop: Arc<AtomicBool>,
+    handle: Option<JoinHandle<Ros2Camera>>,
+}
+
+impl CaptureThread {
+    /// Stops the thread and gives the camera back.
+    pub fn stop(mut self) -> Option<Ros2Camera> {
+        self.stop.store(true, Ordering::SeqCst);
+        self.handle.take().and_then(|h| h.join().ok())
+    }
+}
+
+impl std::ops::Drop for CaptureThread {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Runs `camera` on its own thread, polling every `period` with arrival times from `clock`,
+/// and hands frames to the returned receiver through a queue of `capacity` frames (the oldest
+/// dropped when full). The node the camera was made on must outlive the thread.
+pub fn spawn(
+    mut camera: Ros2Camera,
+    clock: Arc<dyn Clock>,
+    capacity: usize,
+    period: Duration,
+) -> std::io::Result<(FrameReceiver, CaptureThread)> {
+    let shared: SharedQueue = Arc::new((
+        Mutex::new(Shared {
+            capacity: capacity.max(1),
+            ..Shared::default()
+        }),
+        Condvar::new(),
+    ));
+    let stop = Arc::new(AtomicBool::new(false));
+    let (q, flag) = (shared.clone(), stop.clone());
+    let handle = std::thread::Builder::new()
+        .name("ros2-capture".into())
+        .spawn(move || {
+            while !flag.load(Ordering::SeqCst) {
+                camera.poll(clock.now());
+                let mut any = false;
+                {
+                    let mut s = lock(&q);
+                    while let Some(f) = camera.next_frame() {
+                        s.frames.push_back(f);
+                        any = true;
+                        while s.frames.len() > s.capacity {
+                            s.frames.pop_front();
+                            s.overflow += 1;
+                        }
+                    }
+                    s.stats = camera.stats();
+                }
+                if any {
+                    q.1.notify_all();
+                }
+                std::thread::sleep(period);
+            }
+            lock(&q).closed = true;
+            q.1.notify_all();
+            camera
+        })?;
+    Ok((
+        FrameReceiver { shared },
+        CaptureThread {
+            stop,
+            handle: Some(handle),
+        },
+    ))
 }
 
 #[cfg(test)]
@@ -729,7 +870,7 @@ mod tests {
         be.is_bigendian = 1;
         p.push_depth(&be, at(20));
         assert_eq!(p.stats().bad_image, 4);
-        assert!(matches!(p.last_drop(), Some(Drop::BadImage(_))));
+        assert!(matches!(p.last_drop(), Some(DropReason::BadImage(_))));
         assert_eq!(p.queued(), 0);
     }
 
