@@ -62,6 +62,10 @@ fn grow(map: &SharedMap, row: i32, n: i32, seed: u32) {
     }
 }
 
+fn st_version(m: &link::Mirror) -> u64 {
+    m.state().map_or(0, |st| st.map_version)
+}
+
 struct Setup {
     creds: ServerCredentials,
     tokens: TokenStore,
@@ -143,6 +147,31 @@ async fn map_streams_in_deltas_and_a_goto_reaches_the_robot() {
     let stats = up.stats();
     assert!(stats.deltas_sent >= 2, "{stats:?}");
     assert_eq!(stats.snapshots_sent, 1, "{stats:?}");
+
+    // A State goes up with the link's health filled in by the uplink.
+    up.set_state(wire::State {
+        map_version: 6,
+        ..Default::default()
+    });
+    let link = tokio::time::timeout(WAIT, async {
+        loop {
+            let got = server.hub.with_mirror("drone1", |m| {
+                m.state().and_then(|st| st.link).map(|l| (st_version(m), l))
+            });
+            if let Some(Some(x)) = got {
+                return x;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await
+    .expect("the state arrives");
+    assert_eq!(link.0, 6);
+    assert_eq!(link.1.reconnect_count, 0);
+    assert!(
+        link.1.uplink_bytes_per_s > 0 || link.1.rtt_ns > 0,
+        "{link:?}"
+    );
 
     let goto = GoTo {
         command_id: 1,

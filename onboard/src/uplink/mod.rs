@@ -19,6 +19,9 @@
 //!   backoff; the server's `Resync` (sent at the start of every session, and on a gap) makes the
 //!   uplink send a full snapshot. A refusal (bad token, incompatible version, invalid Hello) ends
 //!   the uplink with [`UplinkError::Refused`].
+//! - Every `State` sent carries the link's health in `State.link` (round-trip time of the last
+//!   acknowledged delta, bytes per second both ways over the last second, bytes of keyframes
+//!   waiting, reconnects), filled in by the uplink.
 //! - Time: stamps, the state period and the token bucket read the [`Clock`]; only the socket and
 //!   its retry timers use tokio's clock.
 
@@ -521,6 +524,20 @@ struct MapLink {
     need_snapshot: bool,
     in_flight: Option<u64>,
     next_seq: u64,
+    /// When the delta in flight was sent, for the round-trip time.
+    sent_at: Option<Timestamp>,
+    rtt_ns: i64,
+    /// Bytes sent and received over the last second: (stamp ns, bytes).
+    up: VecDeque<(i64, u64)>,
+    down: VecDeque<(i64, u64)>,
+}
+
+/// Bytes per second over the last second of `q` (older entries are dropped).
+fn rate_1s(q: &mut VecDeque<(i64, u64)>, now: Timestamp) -> u64 {
+    while q.front().is_some_and(|&(t, _)| now.ns - t > 1_000_000_000) {
+        q.pop_front();
+    }
+    q.iter().map(|&(_, b)| b).sum()
 }
 
 enum End {
@@ -770,12 +787,18 @@ impl Runner {
         msg_seq: &mut u64,
         tx: &mpsc::Sender<Uplink>,
     ) {
+        let now = self.clock.now();
+        link.down.push_back((now.ns, d.encoded_len() as u64));
+        rate_1s(&mut link.down, now);
         let Some(body) = d.body else { return };
         match body {
             downlink::Body::Welcome(_) => {}
             downlink::Body::MapAck(a) => {
                 if link.in_flight.is_some_and(|s| a.acked_delta_seq >= s) {
                     link.in_flight = None;
+                    if let Some(t) = link.sent_at.take() {
+                        link.rtt_ns = now.ns.saturating_sub(t.ns);
+                    }
                     lock(&self.shared.stats).acked_version = a.version;
                 }
                 let configured = self.config.budget.bytes_per_s;
@@ -863,7 +886,19 @@ impl Runner {
                     Some(uplink::Body::Alert(a))
                 } else if state_due && q.state.is_some() {
                     *last_state = Some(now);
-                    q.state.take().map(uplink::Body::State)
+                    let queued: usize = q.keyframes.iter().map(prost::Message::encoded_len).sum();
+                    let sessions = lock(&self.shared.stats).sessions;
+                    let stats = wire::LinkStats {
+                        rtt_ns: link.rtt_ns,
+                        uplink_bytes_per_s: rate_1s(&mut link.up, now),
+                        downlink_bytes_per_s: rate_1s(&mut link.down, now),
+                        queued_bytes: queued as u64,
+                        reconnect_count: sessions.saturating_sub(1),
+                    };
+                    q.state.take().map(|mut st| {
+                        st.link = Some(stats);
+                        uplink::Body::State(st)
+                    })
                 } else {
                     q.topo.take().map(uplink::Body::TopoGraph)
                 }
@@ -873,6 +908,7 @@ impl Runner {
                 None => match self.next_delta(link)? {
                     Some(d) => {
                         link.in_flight = Some(d.delta_seq);
+                        link.sent_at = Some(now);
                         link.next_seq += 1;
                         link.base = Some(d.version);
                         let mut s = lock(&self.shared.stats);
@@ -892,6 +928,8 @@ impl Runner {
             };
             let msg = self.uplink(msg_seq, body);
             let len = msg.encoded_len();
+            link.up.push_back((now.ns, len as u64));
+            rate_1s(&mut link.up, now);
             bucket.spend(len);
             lock(&self.shared.stats).bytes_sent += len as u64;
             tx.send(msg)
