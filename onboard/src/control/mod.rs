@@ -303,6 +303,16 @@ impl Executor {
         self.active.as_ref().map(|a| a.goto.command_id)
     }
 
+    /// The action status for `State` while a goal runs (`Running`, `Held` during a pause) or
+    /// none does (`None`; the finished goal's status is its [`Outcome::action_status`]).
+    pub fn action_status(&self) -> ActionStatus {
+        match &self.active {
+            None => ActionStatus::None,
+            Some(a) if a.held_since.is_some() => ActionStatus::Held,
+            Some(_) => ActionStatus::Running,
+        }
+    }
+
     /// The planned (smoothed) path of the running goal.
     pub fn path(&self) -> Option<&[[f64; 3]]> {
         self.active.as_ref().map(|a| a.path.as_slice())

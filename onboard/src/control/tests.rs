@@ -229,8 +229,10 @@ fn a_hold_pauses_in_place_and_resumes_without_losing_the_goal() {
     let (outcome, _, _) = fly(&mut ex, &mut drone, &map, 0.0, 3.0, hold);
     assert!(outcome.is_none());
     let x_at_hold = drone.p[0];
+    assert_eq!(ex.action_status(), ActionStatus::Running);
     let (outcome, _, sps) = fly(&mut ex, &mut drone, &map, 3.0, 23.0, hold);
     assert!(outcome.is_none(), "{outcome:?}");
+    assert_eq!(ex.action_status(), ActionStatus::Held);
     // The hold setpoint is where the drone was when the hold began.
     assert!(
         sps.iter().all(|p| (p[0] - x_at_hold).abs() < 1e-9),
@@ -242,6 +244,7 @@ fn a_hold_pauses_in_place_and_resumes_without_losing_the_goal() {
         matches!(outcome, Some(Outcome::Reached { command_id: 2, .. })),
         "{outcome:?}"
     );
+    assert_eq!(ex.action_status(), ActionStatus::None);
 }
 
 #[test]
