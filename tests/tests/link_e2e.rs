@@ -1,7 +1,8 @@
 //! The robot's uplink (gta-onboard) against the Link server (gta-offboard) over real TLS on
 //! 127.0.0.1 with generated credentials: the map streamed in deltas ends with equal content
-//! hashes, a `GoTo` reaches the robot's command channel, a wrong token is refused, a wrong pinned
-//! fingerprint makes the robot refuse the server, the byte budget bounds the uplink, and a
+//! hashes; keyframes, alerts, acks, graph and state reach the mirror; a `GoTo` reaches the
+//! robot's command channel; a wrong token or protocol version is refused; a wrong pinned
+//! fingerprint makes the robot refuse the server; the byte budget bounds the uplink; and a
 //! server restart is followed by a reconnect and a resync.
 
 use std::sync::{Arc, RwLock};
@@ -147,6 +148,52 @@ async fn map_streams_in_deltas_and_a_goto_reaches_the_robot() {
     let stats = up.stats();
     assert!(stats.deltas_sent >= 2, "{stats:?}");
     assert_eq!(stats.snapshots_sent, 1, "{stats:?}");
+
+    // Keyframes, alerts, acks and the graph reach the mirror.
+    up.push_keyframe(wire::Keyframe {
+        keyframe_id: 4,
+        world_from_camera: Some(wire::Pose::from_isometry(
+            &nalgebra::Isometry3::translation(0.5, 0.5, 1.0),
+        )),
+        color_jpeg: vec![0xff, 0xd8, 0xff, 0xd9],
+        ..Default::default()
+    });
+    up.push_alert(wire::Alert {
+        text: "battery low".into(),
+        kind: wire::AlertKind::Battery.into(),
+        ..Default::default()
+    });
+    up.push_ack(wire::CommandAck {
+        command_id: 9,
+        accepted: true,
+        ..Default::default()
+    });
+    up.set_topo(wire::TopoGraph {
+        nodes: vec![wire::TopoNode {
+            node_id: 1,
+            x_m: 0.5,
+            y_m: 0.5,
+            visit_count: 1,
+        }],
+        current_node_id: Some(1),
+        ..Default::default()
+    });
+    tokio::time::timeout(WAIT, async {
+        loop {
+            let all = server.hub.with_mirror("drone1", |m| {
+                m.keyframes_near(0.5, 0.5, 0.1).len() == 1
+                    && m.alerts().any(|a| a.text == "battery low")
+                    && m.acks().any(|a| a.command_id == 9)
+                    && m.topo().is_some_and(|g| g.nodes.len() == 1)
+            });
+            if all == Some(true) {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await
+    .expect("keyframe, alert, ack and graph arrive");
 
     // A State goes up with the link's health filled in by the uplink.
     up.set_state(wire::State {
