@@ -319,3 +319,124 @@ impl Mirror {
         self.acks.iter()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gta_proto::map::BlockKey;
+    use gta_proto::wire;
+
+    fn hello() -> Hello {
+        Hello {
+            robot_id: "r".into(),
+            map_params: Some(wire::MapParams {
+                voxel_size_m: 0.05,
+                truncation_m: 0.15,
+                block_side_voxels: 8,
+            }),
+            ..Default::default()
+        }
+    }
+
+    fn msg(d: &gta_proto::map::Delta, seq: u64) -> MapDelta {
+        MapDelta {
+            delta_seq: seq,
+            base_version: d.base_version,
+            version: d.version,
+            block_count: d.block_count,
+            payload: d.bytes.clone(),
+            content_hash: d.content_hash.to_vec(),
+            full: d.full,
+        }
+    }
+
+    fn robot_map() -> VoxelMap {
+        let mut map = VoxelMap::new(MapParams::new(0.05, 0.15).expect("params"));
+        let mut e = map.edit();
+        let slot = e.allocate(BlockKey::new(1, 2, 3)).expect("alloc");
+        e.block_mut(slot).expect("block").weight[0] = 2.0;
+        map
+    }
+
+    #[test]
+    fn waits_for_a_snapshot_then_refuses_corrupt_fields_and_payloads() {
+        let map = robot_map();
+        let mut m = Mirror::new(&hello(), MirrorLimits::default()).expect("mirror");
+        assert_eq!(
+            m.on_delta(&msg(&map.delta_since(0).expect("delta"), 1)),
+            DeltaOutcome::AwaitingSnapshot
+        );
+        let mut bad = msg(&map.snapshot().expect("snap"), 2);
+        bad.content_hash[0] ^= 1;
+        assert!(matches!(
+            m.on_delta(&bad),
+            DeltaOutcome::Resync {
+                reason: ResyncReason::DecodeError,
+                ..
+            }
+        ));
+        let mut bad = msg(&map.snapshot().expect("snap"), 3);
+        bad.payload.truncate(bad.payload.len() / 2);
+        assert!(matches!(
+            m.on_delta(&bad),
+            DeltaOutcome::Resync {
+                reason: ResyncReason::DecodeError,
+                ..
+            }
+        ));
+        assert_eq!(m.resyncs(), 2);
+        assert_eq!(
+            m.on_delta(&msg(&map.snapshot().expect("snap"), 4)),
+            DeltaOutcome::Applied {
+                version: 1,
+                hash_matches: true
+            }
+        );
+        assert_eq!(m.map().content_hash(), map.content_hash());
+    }
+
+    #[test]
+    fn a_hello_without_usable_map_params_is_refused() {
+        let mut h = hello();
+        h.map_params = None;
+        assert!(Mirror::new(&h, MirrorLimits::default()).is_err());
+        let mut h = hello();
+        if let Some(p) = h.map_params.as_mut() {
+            p.block_side_voxels = 16;
+        }
+        let err = Mirror::new(&h, MirrorLimits::default()).unwrap_err();
+        assert!(err.to_string().contains("block_side_voxels"), "{err}");
+    }
+
+    #[test]
+    fn stores_are_bounded_and_keyframes_found_by_place() {
+        let limits = MirrorLimits {
+            keyframes: 2,
+            poses: 2,
+            alerts: 1,
+            acks: 1,
+        };
+        let mut m = Mirror::new(&hello(), limits).expect("mirror");
+        for (id, x) in [(1, 0.0), (2, 5.0), (3, 10.0)] {
+            m.on_keyframe(Keyframe {
+                keyframe_id: id,
+                world_from_camera: Some(wire::Pose::from_isometry(
+                    &nalgebra::Isometry3::translation(x, 0.0, 1.0),
+                )),
+                ..Default::default()
+            });
+            m.on_alert(Alert::default());
+            m.on_state(State::default());
+        }
+        let ids: Vec<u64> = m.keyframes().map(|k| k.keyframe.keyframe_id).collect();
+        assert_eq!(ids, [2, 3]);
+        assert_eq!(m.alerts().len(), 1);
+        assert_eq!(m.states().len(), 2);
+        let near: Vec<u64> = m
+            .keyframes_near(9.0, 0.0, 4.5)
+            .iter()
+            .map(|k| k.keyframe.keyframe_id)
+            .collect();
+        assert_eq!(near, [3, 2]);
+    }
+}
