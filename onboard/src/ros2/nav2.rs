@@ -433,3 +433,39 @@ impl Nav2Client {
         Ok(events)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn results_map_to_reached_or_failed_with_nav2s_reason() {
+        assert_eq!(
+            outcome(GoalStatusEnum::Succeeded, 0, ""),
+            Nav2Outcome::Reached
+        );
+        let o = outcome(GoalStatusEnum::Aborted, 206, "the goal is occupied");
+        assert_eq!(
+            o,
+            Nav2Outcome::Failed {
+                failure: Nav2Failure::Aborted,
+                error_code: 206,
+                reason: "the goal is occupied".into()
+            }
+        );
+        assert_eq!(o.ack_reason(), AckReason::Unreachable);
+        // Humble: no message, so the status and code describe it.
+        let Nav2Outcome::Failed {
+            failure, reason, ..
+        } = outcome(GoalStatusEnum::Canceled, 0, "")
+        else {
+            panic!("a cancelled goal is not reached")
+        };
+        assert_eq!(failure, Nav2Failure::Canceled);
+        assert!(reason.contains("Canceled"), "{reason}");
+        assert_eq!(
+            outcome(GoalStatusEnum::Canceled, 0, "").ack_reason(),
+            AckReason::Unspecified
+        );
+    }
+}

@@ -204,3 +204,29 @@ impl Ros2Pose {
         newest
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn poses_normalise_the_quaternion_and_refuse_a_zero_or_non_finite_one() {
+        let q = Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 2.0 * (0.25f64).sin(),
+            w: 2.0 * (0.25f64).cos(),
+        };
+        let iso = isometry([1.0, 2.0, 0.0], &q).expect("a pose");
+        assert!((iso.rotation.angle() - 0.5).abs() < 1e-12);
+        assert_eq!(iso.translation.vector.x, 1.0);
+        let zero = Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 0.0,
+        };
+        assert!(isometry([0.0; 3], &zero).is_none());
+        assert!(isometry([f64::NAN, 0.0, 0.0], &Quaternion::default()).is_none());
+    }
+}
