@@ -278,14 +278,9 @@ fn run_goal(
             return None;
         }
         let now = clock.now();
-        let pose = ap.pose().map(|p| p.world_from_body);
-        let tick = ex.tick(
-            now,
-            pose.as_ref(),
-            map,
-            &decision(now, Response::Proceed, true),
-        );
-        control::apply(ap, &tick).unwrap();
+        let proceed = decision(now, Response::Proceed, true);
+        let (tick, error) = control::drive(ap, ex, now, map, &proceed);
+        assert!(error.is_none(), "{error:?}");
         if tick.outcome.is_some() {
             return tick.outcome;
         }

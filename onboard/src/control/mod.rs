@@ -629,3 +629,37 @@ pub fn apply(autopilot: &MavlinkAutopilot, tick: &Tick) -> Result<(), mavlink::E
         None => Ok(()),
     }
 }
+
+/// One control step of the run loop on a [`MavlinkAutopilot`]: ticks the executor with the
+/// latest pose and carries the tick out ([`apply`]). When the flight controller refuses (or
+/// does not answer) a request, the running goal fails with [`Failure::Refused`], the drone
+/// holds where it is (while setpoints are allowed), and the error is returned alongside for
+/// the alert. Blocks for a command's ack (at most the ack timeout) on ticks that make a
+/// request.
+pub fn drive(
+    autopilot: &MavlinkAutopilot,
+    executor: &mut Executor,
+    now: Timestamp,
+    map: &VoxelMap,
+    decision: &Decision,
+) -> (Tick, Option<mavlink::Error>) {
+    let pose = autopilot.pose().map(|p| p.world_from_body);
+    let mut tick = executor.tick(now, pose.as_ref(), map, decision);
+    let Err(e) = apply(autopilot, &tick) else {
+        return (tick, None);
+    };
+    let failed = executor.fail(Failure::Refused, e.to_string(), pose.as_ref());
+    tick.outcome = tick.outcome.or(failed);
+    if let Some(p) = pose {
+        let hold = Setpoint {
+            position_m: position_of(&p),
+            yaw_rad: Some(yaw_of(&p)),
+        };
+        executor.set_hold(hold);
+        if decision.send_setpoints {
+            autopilot.set_setpoint(Some(hold));
+            tick.setpoint = Some(hold);
+        }
+    }
+    (tick, Some(e))
+}
