@@ -37,7 +37,7 @@ fn write(stream: &mut TcpStream, seq: &mut u8, msg: &MavMessage) {
 }
 
 #[test]
-fn tcp_link_telemetry_heartbeat_stream_requests_and_a_refused_arm() {
+fn tcp_link_telemetry_heartbeat_stream_requests_a_refused_arm_and_an_unanswered_command() {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let port = listener.local_addr().unwrap().port();
     let clock: Arc<dyn Clock> = Arc::new(SystemClock::new());
@@ -47,7 +47,7 @@ fn tcp_link_telemetry_heartbeat_stream_requests_and_a_refused_arm() {
         ..Autopilot::default()
     };
     let params = LinkParams {
-        ack_timeout: Duration::from_secs(3),
+        ack_timeout: Duration::from_millis(1500),
         stream_silence: Duration::from_millis(500),
     };
     let ap = Arc::new(MavlinkAutopilot::connect(&config, clock, params).unwrap());
@@ -150,5 +150,32 @@ fn tcp_link_telemetry_heartbeat_stream_requests_and_a_refused_arm() {
             reason: Some(r),
         }) => assert_eq!(r, "Arming denied: test"),
         other => panic!("expected the refusal, got {other:?}"),
+    }
+
+    // A command nobody answers is sent three times (confirmation 0, 1, 2) within the ack
+    // timeout, then reported as a timeout naming it.
+    let takeoff = {
+        let ap = ap.clone();
+        std::thread::spawn(move || ap.takeoff_command(1.5))
+    };
+    let mut confirmations = Vec::new();
+    while confirmations.len() < 3 {
+        let (_, msg) = reader
+            .read_any_message::<MavMessage>()
+            .expect("the backend keeps sending");
+        if let MavMessage::COMMAND_LONG(c) = msg
+            && c.command == MavCmd::MAV_CMD_NAV_TAKEOFF
+        {
+            assert!((c.param7 - 1.5).abs() < 1e-6);
+            confirmations.push(c.confirmation);
+        }
+    }
+    assert_eq!(confirmations, [0, 1, 2]);
+    match takeoff.join().unwrap() {
+        Err(Error::Timeout {
+            command: MavCmd::MAV_CMD_NAV_TAKEOFF,
+            timeout_s,
+        }) => assert!((timeout_s - 1.5).abs() < 1e-9),
+        other => panic!("expected a timeout, got {other:?}"),
     }
 }
