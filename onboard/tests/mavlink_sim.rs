@@ -20,7 +20,7 @@ use gta_onboard::config::{Autopilot, MavlinkFlavor, VehicleKind};
 use gta_onboard::control::{self, Executor, ExecutorParams, Failure, GoTo, Outcome};
 use gta_onboard::hal::{Clock, SystemClock};
 use gta_onboard::mavlink::{Error, FlightMode, Landed, LinkParams, MavlinkAutopilot, Telemetry};
-use gta_onboard::safety::{Action, Decision, Response};
+use gta_onboard::safety::{Action, Cause, Decision, Inputs, Limits, Response, Supervisor};
 use gta_onboard::validate;
 use gta_proto::map::{BLOCK_VOXELS, Block, BlockKey, MapParams, VoxelMap};
 use gta_proto::wire::Timestamp;
@@ -496,4 +496,55 @@ fn px4_failsafe_when_the_setpoint_stream_stops() {
         .map(|s| -s["ned"][2].as_f64().unwrap())
         .fold(f64::NEG_INFINITY, f64::max);
     assert!((top - HEIGHT_M).abs() < 0.3, "highest {top}");
+}
+
+#[test]
+fn a_dead_flight_controller_makes_the_supervisor_stop_the_setpoints() {
+    let port = free_port();
+    let mut sim = Sim::start("px4", port, "silent");
+    let (ap, clock) = connect(MavlinkFlavor::Px4, port);
+    let map = empty_map();
+    let mut ex = executor();
+    take_off(&ap, &mut ex);
+    let mut supervisor = Supervisor::new(VehicleKind::Drone, Limits::default(), None);
+    let inputs = |ap: &MavlinkAutopilot, now: Timestamp| {
+        // Everything else is fresh: only the flight controller can go quiet.
+        let mut i = Inputs {
+            last_server_message: Some(now),
+            last_camera_frame: Some(now),
+            ..Inputs::default()
+        };
+        ap.fill_safety_inputs(&mut i);
+        i
+    };
+    let now = clock.now();
+    let d = supervisor.update(now, &inputs(&ap, now));
+    assert!(d.send_setpoints && d.causes.is_empty(), "{d:?}");
+    let battery = inputs(&ap, now)
+        .battery_percent
+        .expect("SYS_STATUS battery");
+    assert!(battery > 50.0, "{battery}");
+
+    // The flight controller dies.
+    sim.child.kill().unwrap();
+    sim.child.wait().unwrap();
+    let mut stopped = None;
+    for _ in 0..100 {
+        let now = clock.now();
+        let d = supervisor.update(now, &inputs(&ap, now));
+        let (tick, _) = control::drive(&ap, &mut ex, now, &map, &d);
+        if !d.send_setpoints {
+            assert!(d.causes.contains(&Cause::AutopilotSilent), "{d:?}");
+            assert!(tick.setpoint.is_none());
+            stopped = Some(now);
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let stopped = stopped.expect("the supervisor stops the setpoints");
+    let last = ap.last_heartbeat().unwrap();
+    let silent_s = (stopped.ns - last.ns) as f64 * 1e-9;
+    // autopilot_timeout = 1 s after the last heartbeat (1 Hz), within a tick.
+    assert!((1.0..1.5).contains(&silent_s), "{silent_s}");
+    assert!(ap.setpoint().is_none(), "the stream is off");
 }

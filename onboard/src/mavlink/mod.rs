@@ -449,6 +449,19 @@ impl MavlinkAutopilot {
         lock(&self.shared.telemetry).heartbeat.map(|h| h.received)
     }
 
+    /// Fills the safety supervisor's flight-controller inputs: the last heartbeat (a dead or
+    /// erroring link shows as its age), the last pose and its position, the battery.
+    pub fn fill_safety_inputs(&self, inputs: &mut crate::safety::Inputs) {
+        let t = lock(&self.shared.telemetry);
+        inputs.last_autopilot_heartbeat = t.heartbeat.map(|h| h.received);
+        inputs.last_pose = t.pose.map(|p| p.received);
+        inputs.position_m = t.pose.map(|p| {
+            let v = p.world_from_body.translation.vector;
+            [v.x, v.y, v.z]
+        });
+        inputs.battery_percent = t.battery_percent;
+    }
+
     /// The latest pose.
     pub fn pose(&self) -> Option<FcPose> {
         lock(&self.shared.telemetry).pose
