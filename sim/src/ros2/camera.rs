@@ -70,7 +70,7 @@ impl CameraTopics {
             step: 2 * w,
             data: Bytes(depth),
         };
-        (color, depth, CameraInfo::from_camera(info, ns))
+        (color, depth, super::msgs::camera_info_from(info, ns))
     }
 
     /// Publishes a frame (a lost sample is not an error: the streams are best effort).
