@@ -295,8 +295,8 @@ pub fn decode_move(
                 .iter()
                 .find(|c| c.view_id == id)
                 .ok_or(DecodeError::NoSuchView { view })?;
-            let px = u / 1000.0 * f64::from(cam.camera.width_px);
-            let py = v / 1000.0 * f64::from(cam.camera.height_px);
+            let [px, py] =
+                crate::views::uv_to_pixel(u, v, cam.camera.width_px, cam.camera.height_px);
             let dir = (cam.world_from_camera.rotation * cam.camera.ray(px, py)).normalize();
             let o = cam.world_from_camera.translation.vector;
             let hit = inputs

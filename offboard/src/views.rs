@@ -249,11 +249,13 @@ pub fn ego_image(jpeg: &[u8], camera: &PinholeCamera, view_id: u8) -> Result<Ima
     Ok(image)
 }
 
-/// Normalised `(u, v)` to a continuous pixel position of an image of `width × height`.
+/// Normalised `(u, v)` to a continuous pixel position of an image of `width × height`, in the
+/// convention of the wire's intrinsics (OpenCV / ROS: pixel `i`'s centre is at `i`, so the
+/// image spans `[-0.5, width - 0.5]`; `(u, v) = (0, 0)` is the image's top-left corner).
 pub fn uv_to_pixel(u: f64, v: f64, width_px: u32, height_px: u32) -> [f64; 2] {
     [
-        u / 1000.0 * f64::from(width_px),
-        v / 1000.0 * f64::from(height_px),
+        u / 1000.0 * f64::from(width_px) - 0.5,
+        v / 1000.0 * f64::from(height_px) - 0.5,
     ]
 }
 
@@ -372,6 +374,6 @@ mod tests {
             .filter(|&(x, y)| img.get(x, y) == Some(palette::AGENT))
             .count();
         assert!(red > 20, "{red}");
-        assert_eq!(uv_to_pixel(500.0, 250.0, 200, 100), [100.0, 25.0]);
+        assert_eq!(uv_to_pixel(500.0, 250.0, 200, 100), [99.5, 24.5]);
     }
 }

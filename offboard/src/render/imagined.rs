@@ -17,7 +17,7 @@ use crate::raster::Image;
 use crate::render::bev::palette;
 use crate::render::skip::SkipCaster;
 
-/// Pinhole intrinsics (pixel centres at integer + 0.5, as in `gta.proto`).
+/// Pinhole intrinsics (pixel `i`'s centre at `i`, as OpenCV / ROS and `gta.proto` have it).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PinholeCamera {
     /// Width, pixels.
@@ -44,8 +44,8 @@ impl PinholeCamera {
             height_px,
             fx_px: 385.0 * k,
             fy_px: 385.0 * k,
-            cx_px: f64::from(width_px) / 2.0,
-            cy_px: f64::from(height_px) / 2.0,
+            cx_px: (f64::from(width_px) - 1.0) / 2.0,
+            cy_px: (f64::from(height_px) - 1.0) / 2.0,
         }
     }
 
@@ -140,7 +140,7 @@ pub fn render_imagined_with(
             let mut row = Vec::with_capacity(w * 3);
             let mut misses = 0;
             for px in 0..w {
-                let d = rot * camera.ray(px as f64 + 0.5, py as f64 + 0.5).normalize();
+                let d = rot * camera.ray(px as f64, py as f64).normalize();
                 let hit = caster.cast(
                     [origin.x, origin.y, origin.z],
                     [d.x, d.y, d.z],
