@@ -148,15 +148,17 @@ struct ServeArgs {
     /// Write the run report (start pose, true trajectory at 10 Hz) as JSON here on exit.
     #[arg(long)]
     report: Option<PathBuf>,
-    /// The rover's ROS 2 domain id (default: `ROS_DOMAIN_ID`, else 0). DDS stays on 127.0.0.1.
+    /// The ROS 2 domain id (default: `ROS_DOMAIN_ID`, else 0). DDS stays on 127.0.0.1. The
+    /// drone speaks ROS 2 (`/clock`, `/tf`, the camera) only with this or --camera.
     #[arg(long)]
     ros_domain: Option<u16>,
     /// Whose `NavigateToPose` layout the rover's Nav2 speaks: jazzy or humble.
     #[arg(long, default_value = "jazzy")]
     ros_distro: String,
-    /// The rover camera's stream: WIDTHxHEIGHT@HZ (e.g. 640x480@15), or "off".
-    #[arg(long, default_value = "640x480@15")]
-    camera: String,
+    /// The camera's stream: WIDTHxHEIGHT@HZ (e.g. 640x480@15), or "off" (default: 640x480@15;
+    /// for the drone off unless --ros-domain is given).
+    #[arg(long)]
+    camera: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -490,15 +492,38 @@ fn serve(args: &ServeArgs) -> Result<()> {
         start.yaw_rad,
     ))?;
     let mut server = Server::new(sim, link);
+    if args.ros_domain.is_some() || args.camera.is_some() {
+        use gta_sim::ros2::node::{domain_id_from_env, loopback_context, topics};
+        let domain = match args.ros_domain {
+            Some(d) => d,
+            None => domain_id_from_env()?.unwrap_or(0),
+        };
+        let camera_text = args.camera.as_deref().unwrap_or(DEFAULT_CAMERA);
+        let context = loopback_context(domain).context("making the DDS participant")?;
+        let ros =
+            gta_sim::ros2::drone::DroneRos::new(&context, server.sim(), camera_arg(camera_text)?)
+                .context("starting the drone's ROS 2 node")?;
+        server = server.with_ros(ros);
+        write_stdout(&format!(
+            "ros2 domain {domain} on 127.0.0.1 only; node /{}; topics {} {} {} {} {} (camera {camera_text})\n",
+            gta_sim::ros2::drone::NODE_NAME,
+            topics::CLOCK,
+            topics::TF,
+            topics::COLOR,
+            topics::DEPTH,
+            topics::CAMERA_INFO,
+        ))?;
+    }
     let report = server
         .run(&mut Pacer::new(pacing), &stop, args.duration_s)
         .context("running the simulator")?;
     eprintln!(
-        "gta-sim serve: stopped at {:.3} s simulation time after {} steps; {} MAVLink messages in, {} out; {} collisions",
+        "gta-sim serve: stopped at {:.3} s simulation time after {} steps; {} MAVLink messages in, {} out; {} camera frames; {} collisions",
         report.sim_s,
         report.steps,
         report.messages_received,
         report.messages_sent,
+        report.camera_frames,
         report.collisions
     );
     if let Some(path) = &args.report {
@@ -562,6 +587,9 @@ fn drone_bench(scene: &str, sim_s: f64) -> Result<()> {
     write_stdout(&(report.to_string() + "\n"))
 }
 
+/// The camera's stream when ROS 2 is on and --camera is not given.
+const DEFAULT_CAMERA: &str = "640x480@15";
+
 /// `WIDTHxHEIGHT@HZ` or `off`.
 fn camera_arg(text: &str) -> Result<Option<gta_sim::ros2::server::CameraOptions>> {
     if text == "off" {
@@ -599,9 +627,10 @@ fn serve_rover(args: &ServeArgs) -> Result<()> {
         .ros_distro
         .parse()
         .map_err(|e: String| anyhow::anyhow!(e))?;
+    let camera_text = args.camera.as_deref().unwrap_or(DEFAULT_CAMERA);
     let options = RoverOptions {
         distro,
-        camera: camera_arg(&args.camera)?,
+        camera: camera_arg(camera_text)?,
         ..RoverOptions::default()
     };
     let context = loopback_context(domain).context("making the DDS participant")?;
@@ -634,7 +663,7 @@ fn serve_rover(args: &ServeArgs) -> Result<()> {
         topics::COLOR,
         topics::DEPTH,
         topics::CAMERA_INFO,
-        args.camera,
+        camera_text,
         start.yaw_rad,
     ))?;
     let report = server

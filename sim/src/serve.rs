@@ -416,15 +416,18 @@ pub struct RunReport {
     pub messages_sent: u64,
     /// Collisions the FC detected.
     pub collisions: u64,
+    /// Camera frames published over ROS 2 (0 without [`Server::with_ros`]).
+    pub camera_frames: u64,
     /// The true trajectory at 10 Hz.
     pub trajectory: Vec<TruthSample>,
 }
 
-/// The drone simulator with its `MAVLink` link.
+/// The drone simulator with its `MAVLink` link (and, optionally, its ROS 2 side).
 #[derive(Debug)]
 pub struct Server {
     sim: DroneSim,
     link: MavlinkUdp,
+    ros: Option<crate::ros2::drone::DroneRos>,
     trajectory: Vec<TruthSample>,
 }
 
@@ -437,8 +440,17 @@ impl Server {
         Self {
             sim,
             link,
+            ros: None,
             trajectory: Vec::new(),
         }
+    }
+
+    /// Also publishes `/clock`, `/tf` and the camera over ROS 2 (see [`crate::ros2::drone`]),
+    /// stepped with the physics.
+    #[must_use]
+    pub fn with_ros(mut self, ros: crate::ros2::drone::DroneRos) -> Self {
+        self.ros = Some(ros);
+        self
     }
 
     /// The simulator.
@@ -451,11 +463,18 @@ impl Server {
         &self.link
     }
 
-    /// One step: messages in, physics and FC, telemetry out, truth sampled.
+    /// One step: messages in, the camera frame due (with ROS 2), physics and FC, telemetry and
+    /// `/clock` out, truth sampled.
     pub fn step(&mut self) -> io::Result<()> {
         self.link.poll(&mut self.sim)?;
+        if let Some(ros) = self.ros.as_mut() {
+            ros.before_step(&mut self.sim).map_err(io::Error::other)?;
+        }
         self.sim.step();
         self.link.publish(&mut self.sim)?;
+        if let Some(ros) = self.ros.as_mut() {
+            ros.after_step(&self.sim);
+        }
         let now = self.sim.clock().now_ns();
         if now % TRUTH_PERIOD_NS < self.sim.clock().step_ns() {
             let s = self.sim.state();
@@ -507,6 +526,10 @@ impl Server {
             messages_received,
             messages_sent,
             collisions: self.sim.fc().collisions(),
+            camera_frames: self
+                .ros
+                .as_ref()
+                .map_or(0, crate::ros2::drone::DroneRos::frames),
             trajectory: self.trajectory.clone(),
         }
     }
