@@ -6,6 +6,10 @@
 //! (the 4-view scan, paper Sec. III). Heading is the camera's viewing direction projected onto
 //! the world x-y plane; a camera looking (nearly) straight up or down has no heading, and only
 //! its position counts. The selector remembers only the last keyframe: constant memory.
+//!
+//! [`encode`] turns a selected frame into the wire `Keyframe` (JPEG colour, optional zstd depth).
+
+pub mod encode;
 
 use std::f64::consts::{PI, TAU};
 
