@@ -606,6 +606,41 @@ mod tests {
     }
 
     #[test]
+    #[allow(
+        clippy::disallowed_methods,
+        reason = "prints the encode time of a textured 640×480 keyframe; nothing asserts on it"
+    )]
+    fn textured_frame_size_and_time() {
+        // Closer to a camera image than flat tiles: gradients plus ±8 of pseudo-random texture.
+        let mut f = frame(W, H);
+        let mut x = 0x2545_f491_u32;
+        f.color = (0..W * H)
+            .flat_map(|i| {
+                let (u, v) = (i % W, i / W);
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                let n = (x % 17) as i32 - 8;
+                let base = [u * 200 / W, v * 200 / H, (u + v) * 100 / (W + H)];
+                base.map(|b| (b as i32 + 28 + n).clamp(0, 255) as u8)
+            })
+            .collect();
+        let t0 = std::time::Instant::now();
+        let kf = encode(&f, &pose(), SCAN, &EncodeParams::default()).expect("encodes");
+        let elapsed = t0.elapsed();
+        let (w, h, rgb) = decode_jpeg(&kf.color_jpeg);
+        assert_eq!((w, h), (640, 480));
+        let mad = mean_abs_diff(&rgb, &f.color);
+        println!(
+            "640x480 textured keyframe, JPEG q85: {} bytes, encode {:.2} ms (test profile), \
+             mean abs diff {mad:.2}",
+            kf.color_jpeg.len(),
+            elapsed.as_secs_f64() * 1e3
+        );
+        assert!(mad < 6.0, "mean abs diff {mad}");
+    }
+
+    #[test]
     fn metres_depth_becomes_millimetres() {
         let mut f = frame(4, 2);
         f.depth = DepthData::Metres(vec![
