@@ -180,22 +180,7 @@ pub fn actuator_mjcf() -> String {
 /// Inserts the drone at `start` into a scene's MJCF (as [`crate::world::mjcf::write_mjcf`]
 /// writes it, or any MJCF with a `<worldbody>`). The MJCF must not already hold a drone.
 pub fn insert_into_mjcf(mjcf: &str, start: &StartPose) -> Result<String, Error> {
-    let wb = mjcf
-        .rfind("</worldbody>")
-        .ok_or(Error::NoInsertPoint("</worldbody>"))?;
-    let end = mjcf
-        .rfind("</mujoco>")
-        .ok_or(Error::NoInsertPoint("</mujoco>"))?;
-    if end < wb {
-        return Err(Error::NoInsertPoint("</mujoco>"));
-    }
-    let mut out = String::with_capacity(mjcf.len() + 4096);
-    out.push_str(&mjcf[..wb]);
-    out.push_str(&body_mjcf(start));
-    out.push_str(&mjcf[wb..end]);
-    out.push_str(&actuator_mjcf());
-    out.push_str(&mjcf[end..]);
-    Ok(out)
+    super::splice_into_mjcf(mjcf, &body_mjcf(start), &actuator_mjcf()).map_err(Error::NoInsertPoint)
 }
 
 /// The drone's rigid-body state, world frame (z up), as `MuJoCo` has it after the last step.
