@@ -231,9 +231,9 @@ impl Default for Camera {
     fn default() -> Self {
         Self {
             backend: CameraBackend::Ros2,
-            color_topic: "/camera/color/image_raw".to_owned(),
-            depth_topic: "/camera/aligned_depth_to_color/image_raw".to_owned(),
-            info_topic: "/camera/color/camera_info".to_owned(),
+            color_topic: "/camera/camera/color/image_raw".to_owned(),
+            depth_topic: "/camera/camera/aligned_depth_to_color/image_raw".to_owned(),
+            info_topic: "/camera/camera/color/camera_info".to_owned(),
             replay_path: None,
             realsense_serial: None,
             max_frame_age_s: 0.5,
