@@ -26,7 +26,7 @@ use std::time::Duration;
 
 use gta_proto::wire::link_server::{Link, LinkServer};
 use gta_proto::wire::{
-    self, Downlink, MapAck, Resync, ResyncReason, Timestamp, Uplink, VehicleKind, downlink, uplink,
+    self, Downlink, MapAck, Resync, ResyncReason, Uplink, VehicleKind, downlink, uplink,
 };
 use tokio::sync::{broadcast, mpsc, watch};
 use tokio_stream::Stream;
@@ -37,28 +37,8 @@ use tonic::{Request, Response, Status, Streaming};
 pub use credentials::{ServerCredentials, TokenStore};
 pub use mirror::{DeltaOutcome, Mirror, MirrorLimits, StoredKeyframe};
 
-/// The server's clock for `Downlink.stamp`.
-pub trait Clock: Send + Sync {
-    /// Now, nanoseconds.
-    fn now(&self) -> Timestamp;
-}
-
-/// Unix time from the OS.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct SystemClock;
-
-impl Clock for SystemClock {
-    #[allow(
-        clippy::disallowed_methods,
-        reason = "the server's real-time clock boundary"
-    )]
-    fn now(&self) -> Timestamp {
-        let ns = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos() as i64);
-        Timestamp::from_ns(ns)
-    }
-}
+/// The server's clock for `Downlink.stamp` (the system clock in production).
+pub use gta_proto::clock::{Clock, SystemClock};
 
 /// How the server runs.
 #[derive(Clone)]
@@ -100,7 +80,7 @@ impl ServerConfig {
             event_queue: 1024,
             hello_timeout: Duration::from_secs(10),
             mirror_limits: MirrorLimits::default(),
-            clock: Arc::new(SystemClock),
+            clock: Arc::new(SystemClock::new()),
         }
     }
 }

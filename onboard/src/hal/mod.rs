@@ -4,6 +4,5 @@
 //! - [`Clock`]: where time comes from ([`SystemClock`] on hardware, [`ManualClock`] in tests and
 //!   replay). Nothing outside this module reads the OS clock.
 
-mod clock;
-
-pub use clock::{Clock, ManualClock, SystemClock, add_duration, duration_between};
+// One clock for all of gta: it lives in gta-proto so the server and the simulator share it.
+pub use gta_proto::clock::{Clock, ManualClock, SystemClock, add_duration, duration_between};

@@ -1,4 +1,4 @@
-//! Time for the whole runtime (DESIGN §4): nanosecond [`Timestamp`]s from one [`Clock`].
+//! Time for every part of gta (DESIGN §4): nanosecond [`Timestamp`]s from one [`Clock`].
 //!
 //! Logic never reads the OS clock; it gets `now` as an argument, and whatever produces that
 //! argument holds a `Clock`. On hardware that is [`SystemClock`], in tests and replay a
@@ -9,7 +9,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicI64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use gta_proto::wire::Timestamp;
+use crate::wire::Timestamp;
 
 /// A source of time.
 pub trait Clock: Send + Sync {
@@ -30,7 +30,7 @@ impl SystemClock {
     /// Reads the wall clock once, as the origin.
     #[allow(
         clippy::disallowed_methods,
-        reason = "the one place the runtime reads the OS clock (DESIGN §4)"
+        reason = "the one place gta reads the OS clock (DESIGN §4)"
     )]
     pub fn new() -> Self {
         let start = Instant::now();
