@@ -5,6 +5,8 @@
 //! It depends on `gta-proto` only and never on `gta-onboard`.
 //!
 //! The reasoning interface, as a library (no server or model client yet):
+//! - [`brain`]: the chat-completion interface every model (and the oracle, and replay) answers
+//!   through.
 //! - [`answer`]: parsing the model's replies, with errors meant to be sent back to it.
 //! - [`columns`]: the map seen from above (surface height and ground class per voxel column).
 //! - [`counterfactual`]: candidate moves decoded, rolled out and described for the second turn.
@@ -18,6 +20,7 @@
 //! - [`views`]: the four ego views of a step (the paper's selection rule) and their grid overlay.
 
 pub mod answer;
+pub mod brain;
 pub mod columns;
 pub mod counterfactual;
 pub mod decode;
