@@ -16,7 +16,11 @@ fn main() -> Result<(), Box<dyn Error>> {
     config.skip_debug([".gta.v1.Hello"]);
 
     let grpc = std::env::var_os("CARGO_FEATURE_GRPC").is_some();
+    // The FileDescriptorSet of gta.proto: the schema of gta's own messages in MCAP recordings
+    // (`wire::FILE_DESCRIPTOR_SET`).
+    let out_dir = std::path::PathBuf::from(std::env::var_os("OUT_DIR").ok_or("OUT_DIR unset")?);
     tonic_prost_build::configure()
+        .file_descriptor_set_path(out_dir.join("gta_descriptor_set.bin"))
         .build_client(grpc)
         .build_server(grpc)
         // No `connect` helper: it would need tonic's transport, which the binaries choose.

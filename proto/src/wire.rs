@@ -30,6 +30,11 @@ pub mod pb {
 
 pub use pb::*;
 
+/// The `google.protobuf.FileDescriptorSet` of `gta.proto` (serialised): the schema MCAP
+/// recordings give gta's own messages (`protobuf` encoding, schema name `gta.v1.<Message>`).
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/gta_descriptor_set.bin"));
+
 /// The protocol version this build speaks; both sides must speak the same one. Bump it for
 /// every change that an older peer would misread, and record it in `proto/CHANGES.md`.
 pub const PROTOCOL_VERSION: u32 = 1;
