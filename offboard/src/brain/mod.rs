@@ -17,6 +17,8 @@ use std::time::Duration;
 
 use crate::render::bev::BevTransform;
 
+pub mod openai;
+
 /// Who says a message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
