@@ -22,8 +22,10 @@
 pub mod answer;
 pub mod brain;
 pub mod columns;
+pub mod config;
 pub mod counterfactual;
 pub mod decode;
+pub mod episode;
 pub mod link;
 pub mod nav;
 pub mod prompt;

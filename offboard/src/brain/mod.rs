@@ -18,6 +18,7 @@ use std::time::Duration;
 use crate::render::bev::BevTransform;
 
 pub mod openai;
+pub mod oracle;
 
 /// Who says a message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

@@ -1,0 +1,245 @@
+//! The oracle brain: **privileged, simulation only**. It knows the episode's reference path and
+//! goal (which no real robot has) and answers every request as a perfect model would, as JSON
+//! text that goes through the same parsers, decoding and validation as a model's answer. It
+//! exercises everything but the model, and its success rate is the ceiling the pipeline allows.
+//!
+//! - Step / Rollouts: the point `lookahead_m` ahead along the reference path from the point of
+//!   the path nearest to the robot ([`StepContext::position`]), as a BEV move
+//!   ([`crate::render::bev::BevTransform::world_to_uv`]); `stop` within `stop_radius_m` of the
+//!   goal.
+//! - Checklist: one item. Propose: that move as the only candidate.
+
+use std::time::Duration;
+
+use serde_json::json;
+
+use super::{Brain, BrainError, BrainFuture, ChatReply, ChatRequest, Purpose, Usage};
+
+/// The oracle (privileged: reads the reference path; simulation only).
+#[derive(Debug, Clone, PartialEq)]
+pub struct OracleBrain {
+    path: Vec<[f64; 3]>,
+    goal: [f64; 3],
+    lookahead_m: f64,
+    stop_radius_m: f64,
+}
+
+impl OracleBrain {
+    /// An oracle following `reference_path` (world metres) to `goal`; the goal is appended to the
+    /// path when it is not its last point.
+    pub fn new(
+        reference_path: &[[f64; 3]],
+        goal: [f64; 3],
+        lookahead_m: f64,
+        stop_radius_m: f64,
+    ) -> Self {
+        let mut path = reference_path.to_vec();
+        if path
+            .last()
+            .is_none_or(|p| dist2(*p, goal) > 1e-6)
+        {
+            path.push(goal);
+        }
+        Self {
+            path,
+            goal,
+            lookahead_m,
+            stop_radius_m,
+        }
+    }
+
+    /// The point it aims at from `position` (world x, y), or `None` for stop.
+    pub fn target(&self, position: [f64; 3]) -> Option<[f64; 2]> {
+        if dist2(position, self.goal) <= self.stop_radius_m {
+            return None;
+        }
+        // The nearest point of the path: segment index and arc length there.
+        let mut best = (f64::INFINITY, 0.0);
+        let mut s0 = 0.0;
+        let segs: Vec<([f64; 3], [f64; 3], f64)> = self
+            .path
+            .windows(2)
+            .map(|w| (w[0], w[1], dist2(w[0], w[1])))
+            .collect();
+        if segs.is_empty() {
+            return Some([self.goal[0], self.goal[1]]);
+        }
+        for &(a, b, len) in &segs {
+            let t = if len > 1e-9 {
+                (((position[0] - a[0]) * (b[0] - a[0]) + (position[1] - a[1]) * (b[1] - a[1]))
+                    / (len * len))
+                    .clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let q = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), 0.0];
+            let d = dist2(position, q);
+            if d < best.0 - 1e-9 {
+                best = (d, s0 + t * len);
+            }
+            s0 += len;
+        }
+        // Walk `lookahead` further along the path, less what it takes to get back onto it.
+        let ahead = (self.lookahead_m - best.0).max(0.0);
+        let mut s = best.1 + ahead;
+        for &(a, b, len) in &segs {
+            if s <= len {
+                let t = if len > 1e-9 { s / len } else { 0.0 };
+                let q = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
+                if ahead > 0.0 {
+                    return Some(q);
+                }
+                // Far from the path: head straight for its nearest point, at most lookahead.
+                return Some(clamp_towards(position, q, self.lookahead_m));
+            }
+            s -= len;
+        }
+        Some(clamp_towards(
+            position,
+            [self.goal[0], self.goal[1]],
+            self.lookahead_m,
+        ))
+    }
+
+    fn answer(&self, request: &ChatRequest) -> Result<String, BrainError> {
+        if request.purpose == Purpose::Checklist {
+            return Ok(json!({"checklist": ["Follow the instruction to its goal and stop there"]})
+                .to_string());
+        }
+        let ctx = request.context.ok_or_else(|| {
+            BrainError::Unavailable("the oracle needs the step's context (position, BEV)".into())
+        })?;
+        let checklist = json!([{"done": false, "item": "Follow the instruction to its goal and stop there"}]);
+        let Some([x, y]) = self.target(ctx.position) else {
+            let done = json!([{"done": true, "item": "Follow the instruction to its goal and stop there"}]);
+            // The same shape ends a proposal and a step.
+            return Ok(json!({
+                "reasoning": "The goal is within reach: stop.",
+                "checklist": done,
+                "action": {"kind": "stop"},
+            })
+            .to_string());
+        };
+        let [u, v] = ctx.bev.world_to_uv(x, y);
+        let (u, v) = (u.round().clamp(0.0, 1000.0), v.round().clamp(0.0, 1000.0));
+        let reasoning = format!(
+            "The reference path continues towards ({x:.2}, {y:.2}) m in the world; that is \
+             (u={u:.0}, v={v:.0}) in the bird's-eye view."
+        );
+        Ok(match request.purpose {
+            Purpose::Propose => json!({
+                "reasoning": reasoning,
+                "checklist": checklist,
+                "candidates": [{"view": "bev", "u": u, "v": v, "why": "along the reference path"}],
+            }),
+            _ => json!({
+                "reasoning": reasoning,
+                "checklist": checklist,
+                "action": {"kind": "move", "view": "bev", "u": u, "v": v},
+            }),
+        }
+        .to_string())
+    }
+}
+
+fn dist2(a: [f64; 3], b: [f64; 3]) -> f64 {
+    (a[0] - b[0]).hypot(a[1] - b[1])
+}
+
+fn clamp_towards(from: [f64; 3], to: [f64; 2], max_m: f64) -> [f64; 2] {
+    let (dx, dy) = (to[0] - from[0], to[1] - from[1]);
+    let d = dx.hypot(dy);
+    if d <= max_m || d < 1e-9 {
+        to
+    } else {
+        [from[0] + dx * max_m / d, from[1] + dy * max_m / d]
+    }
+}
+
+impl Brain for OracleBrain {
+    fn name(&self) -> String {
+        "oracle (privileged)".to_owned()
+    }
+
+    fn complete<'a>(&'a self, request: &'a ChatRequest) -> BrainFuture<'a> {
+        Box::pin(async move {
+            let text = self.answer(request)?;
+            Ok(ChatReply {
+                text,
+                model: self.name(),
+                usage: Usage::default(),
+                latency: Duration::ZERO,
+                attempts: 1,
+            })
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::answer::{Action, ViewRef, parse_checklist_answer, parse_proposal, parse_step_answer};
+    use crate::brain::{Message, Role, StepContext};
+    use crate::render::bev::BevTransform;
+
+    fn bev() -> BevTransform {
+        BevTransform {
+            x_min_m: 0.0,
+            y_max_m: 10.0,
+            side_m: 10.0,
+            side_px: 1000,
+            left_px: 0,
+            top_px: 0,
+        }
+    }
+
+    fn request(purpose: Purpose, position: [f64; 3]) -> ChatRequest {
+        ChatRequest {
+            purpose,
+            messages: vec![Message::text(Role::User, "go")],
+            schema: None,
+            context: Some(StepContext {
+                position,
+                yaw_rad: 0.0,
+                bev: bev(),
+            }),
+        }
+    }
+
+    #[test]
+    fn aims_ahead_along_the_path_and_stops_at_the_goal() {
+        let o = OracleBrain::new(&[[1.0, 1.0, 0.0], [6.0, 1.0, 0.0]], [6.0, 5.0, 0.0], 2.0, 1.0);
+        let t = o.target([1.0, 1.2, 0.0]).unwrap();
+        assert!((t[0] - 2.8).abs() < 1e-6 && (t[1] - 1.0).abs() < 1e-6, "{t:?}");
+        // Around the corner.
+        let t = o.target([5.5, 1.0, 0.0]).unwrap();
+        assert!((t[0] - 6.0).abs() < 1e-6 && (t[1] - 2.5).abs() < 1e-6, "{t:?}");
+        assert_eq!(o.target([6.0, 4.2, 0.0]), None);
+        // Far off the path: straight towards it, no further than the lookahead.
+        let t = o.target([1.0, 8.0, 0.0]).unwrap();
+        assert!(dist2([1.0, 8.0, 0.0], [t[0], t[1], 0.0]) <= 2.0 + 1e-9, "{t:?}");
+        assert!(t[1] < 8.0);
+    }
+
+    #[tokio::test]
+    async fn answers_parse_with_the_same_parsers() {
+        let o = OracleBrain::new(&[[1.0, 1.0, 0.0]], [6.0, 1.0, 0.0], 2.0, 1.0);
+        let r = o.complete(&request(Purpose::Step, [1.0, 1.0, 0.0])).await.unwrap();
+        let a = parse_step_answer(&r.text).unwrap();
+        let Action::Move(m) = a.action else { panic!("a move") };
+        assert_eq!(m.view, ViewRef::Bev);
+        let [x, y] = bev().uv_to_world(m.u, m.v);
+        assert!((x - 3.0).abs() < 0.02 && (y - 1.0).abs() < 0.02, "{x} {y}");
+        let r = o.complete(&request(Purpose::Step, [5.5, 1.0, 0.0])).await.unwrap();
+        assert_eq!(parse_step_answer(&r.text).unwrap().action, Action::Stop);
+        let r = o.complete(&request(Purpose::Propose, [1.0, 1.0, 0.0])).await.unwrap();
+        assert_eq!(parse_proposal(&r.text, 3).unwrap().candidates.len(), 1);
+        let mut c = request(Purpose::Checklist, [0.0; 3]);
+        c.context = None;
+        let r = o.complete(&c).await.unwrap();
+        assert_eq!(parse_checklist_answer(&r.text).unwrap().len(), 1);
+        let mut s = request(Purpose::Step, [0.0; 3]);
+        s.context = None;
+        assert!(matches!(o.complete(&s).await, Err(BrainError::Unavailable(_))));
+    }
+}

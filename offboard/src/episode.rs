@@ -1,0 +1,1333 @@
+//! The episode loop: one tokio task per robot that turns an instruction into validated
+//! waypoints, one reasoning step at a time (paper Alg. 1, steps 3–4).
+//!
+//! 1. Wait for the robot's map snapshot and state; without keyframes, send `Scan` and wait for
+//!    it to end, so the first step has ego views.
+//! 2. The checklist call ([`prompt::checklist_prompt`], [`answer::parse_checklist_answer`]).
+//! 3. Each step, when the robot is idle: a consistent copy of the [`Mirror`] →
+//!    [`step::prepare_cached`] → the prompt (history window `w`, alerts including "previous
+//!    action failed") → the brain → [`answer::parse_step_answer`] → [`step::PreparedStep::decode`].
+//!    An unusable answer (unparsable, invalid, undecodable, refused by validation) goes back to
+//!    the model with the exact error, up to `retries` times; when they run out the robot is sent
+//!    `Hold` and the episode ends `failed`. A valid move becomes a `GoTo` (never an unvalidated
+//!    waypoint), and the step waits for its `CommandAck` and then for the robot's `State` to
+//!    report the action `SUCCEEDED` (reached) or `FAILED`/`CANCELLED` (failed); a timeout is a
+//!    failure (and the robot is held). `stop` ends the episode `stopped`.
+//! 4. With counterfactual rollouts on: the model first proposes up to `K` candidates, each is
+//!    decoded and rolled out on the mirror ([`counterfactual::evaluate`], imagined views with
+//!    `text+images`), and a second turn commits to one move or `stop`.
+//!
+//! Pause holds the robot after (or during) the current action and resumes it on resume; stop
+//! holds it and ends the episode `aborted`. Every request and reply is kept in the
+//! [`EpisodeReport`] (prompt text, image labels, reply, parsed action, waypoint, outcome) for
+//! the operator API and the transcript.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+
+use gta_proto::clock::{Clock, add_duration, duration_between};
+use gta_proto::wire::{self, ActionStatus, VehicleKind, downlink};
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+use tokio::sync::{broadcast, watch};
+
+use crate::answer::{self, Action, ChecklistItem};
+use crate::brain::oracle::OracleBrain;
+use crate::brain::{
+    Brain, ChatReply, ChatRequest, Message, Part, Purpose, ResponseSchema, Role, StepContext, Usage,
+};
+use crate::columns::ColumnGrid;
+use crate::config::{Counterfactual, EpisodeSection, OracleSection, StepSection};
+use crate::counterfactual;
+use crate::decode::{DecodeConfig, Waypoint};
+use crate::link::{Event, Hub, Mirror};
+use crate::prompt::{self, HistoryEntry};
+use crate::render::{ImaginedConfig, PinholeCamera};
+use crate::step::{self, PreparedStep, StepConfig, World};
+use crate::views::KeyframeInfo;
+
+/// What an episode is started with (the operator API's `POST /api/robots/{id}/episode` body).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeSpec {
+    /// The instruction.
+    pub instruction: String,
+    /// For the oracle brain only (simulation): the reference path and goal, world metres.
+    #[serde(default)]
+    pub oracle: Option<OracleSpec>,
+}
+
+/// The privileged part of a simulated episode, read by the oracle brain only.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OracleSpec {
+    /// The reference path, world metres.
+    pub reference_path: Vec<[f64; 3]>,
+    /// The goal, world metres.
+    pub goal: [f64; 3],
+}
+
+/// Where an episode is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeStatus {
+    /// Waiting for the robot's map, state and first scan; the checklist call.
+    Starting,
+    /// Stepping.
+    Running,
+    /// Paused by the operator (the robot holds).
+    Paused,
+    /// The brain answered `stop`.
+    Stopped,
+    /// Ended by a failure (unusable answers after the retries, the brain unavailable, the
+    /// robot gone); the robot was told to hold.
+    Failed,
+    /// Stopped (or e-stopped) by the operator.
+    Aborted,
+    /// The step or time budget ran out; the robot was told to hold.
+    LimitReached,
+}
+
+impl EpisodeStatus {
+    /// The episode has ended.
+    pub fn is_finished(self) -> bool {
+        !matches!(self, Self::Starting | Self::Running | Self::Paused)
+    }
+}
+
+/// One request to the brain and what came back.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Exchange {
+    /// What it was for.
+    pub purpose: Purpose,
+    /// The text of the server's last message (the prompt, or the feedback of a retry).
+    pub prompt: String,
+    /// The labels of the images attached to that message, in order.
+    pub images: Vec<String>,
+    /// The brain's reply text.
+    pub reply: Option<String>,
+    /// The model that answered.
+    pub model: Option<String>,
+    /// Latency of the request, milliseconds.
+    pub latency_ms: f64,
+    /// Why the reply could not be used (parse, decode or validation error), or why the brain
+    /// gave none.
+    pub error: Option<String>,
+}
+
+/// One reasoning step.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StepRecord {
+    /// Step number, 1-based.
+    pub step: u32,
+    /// The robot's position at the start of the step, world metres.
+    pub position_m: [f64; 3],
+    /// The robot's heading at the start of the step, radians.
+    pub yaw_rad: f64,
+    /// Requests and replies, in order (retries included).
+    pub exchanges: Vec<Exchange>,
+    /// The reasoning of the answer that was used.
+    pub thought: String,
+    /// The checklist the answer returned.
+    pub checklist: Vec<String>,
+    /// The parsed action (`stop`, `move to (u, v) in view V`), if an answer was usable.
+    pub action: Option<String>,
+    /// The view the move refers to (`bev`, `0`..`3`).
+    pub view: Option<String>,
+    /// The validated waypoint sent as `GoTo`, world metres.
+    pub waypoint_m: Option<[f64; 3]>,
+    /// The `GoTo`'s command id.
+    pub command_id: Option<u64>,
+    /// How the step ended: `reached`, `failed: …`, `stop`, `no usable answer: …`.
+    pub outcome: String,
+}
+
+/// An episode as the operator API and the transcript see it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeReport {
+    /// Episode number on this server (1-based).
+    pub episode_id: u64,
+    /// The robot.
+    pub robot_id: String,
+    /// The instruction.
+    pub instruction: String,
+    /// The brain's name.
+    pub brain: String,
+    /// Where it is.
+    pub status: EpisodeStatus,
+    /// Why it ended (or what it waits for).
+    pub reason: Option<String>,
+    /// Steps begun.
+    pub step: u32,
+    /// The current checklist.
+    pub checklist: Vec<String>,
+    /// The checklist call(s).
+    pub checklist_exchanges: Vec<Exchange>,
+    /// Every step.
+    pub steps: Vec<StepRecord>,
+    /// The robot's positions during the episode (from its states, 5 cm apart at least), world
+    /// metres: the trajectory the metrics are computed on.
+    pub trajectory_m: Vec<[f64; 3]>,
+    /// Tokens used.
+    pub usage: Usage,
+    /// Server clock at the start, nanoseconds.
+    pub started_ns: i64,
+    /// Server clock at the end, nanoseconds.
+    pub ended_ns: Option<i64>,
+}
+
+/// What the operator asks of a running episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Control {
+    /// Keep going.
+    Run,
+    /// Hold the robot and take no new step until resumed.
+    Pause,
+    /// Hold the robot and end the episode.
+    Stop,
+}
+
+/// Command ids for every command this server sends: increasing across episodes and operator
+/// commands (robots refuse an id that is not newer), seeded from the clock so that a restarted
+/// server keeps increasing too.
+#[derive(Debug)]
+pub struct CommandIds(AtomicU64);
+
+impl CommandIds {
+    /// Ids after the clock's current time in microseconds.
+    pub fn seeded(clock: &dyn Clock) -> Self {
+        let us = u64::try_from(clock.now().ns / 1000).unwrap_or(0);
+        Self(AtomicU64::new(us.max(1)))
+    }
+
+    /// The next id.
+    pub fn next(&self) -> u64 {
+        self.0.fetch_add(1, Ordering::Relaxed) + 1
+    }
+}
+
+/// Where an episode's answers come from.
+#[derive(Debug, Clone)]
+pub enum BrainSource {
+    /// A new oracle per episode, from its [`OracleSpec`] (simulation only).
+    Oracle(OracleSection),
+    /// One brain for every episode (a model client, a replay).
+    Shared(Arc<dyn Brain>),
+}
+
+/// How episodes run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeSettings {
+    /// Step settings.
+    pub step: StepSection,
+    /// Limits.
+    pub limits: EpisodeSection,
+}
+
+/// Why an episode could not start, or a control not apply.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum EpisodeError {
+    /// The robot is not connected.
+    #[error("robot {0:?} is not connected")]
+    NotConnected(String),
+    /// An episode is already running for this robot.
+    #[error("robot {0:?} already has a running episode (stop it first)")]
+    AlreadyRunning(String),
+    /// No episode for this robot.
+    #[error("robot {0:?} has no episode")]
+    NoEpisode(String),
+    /// The episode has ended.
+    #[error("robot {0:?}'s episode has ended")]
+    Finished(String),
+    /// The request cannot be served as given.
+    #[error("{0}")]
+    BadRequest(String),
+}
+
+struct Shared {
+    report: EpisodeReport,
+    bev_png: Option<Arc<[u8]>>,
+}
+
+struct Handle {
+    shared: Arc<Mutex<Shared>>,
+    control: watch::Sender<Control>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+struct ManagerInner {
+    hub: Hub,
+    clock: Arc<dyn Clock>,
+    ids: CommandIds,
+    settings: EpisodeSettings,
+    brain: BrainSource,
+    episodes: Mutex<HashMap<String, Handle>>,
+    next_episode: AtomicU64,
+}
+
+/// Every robot's episode on one server. Cheap to clone.
+#[derive(Clone)]
+pub struct EpisodeManager {
+    inner: Arc<ManagerInner>,
+}
+
+impl std::fmt::Debug for EpisodeManager {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EpisodeManager")
+            .field("settings", &self.inner.settings)
+            .finish_non_exhaustive()
+    }
+}
+
+impl EpisodeManager {
+    /// A manager over `hub`.
+    pub fn new(
+        hub: Hub,
+        clock: Arc<dyn Clock>,
+        settings: EpisodeSettings,
+        brain: BrainSource,
+    ) -> Self {
+        let ids = CommandIds::seeded(clock.as_ref());
+        Self {
+            inner: Arc::new(ManagerInner {
+                hub,
+                clock,
+                ids,
+                settings,
+                brain,
+                episodes: Mutex::new(HashMap::new()),
+                next_episode: AtomicU64::new(1),
+            }),
+        }
+    }
+
+    /// The hub.
+    pub fn hub(&self) -> &Hub {
+        &self.inner.hub
+    }
+
+    /// A fresh command id (for operator commands too).
+    pub fn next_command_id(&self) -> u64 {
+        self.inner.ids.next()
+    }
+
+    /// The name of the brain episodes use.
+    pub fn brain_name(&self) -> String {
+        match &self.inner.brain {
+            BrainSource::Oracle(_) => "oracle (privileged)".to_owned(),
+            BrainSource::Shared(b) => b.name(),
+        }
+    }
+
+    /// Starts an episode for a connected robot (replacing an ended one). Must run inside a
+    /// tokio runtime.
+    pub fn start(&self, robot_id: &str, spec: EpisodeSpec) -> Result<EpisodeReport, EpisodeError> {
+        if spec.instruction.trim().is_empty() {
+            return Err(EpisodeError::BadRequest("the instruction is empty".into()));
+        }
+        let connected = self
+            .inner
+            .hub
+            .robots()
+            .iter()
+            .any(|r| r.robot_id == robot_id && r.connected);
+        if !connected {
+            return Err(EpisodeError::NotConnected(robot_id.to_owned()));
+        }
+        let vehicle = self
+            .inner
+            .hub
+            .with_mirror(robot_id, |m| m.hello().vehicle_kind())
+            .unwrap_or(VehicleKind::Rover);
+        let config = step_config(vehicle, &self.inner.settings.step);
+        let brain: Arc<dyn Brain> = match &self.inner.brain {
+            BrainSource::Shared(b) => b.clone(),
+            BrainSource::Oracle(o) => {
+                let Some(or) = &spec.oracle else {
+                    return Err(EpisodeError::BadRequest(
+                        "the server's brain is the oracle (simulation only): the episode needs \
+                         an \"oracle\" block with reference_path and goal"
+                            .into(),
+                    ));
+                };
+                if or.reference_path.iter().flatten().chain(&or.goal).any(|v| !v.is_finite()) {
+                    return Err(EpisodeError::BadRequest(
+                        "oracle.reference_path and oracle.goal must be finite".into(),
+                    ));
+                }
+                let lookahead = o.lookahead_m.unwrap_or(0.8 * config.decode.d_max_m);
+                Arc::new(OracleBrain::new(
+                    &or.reference_path,
+                    or.goal,
+                    lookahead,
+                    o.stop_radius_m,
+                ))
+            }
+        };
+        let mut episodes = lock(&self.inner.episodes);
+        if let Some(h) = episodes.get(robot_id)
+            && !lock(&h.shared).report.status.is_finished()
+        {
+            return Err(EpisodeError::AlreadyRunning(robot_id.to_owned()));
+        }
+        let report = EpisodeReport {
+            episode_id: self.inner.next_episode.fetch_add(1, Ordering::Relaxed),
+            robot_id: robot_id.to_owned(),
+            instruction: spec.instruction.trim().to_owned(),
+            brain: brain.name(),
+            status: EpisodeStatus::Starting,
+            reason: Some("waiting for the robot's map and state".into()),
+            step: 0,
+            checklist: Vec::new(),
+            checklist_exchanges: Vec::new(),
+            steps: Vec::new(),
+            trajectory_m: Vec::new(),
+            usage: Usage::default(),
+            started_ns: self.inner.clock.now().ns,
+            ended_ns: None,
+        };
+        let shared = Arc::new(Mutex::new(Shared {
+            report: report.clone(),
+            bev_png: None,
+        }));
+        let (control_tx, control_rx) = watch::channel(Control::Run);
+        let runner = Runner {
+            manager: self.clone(),
+            robot_id: robot_id.to_owned(),
+            instruction: report.instruction.clone(),
+            brain,
+            config,
+            settings: self.inner.settings,
+            shared: shared.clone(),
+            control: control_rx,
+            events: self.inner.hub.subscribe(),
+            pending_alerts: Vec::new(),
+            failed_alert: None,
+            history: Vec::new(),
+            checklist_items: Vec::new(),
+            waypoints: Vec::new(),
+            start_z: None,
+            cache: None,
+        };
+        tokio::spawn(runner.run());
+        episodes.insert(
+            robot_id.to_owned(),
+            Handle {
+                shared,
+                control: control_tx,
+            },
+        );
+        Ok(report)
+    }
+
+    /// Pauses, resumes or stops `robot_id`'s episode.
+    pub fn control(&self, robot_id: &str, control: Control) -> Result<EpisodeReport, EpisodeError> {
+        let episodes = lock(&self.inner.episodes);
+        let h = episodes
+            .get(robot_id)
+            .ok_or_else(|| EpisodeError::NoEpisode(robot_id.to_owned()))?;
+        let report = lock(&h.shared).report.clone();
+        if report.status.is_finished() {
+            return Err(EpisodeError::Finished(robot_id.to_owned()));
+        }
+        h.control.send_replace(control);
+        Ok(report)
+    }
+
+    /// A copy of `robot_id`'s latest episode.
+    pub fn report(&self, robot_id: &str) -> Option<EpisodeReport> {
+        let episodes = lock(&self.inner.episodes);
+        let h = episodes.get(robot_id)?;
+        Some(lock(&h.shared).report.clone())
+    }
+
+    /// The last BEV the model saw in `robot_id`'s latest episode (PNG).
+    pub fn bev_png(&self, robot_id: &str) -> Option<Arc<[u8]>> {
+        let episodes = lock(&self.inner.episodes);
+        let h = episodes.get(robot_id)?;
+        lock(&h.shared).bev_png.clone()
+    }
+
+    /// Waits until `robot_id`'s episode has ended (or `timeout` passed); its report.
+    pub async fn wait_finished(&self, robot_id: &str, timeout: Duration) -> Option<EpisodeReport> {
+        let poll = async {
+            loop {
+                if let Some(r) = self.report(robot_id)
+                    && r.status.is_finished()
+                {
+                    return r;
+                }
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        };
+        tokio::time::timeout(timeout, poll).await.ok()
+    }
+}
+
+/// The step configuration of a vehicle, with the `[step]` settings applied.
+pub fn step_config(vehicle: VehicleKind, s: &StepSection) -> StepConfig {
+    let mut c = StepConfig::ground();
+    if vehicle == VehicleKind::Drone {
+        c.robot_kind = "drone".to_owned();
+        c.decode = DecodeConfig::drone();
+    }
+    if let Some(d) = s.d_max_m {
+        c.decode.d_max_m = d;
+    }
+    c.history_window = s.history_window;
+    c
+}
+
+/// How an action ended.
+#[derive(Debug, Clone, PartialEq)]
+enum ActionEnd {
+    Done,
+    Failed(String),
+    Aborted,
+}
+
+/// An answer that can be acted on.
+enum Decision {
+    Stop,
+    Go(Box<Waypoint>),
+}
+
+struct Runner {
+    manager: EpisodeManager,
+    robot_id: String,
+    instruction: String,
+    brain: Arc<dyn Brain>,
+    config: StepConfig,
+    settings: EpisodeSettings,
+    shared: Arc<Mutex<Shared>>,
+    control: watch::Receiver<Control>,
+    events: broadcast::Receiver<Event>,
+    /// Robot alerts since the last step.
+    pending_alerts: Vec<wire::Alert>,
+    /// Why the previous action failed (for the next step's alerts).
+    failed_alert: Option<String>,
+    history: Vec<HistoryEntry>,
+    checklist_items: Vec<ChecklistItem>,
+    waypoints: Vec<[f64; 2]>,
+    start_z: Option<f64>,
+    cache: Option<ColumnGrid>,
+}
+
+fn pose_of(state: &wire::State) -> Option<([f64; 3], f64)> {
+    let iso = wire::isometry(state.world_from_body.as_ref(), "world_from_body").ok()?;
+    let t = iso.translation.vector;
+    Some(([t.x, t.y, t.z], iso.rotation.euler_angles().2))
+}
+
+fn texts(m: &Message) -> (String, Vec<String>) {
+    let mut text = String::new();
+    let mut images = Vec::new();
+    for p in &m.parts {
+        match p {
+            Part::Text(t) => text.push_str(t),
+            Part::Png { label, .. } => images.push(label.clone()),
+        }
+    }
+    (text, images)
+}
+
+fn retry_feedback(error: &str) -> String {
+    format!(
+        "Your previous answer could not be executed: {error}. Reply again with exactly one JSON \
+         object in the required format and nothing else."
+    )
+}
+
+impl Runner {
+    fn hub(&self) -> &Hub {
+        &self.manager.inner.hub
+    }
+
+    fn clock(&self) -> &dyn Clock {
+        self.manager.inner.clock.as_ref()
+    }
+
+    fn update(&self, f: impl FnOnce(&mut Shared)) {
+        f(&mut lock(&self.shared));
+    }
+
+    fn finish(&self, status: EpisodeStatus, reason: impl Into<String>) {
+        let now = self.clock().now().ns;
+        let reason = reason.into();
+        self.update(|s| {
+            s.report.status = status;
+            s.report.reason = Some(reason);
+            s.report.ended_ns = Some(now);
+        });
+    }
+
+    fn send(&self, body: downlink::Body) -> Result<(), String> {
+        self.hub()
+            .send(&self.robot_id, body)
+            .map_err(|e| e.to_string())
+    }
+
+    fn hold(&self) {
+        let id = self.manager.next_command_id();
+        // A robot that is gone holds by itself (DESIGN §2).
+        let _ = self.send(downlink::Body::Hold(wire::Hold { command_id: id }));
+    }
+
+    fn record_pose(&self) {
+        let Some(pose) = self
+            .hub()
+            .with_mirror(&self.robot_id, |m| m.state().and_then(pose_of))
+            .flatten()
+        else {
+            return;
+        };
+        self.update(|s| {
+            let t = &mut s.report.trajectory_m;
+            let far = t.last().is_none_or(|p| {
+                let d = [p[0] - pose.0[0], p[1] - pose.0[1], p[2] - pose.0[2]];
+                (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() >= 0.05
+            });
+            if far {
+                t.push(pose.0);
+            }
+        });
+    }
+
+    /// Handles events that arrived; `Err` when the robot disconnected.
+    fn drain_events(&mut self) -> Result<(), String> {
+        loop {
+            match self.events.try_recv() {
+                Ok(e) => self.on_event(&e)?,
+                Err(broadcast::error::TryRecvError::Lagged(_)) => {}
+                Err(_) => return Ok(()),
+            }
+        }
+    }
+
+    fn on_event(&mut self, e: &Event) -> Result<(), String> {
+        match e {
+            Event::Alert { robot_id, alert } if *robot_id == self.robot_id => {
+                self.pending_alerts.push(alert.clone());
+            }
+            Event::State { robot_id } if *robot_id == self.robot_id => self.record_pose(),
+            Event::Disconnected { robot_id, reason } if *robot_id == self.robot_id => {
+                return Err(format!("the robot disconnected ({reason})"));
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    async fn run(mut self) {
+        let started = self.clock().now();
+        let end = match self.run_inner(started).await {
+            Ok(()) => return,
+            Err(end) => end,
+        };
+        let (status, reason) = end;
+        if status != EpisodeStatus::Stopped {
+            self.hold();
+        }
+        self.finish(status, reason);
+    }
+
+    /// The episode; `Err((status, reason))` ends it (a stop too).
+    async fn run_inner(
+        &mut self,
+        started: wire::Timestamp,
+    ) -> Result<(), (EpisodeStatus, String)> {
+        let s = self.settings.step;
+        let fail = |r: String| (EpisodeStatus::Failed, r);
+        self.wait_ready(Duration::from_secs_f64(s.scan_timeout_s))
+            .await?;
+        // A scan first when there are no keyframes, so the first step has ego views.
+        let keyframes = self
+            .hub()
+            .with_mirror(&self.robot_id, |m| m.keyframes().len())
+            .unwrap_or(0);
+        if keyframes == 0 {
+            self.update(|sh| sh.report.reason = Some("scanning".into()));
+            let id = self.manager.next_command_id();
+            self.send(downlink::Body::Scan(wire::Scan { command_id: id }))
+                .map_err(fail)?;
+            match self
+                .await_action(id, Duration::from_secs_f64(s.scan_timeout_s))
+                .await
+            {
+                ActionEnd::Done => {}
+                ActionEnd::Aborted => {
+                    return Err((EpisodeStatus::Aborted, "stopped by the operator".into()));
+                }
+                ActionEnd::Failed(why) => return Err(fail(format!("the first scan failed: {why}"))),
+            }
+        }
+        self.checklist().await?;
+        self.update(|sh| {
+            sh.report.status = EpisodeStatus::Running;
+            sh.report.reason = None;
+        });
+        loop {
+            self.drain_events().map_err(fail)?;
+            self.check_control().await?;
+            let step_no = lock(&self.shared).report.step + 1;
+            if step_no > self.settings.limits.max_steps {
+                return Err((
+                    EpisodeStatus::LimitReached,
+                    format!("the step budget ({}) ran out", self.settings.limits.max_steps),
+                ));
+            }
+            let elapsed = duration_between(started, self.clock().now());
+            if elapsed.as_secs_f64() > self.settings.limits.max_time_s {
+                return Err((
+                    EpisodeStatus::LimitReached,
+                    format!("the time budget ({} s) ran out", self.settings.limits.max_time_s),
+                ));
+            }
+            self.update(|sh| sh.report.step = step_no);
+            self.step(step_no).await?;
+        }
+    }
+
+    /// Waits for the robot's snapshot and a state.
+    async fn wait_ready(&mut self, timeout: Duration) -> Result<(), (EpisodeStatus, String)> {
+        let deadline = add_duration(self.clock().now(), timeout);
+        loop {
+            self.drain_events()
+                .map_err(|r| (EpisodeStatus::Failed, r))?;
+            let ready = self
+                .hub()
+                .with_mirror(&self.robot_id, |m| {
+                    !m.awaiting_snapshot() && m.state().and_then(pose_of).is_some()
+                })
+                .unwrap_or(false);
+            if ready {
+                return Ok(());
+            }
+            if *self.control.borrow() == Control::Stop {
+                return Err((EpisodeStatus::Aborted, "stopped by the operator".into()));
+            }
+            if self.clock().now().ns >= deadline.ns {
+                return Err((
+                    EpisodeStatus::Failed,
+                    format!(
+                        "no map snapshot and pose from the robot within {:.0} s",
+                        timeout.as_secs_f64()
+                    ),
+                ));
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// Pause: hold until resumed. Stop: end.
+    async fn check_control(&mut self) -> Result<(), (EpisodeStatus, String)> {
+        let c = *self.control.borrow_and_update();
+        match c {
+            Control::Run => Ok(()),
+            Control::Stop => Err((EpisodeStatus::Aborted, "stopped by the operator".into())),
+            Control::Pause => {
+                self.hold();
+                self.update(|sh| sh.report.status = EpisodeStatus::Paused);
+                loop {
+                    if self.control.changed().await.is_err() {
+                        return Err((EpisodeStatus::Aborted, "the server is shutting down".into()));
+                    }
+                    let c = *self.control.borrow_and_update();
+                    match c {
+                        Control::Pause => {}
+                        Control::Stop => {
+                            return Err((EpisodeStatus::Aborted, "stopped by the operator".into()));
+                        }
+                        Control::Run => break,
+                    }
+                }
+                let id = self.manager.next_command_id();
+                let _ = self.send(downlink::Body::Resume(wire::Resume { command_id: id }));
+                self.update(|sh| sh.report.status = EpisodeStatus::Running);
+                Ok(())
+            }
+        }
+    }
+
+    /// Sends nothing; waits for command `id`'s ack and its end as the robot's state reports it.
+    async fn await_action(&mut self, id: u64, timeout: Duration) -> ActionEnd {
+        let ack_timeout = Duration::from_secs_f64(self.settings.step.ack_timeout_s);
+        let now = self.clock().now();
+        let mut ack_deadline = Some(add_duration(now, ack_timeout));
+        let mut deadline = add_duration(now, timeout);
+        loop {
+            let event = tokio::select! {
+                e = tokio::time::timeout(Duration::from_millis(100), self.events.recv()) => e,
+                changed = self.control.changed() => {
+                    if changed.is_err() {
+                        return ActionEnd::Aborted;
+                    }
+                    let c = *self.control.borrow_and_update();
+                    match c {
+                        Control::Stop => return ActionEnd::Aborted,
+                        Control::Pause => {
+                            let paused_at = self.clock().now();
+                            if let Err((EpisodeStatus::Aborted, _)) = self.check_control_paused().await {
+                                return ActionEnd::Aborted;
+                            }
+                            // Time paused does not count against the action.
+                            let paused = duration_between(paused_at, self.clock().now());
+                            deadline = add_duration(deadline, paused);
+                        }
+                        Control::Run => {}
+                    }
+                    continue;
+                }
+            };
+            match event {
+                Ok(Ok(e)) => {
+                    if let Err(why) = self.on_event(&e) {
+                        return ActionEnd::Failed(why);
+                    }
+                    if let Event::CommandAck { robot_id, ack } = &e
+                        && *robot_id == self.robot_id
+                        && ack.command_id == id
+                    {
+                        if !ack.accepted {
+                            let text = if ack.reason_text.is_empty() {
+                                format!("{:?}", ack.reason())
+                            } else {
+                                ack.reason_text.clone()
+                            };
+                            return ActionEnd::Failed(format!("the robot refused it: {text}"));
+                        }
+                        ack_deadline = None;
+                    }
+                }
+                Ok(Err(broadcast::error::RecvError::Lagged(_))) | Err(_) => {}
+                Ok(Err(broadcast::error::RecvError::Closed)) => {
+                    return ActionEnd::Failed("the server is shutting down".into());
+                }
+            }
+            let status = self
+                .hub()
+                .with_mirror(&self.robot_id, |m| {
+                    m.state()
+                        .filter(|s| s.action_command_id == Some(id))
+                        .map(wire::State::action_status)
+                })
+                .flatten();
+            match status {
+                Some(ActionStatus::Succeeded) => return ActionEnd::Done,
+                Some(ActionStatus::Failed) => {
+                    let why = self
+                        .pending_alerts
+                        .iter()
+                        .rev()
+                        .find(|a| a.command_id == Some(id) || a.kind() == wire::AlertKind::ActionFailed)
+                        .map_or_else(|| "the robot reported it failed".to_owned(), |a| a.text.clone());
+                    return ActionEnd::Failed(why);
+                }
+                Some(ActionStatus::Cancelled) => {
+                    return ActionEnd::Failed("the robot cancelled it".into());
+                }
+                _ => {}
+            }
+            let now = self.clock().now();
+            if ack_deadline.is_some_and(|d| now.ns >= d.ns) {
+                return ActionEnd::Failed(format!(
+                    "no CommandAck within {:.1} s",
+                    ack_timeout.as_secs_f64()
+                ));
+            }
+            if now.ns >= deadline.ns {
+                return ActionEnd::Failed(format!(
+                    "it did not end within {:.0} s",
+                    timeout.as_secs_f64()
+                ));
+            }
+        }
+    }
+
+    /// Pause in the middle of an action: hold, wait for resume (or stop), resume the robot.
+    async fn check_control_paused(&mut self) -> Result<(), (EpisodeStatus, String)> {
+        // `check_control` reads the current value, which is `Pause`.
+        self.control.mark_changed();
+        self.check_control().await
+    }
+
+    async fn ask(
+        &mut self,
+        request: &ChatRequest,
+        exchanges: &mut Vec<Exchange>,
+    ) -> Result<ChatReply, (EpisodeStatus, String)> {
+        let (prompt, images) = request.messages.last().map(texts).unwrap_or_default();
+        let reply = self.brain.complete(request).await;
+        match reply {
+            Ok(r) => {
+                exchanges.push(Exchange {
+                    purpose: request.purpose,
+                    prompt,
+                    images,
+                    reply: Some(r.text.clone()),
+                    model: Some(r.model.clone()),
+                    latency_ms: r.latency.as_secs_f64() * 1e3,
+                    error: None,
+                });
+                self.update(|sh| sh.report.usage += r.usage);
+                Ok(r)
+            }
+            Err(e) => {
+                exchanges.push(Exchange {
+                    purpose: request.purpose,
+                    prompt,
+                    images,
+                    reply: None,
+                    model: None,
+                    latency_ms: 0.0,
+                    error: Some(e.to_string()),
+                });
+                Err((EpisodeStatus::Failed, format!("the brain gave no answer: {e}")))
+            }
+        }
+    }
+
+    async fn checklist(&mut self) -> Result<(), (EpisodeStatus, String)> {
+        self.update(|sh| sh.report.reason = Some("decomposing the instruction".into()));
+        let text = prompt::checklist_prompt(&self.instruction)
+            .map_err(|e| (EpisodeStatus::Failed, format!("checklist prompt: {e}")))?;
+        let mut request = ChatRequest {
+            purpose: Purpose::Checklist,
+            messages: vec![Message::text(Role::User, text)],
+            schema: Some(ResponseSchema {
+                name: "checklist".into(),
+                schema: answer::checklist_answer_schema(),
+            }),
+            context: None,
+        };
+        let mut exchanges = Vec::new();
+        let mut result = Err(String::new());
+        for _ in 0..=self.settings.step.retries {
+            let r = self.ask(&request, &mut exchanges).await;
+            let r = match r {
+                Ok(r) => r,
+                Err(e) => {
+                    self.update(|sh| sh.report.checklist_exchanges = exchanges.clone());
+                    return Err(e);
+                }
+            };
+            match answer::parse_checklist_answer(&r.text) {
+                Ok(items) => {
+                    result = Ok(items);
+                    break;
+                }
+                Err(e) => {
+                    if let Some(x) = exchanges.last_mut() {
+                        x.error = Some(e.to_string());
+                    }
+                    request.messages.push(Message::text(Role::Assistant, r.text));
+                    request.messages.push(Message::text(Role::User, e.feedback()));
+                    result = Err(e.to_string());
+                }
+            }
+        }
+        let items: Vec<ChecklistItem> = match result {
+            Ok(items) => items,
+            Err(e) => {
+                self.update(|sh| sh.report.checklist_exchanges = exchanges.clone());
+                return Err((
+                    EpisodeStatus::Failed,
+                    format!("no usable checklist after the retries: {e}"),
+                ));
+            }
+        };
+        self.update(|sh| {
+            sh.report.checklist_exchanges = exchanges;
+            sh.report.checklist = items.iter().map(ToString::to_string).collect();
+        });
+        self.history.clear();
+        self.checklist_items = items;
+        Ok(())
+    }
+
+    fn push_record(&self, record: &StepRecord) {
+        let r = record.clone();
+        self.update(|sh| {
+            if sh.report.steps.last().is_some_and(|l| l.step == r.step) {
+                sh.report.steps.pop();
+            }
+            sh.report.steps.push(r);
+        });
+    }
+
+    fn push_history(&mut self, record: &StepRecord) {
+        self.history.push(HistoryEntry {
+            step: record.step,
+            thought: record.thought.clone(),
+            view: None,
+            action: record
+                .action
+                .clone()
+                .unwrap_or_else(|| "no usable answer".to_owned()),
+            outcome: record.outcome.clone(),
+        });
+        if let (Some(h), Some(v)) = (self.history.last_mut(), &record.view) {
+            h.view = Some(if v == "bev" {
+                answer::ViewRef::Bev
+            } else {
+                answer::ViewRef::Ego(v.parse().unwrap_or(0))
+            });
+        }
+    }
+
+    /// One reasoning step: prepare, ask, decode, act.
+    async fn step(&mut self, step_no: u32) -> Result<(), (EpisodeStatus, String)> {
+        let fail = |r: String| (EpisodeStatus::Failed, r);
+        let mirror = self
+            .hub()
+            .mirror_snapshot(&self.robot_id)
+            .ok_or_else(|| fail("the robot's mirror is gone".into()))?;
+        let (position, yaw) = mirror
+            .state()
+            .and_then(pose_of)
+            .ok_or_else(|| fail("the robot's state has no pose".into()))?;
+        let start_z = *self.start_z.get_or_insert(position[2]);
+        let mut alerts = std::mem::take(&mut self.pending_alerts);
+        alerts.retain(|a| a.kind() != wire::AlertKind::ActionFailed);
+        if let Some(why) = self.failed_alert.take() {
+            alerts.push(wire::Alert {
+                severity: wire::AlertSeverity::Warn.into(),
+                kind: wire::AlertKind::ActionFailed.into(),
+                text: why,
+                ..Default::default()
+            });
+        }
+        let trajectory: Vec<[f64; 2]> = lock(&self.shared)
+            .report
+            .trajectory_m
+            .iter()
+            .map(|p| [p[0], p[1]])
+            .collect();
+        let waypoints = self.waypoints.clone();
+        let config = self.config.clone();
+        let cache = self.cache.take();
+        let joined = tokio::task::spawn_blocking(move || {
+            let mut cache = cache;
+            let prepared = {
+                let kfs: Vec<(KeyframeInfo, &[u8])> = mirror
+                    .keyframes()
+                    .filter_map(|k| {
+                        let info = KeyframeInfo::from_wire(&k.keyframe).ok()?;
+                        Some((info, k.keyframe.color_jpeg.as_slice()))
+                    })
+                    .collect();
+                let stored: Vec<step::StoredKeyframe<'_>> = kfs
+                    .iter()
+                    .map(|(info, jpeg)| step::StoredKeyframe { info, jpeg })
+                    .collect();
+                let p = Point3::new(position[0], position[1], position[2]);
+                let floor_z_m = mirror
+                    .map()
+                    .top_surface_height(p.x, p.y, p.z + 0.2)
+                    .unwrap_or(p.z - config.decode.target_height_m);
+                let world = World {
+                    map: mirror.map(),
+                    keyframes: &stored,
+                    position: p,
+                    yaw_rad: yaw,
+                    floor_z_m,
+                    height_change_m: p.z - start_z,
+                    trajectory: &trajectory,
+                    waypoints: &waypoints,
+                    graph: mirror.topo(),
+                    alerts: &alerts,
+                };
+                step::prepare_cached(&world, &config, &mut cache)
+            };
+            (prepared, cache, mirror)
+        })
+        .await;
+        let (prepared, cache, mirror) =
+            joined.map_err(|e| fail(format!("preparing step {step_no} panicked: {e}")))?;
+        self.cache = cache;
+        let prepared = prepared.map_err(|e| fail(format!("preparing step {step_no}: {e}")))?;
+        let bev_png: Arc<[u8]> = Arc::from(prepared.bev_png.as_slice());
+        self.update(|sh| sh.bev_png = Some(bev_png.clone()));
+        let context = StepContext {
+            position,
+            yaw_rad: yaw,
+            bev: prepared.bev.transform,
+        };
+        let mut record = StepRecord {
+            step: step_no,
+            position_m: position,
+            yaw_rad: yaw,
+            exchanges: Vec::new(),
+            thought: String::new(),
+            checklist: Vec::new(),
+            action: None,
+            view: None,
+            waypoint_m: None,
+            command_id: None,
+            outcome: "thinking".into(),
+        };
+        self.push_record(&record);
+        let robot = Point3::new(position[0], position[1], position[2]);
+        let decided = self
+            .decide(&prepared, &mirror, robot, context, bev_png, &mut record)
+            .await;
+        let decision = match decided {
+            Err(e) => {
+                record.outcome = format!("failed: {}", e.1);
+                self.push_record(&record);
+                return Err(e);
+            }
+            Ok(Err(last)) => {
+                let retries = self.settings.step.retries;
+                record.outcome =
+                    format!("no usable answer after {retries} retries: {last}; robot held");
+                self.push_record(&record);
+                self.push_history(&record);
+                return Err((
+                    EpisodeStatus::Failed,
+                    format!("step {step_no}: no usable answer after {retries} retries: {last}"),
+                ));
+            }
+            Ok(Ok(d)) => d,
+        };
+        let waypoint = match decision {
+            Decision::Stop => {
+                record.outcome = "stop".into();
+                self.push_record(&record);
+                self.push_history(&record);
+                return Err((EpisodeStatus::Stopped, "the brain answered stop".into()));
+            }
+            Decision::Go(w) => w,
+        };
+        let id = self.manager.next_command_id();
+        let goto = waypoint.to_goto(id, self.settings.step.speed_mps);
+        record.waypoint_m = Some(waypoint.target_m);
+        record.command_id = Some(id);
+        record.outcome = "running".into();
+        self.push_record(&record);
+        // Events from before this command are of no interest; keep their alerts.
+        self.drain_events().map_err(fail)?;
+        self.send(downlink::Body::GoTo(goto)).map_err(fail)?;
+        self.waypoints
+            .push([waypoint.target_m[0], waypoint.target_m[1]]);
+        let end = self
+            .await_action(id, Duration::from_secs_f64(self.settings.step.goto_timeout_s))
+            .await;
+        record.outcome = match &end {
+            ActionEnd::Done => "reached".to_owned(),
+            ActionEnd::Failed(why) => format!("failed: {why}"),
+            ActionEnd::Aborted => "stopped by the operator".to_owned(),
+        };
+        self.push_record(&record);
+        self.push_history(&record);
+        self.record_pose();
+        match end {
+            ActionEnd::Done => Ok(()),
+            ActionEnd::Failed(why) => {
+                // The robot may still be moving towards it: hold, and tell the model.
+                self.hold();
+                self.failed_alert = Some(why);
+                Ok(())
+            }
+            ActionEnd::Aborted => Err((EpisodeStatus::Aborted, "stopped by the operator".into())),
+        }
+    }
+
+    /// The images of a step as message parts: the BEV, then the ego views in order.
+    fn image_parts(prepared: &PreparedStep, bev_png: Arc<[u8]>) -> Vec<Part> {
+        let mut parts = vec![Part::Png {
+            label: "bev".into(),
+            bytes: bev_png,
+        }];
+        for (png, cam) in prepared.ego_pngs.iter().zip(&prepared.ego_cameras) {
+            parts.push(Part::Png {
+                label: format!("view {}", cam.view_id),
+                bytes: Arc::from(png.as_slice()),
+            });
+        }
+        parts
+    }
+
+    /// Asks until an answer is usable: `Ok(Err(last error))` when the retries ran out.
+    async fn decide(
+        &mut self,
+        prepared: &PreparedStep,
+        mirror: &Mirror,
+        robot: Point3<f64>,
+        context: StepContext,
+        bev_png: Arc<[u8]>,
+        record: &mut StepRecord,
+    ) -> Result<Result<Decision, String>, (EpisodeStatus, String)> {
+        let fail = |e: prompt::Error| (EpisodeStatus::Failed, format!("building the prompt: {e}"));
+        let mode = self.settings.step.counterfactual;
+        let k = self.settings.step.k;
+        let text = {
+            let inputs = prepared.inputs(
+                &self.config,
+                &self.instruction,
+                &self.checklist_items,
+                &self.history,
+            );
+            if mode == Counterfactual::Off {
+                prompt::step_prompt(&inputs).map_err(fail)?
+            } else {
+                prompt::propose_prompt(&inputs, k).map_err(fail)?
+            }
+        };
+        let mut parts = vec![Part::Text(text)];
+        parts.extend(Self::image_parts(prepared, bev_png));
+        let mut request = ChatRequest {
+            purpose: Purpose::Step,
+            messages: vec![Message {
+                role: Role::User,
+                parts,
+            }],
+            schema: Some(ResponseSchema {
+                name: "step_answer".into(),
+                schema: answer::step_answer_schema(),
+            }),
+            context: Some(context),
+        };
+        if mode != Counterfactual::Off {
+            request.purpose = Purpose::Propose;
+            request.schema = Some(ResponseSchema {
+                name: "proposal".into(),
+                schema: answer::proposal_schema(k),
+            });
+            let mut last = String::new();
+            let mut proposal = None;
+            for _ in 0..=self.settings.step.retries {
+                let reply = self.ask(&request, &mut record.exchanges).await?;
+                match answer::parse_proposal(&reply.text, k) {
+                    Ok(p) => {
+                        request
+                            .messages
+                            .push(Message::text(Role::Assistant, reply.text));
+                        proposal = Some(p);
+                        break;
+                    }
+                    Err(e) => {
+                        if let Some(x) = record.exchanges.last_mut() {
+                            x.error = Some(e.to_string());
+                        }
+                        request
+                            .messages
+                            .push(Message::text(Role::Assistant, reply.text));
+                        request.messages.push(Message::text(Role::User, e.feedback()));
+                        last = e.to_string();
+                    }
+                }
+            }
+            let Some(p) = proposal else {
+                return Ok(Err(last));
+            };
+            record.thought.clone_from(&p.reasoning);
+            record.checklist = p.checklist.iter().map(ToString::to_string).collect();
+            if !p.checklist.is_empty() {
+                self.checklist_items.clone_from(&p.checklist);
+            }
+            if p.stop {
+                record.action = Some("stop".into());
+                return Ok(Ok(Decision::Stop));
+            }
+            let outcomes = counterfactual::evaluate(
+                &prepared.decode_inputs(mirror.map(), robot),
+                &p.candidates,
+                &self.config.decode,
+                mirror.topo(),
+            );
+            let mut imagined_parts = Vec::new();
+            let mut imagined = Vec::new();
+            if mode == Counterfactual::TextImages {
+                let views = counterfactual::imagined_views(
+                    mirror.map(),
+                    &outcomes,
+                    &PinholeCamera::d435_scaled(320, 240),
+                    self.config.decode.target_height_m.max(0.5),
+                    &ImaginedConfig::default(),
+                );
+                let first = 2 + prepared.ego_pngs.len();
+                for (n, (cand, view)) in views.into_iter().enumerate() {
+                    let Ok(png) = view.image.to_png() else {
+                        continue;
+                    };
+                    imagined.push((first + n, cand + 1));
+                    imagined_parts.push(Part::Png {
+                        label: format!("imagined {}", cand + 1),
+                        bytes: Arc::from(png.as_slice()),
+                    });
+                }
+            }
+            let text = prompt::rollouts_prompt(&outcomes, &imagined, self.config.decode.d_max_m)
+                .map_err(fail)?;
+            let mut parts = vec![Part::Text(text)];
+            parts.extend(imagined_parts);
+            request.messages.push(Message {
+                role: Role::User,
+                parts,
+            });
+            request.purpose = Purpose::Rollouts;
+            request.schema = Some(ResponseSchema {
+                name: "step_answer".into(),
+                schema: answer::step_answer_schema(),
+            });
+        }
+        self.answer_loop(request, prepared, mirror, robot, record).await
+    }
+
+    /// Parses and decodes answers to `request`, sending errors back, until one is usable.
+    async fn answer_loop(
+        &mut self,
+        mut request: ChatRequest,
+        prepared: &PreparedStep,
+        mirror: &Mirror,
+        robot: Point3<f64>,
+        record: &mut StepRecord,
+    ) -> Result<Result<Decision, String>, (EpisodeStatus, String)> {
+        let mut last = String::new();
+        for _ in 0..=self.settings.step.retries {
+            let reply = self.ask(&request, &mut record.exchanges).await?;
+            let error = match answer::parse_step_answer(&reply.text) {
+                Err(e) => (e.to_string(), e.feedback()),
+                Ok(a) => {
+                    record.thought.clone_from(&a.reasoning);
+                    record.checklist = a.checklist.iter().map(ToString::to_string).collect();
+                    record.action = Some(a.action.to_string());
+                    if !a.checklist.is_empty() {
+                        self.checklist_items.clone_from(&a.checklist);
+                        let list = record.checklist.clone();
+                        self.update(|sh| sh.report.checklist = list);
+                    }
+                    match a.action {
+                        Action::Stop => {
+                            record.view = None;
+                            return Ok(Ok(Decision::Stop));
+                        }
+                        Action::Move(mv) => {
+                            record.view = Some(mv.view.to_string());
+                            match prepared.decode(mirror.map(), robot, &mv, &self.config) {
+                                Ok(w) => return Ok(Ok(Decision::Go(Box::new(w)))),
+                                Err(e) => (e.to_string(), retry_feedback(&e.to_string())),
+                            }
+                        }
+                    }
+                }
+            };
+            if let Some(x) = record.exchanges.last_mut() {
+                x.error = Some(error.0.clone());
+            }
+            self.push_record(record);
+            request
+                .messages
+                .push(Message::text(Role::Assistant, reply.text));
+            request.messages.push(Message::text(Role::User, error.1));
+            last = error.0;
+        }
+        Ok(Err(last))
+    }
+}

@@ -1,0 +1,3 @@
+//! `gta-offboard`: the reasoning server.
+
+fn main() {}

@@ -1,0 +1,445 @@
+//! Episodes end to end on the server over the real TLS link on 127.0.0.1: the server's episode
+//! loop (checklist, scan, steps, retries, `GoTo`/`Hold`) against the test's **robot stand-in**,
+//! a task on tonic's own client that sends a Hello, a snapshot of a synthetic room
+//! (`offboard::synth`), keyframes when asked to scan, and "executes" each `GoTo` by moving its
+//! reported pose to the target and reporting the action succeeded. (The real robot closes this
+//! loop in issue 6.)
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use gta_offboard::brain::{Brain, BrainFuture, ChatReply, ChatRequest, Part, Purpose, Usage};
+use gta_offboard::config::{EpisodeSection, OracleSection, StepSection};
+use gta_offboard::episode::{
+    BrainSource, EpisodeManager, EpisodeSettings, EpisodeSpec, EpisodeStatus, OracleSpec,
+};
+use gta_offboard::link::{self, ServerConfig, ServerCredentials, SystemClock, TokenStore};
+use gta_offboard::render::camera_looking_along;
+use gta_offboard::synth::{Room, closet, default_params};
+use gta_proto::map::VoxelMap;
+use gta_proto::wire::link_client::LinkClient;
+use gta_proto::wire::{
+    self, ActionStatus, CameraIntrinsics, CommandAck, Hello, Keyframe, MapDelta, Pose, State,
+    Uplink, VehicleKind, downlink, uplink,
+};
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+
+const JPEG: &[u8] = include_bytes!("fixtures/split_32x16.jpg");
+
+fn intrinsics() -> CameraIntrinsics {
+    CameraIntrinsics {
+        width_px: 32,
+        height_px: 16,
+        fx_px: 20.0,
+        fy_px: 20.0,
+        cx_px: 15.5,
+        cy_px: 7.5,
+        depth_scale_m: 0.001,
+    }
+}
+
+fn hello(robot: &str, token: &str) -> Hello {
+    Hello {
+        robot_id: robot.into(),
+        vehicle_kind: VehicleKind::Rover.into(),
+        protocol_version: 1,
+        auth_token: token.into(),
+        intrinsics: Some(intrinsics()),
+        map_params: Some(wire::MapParams {
+            voxel_size_m: 0.05,
+            truncation_m: 0.15,
+            block_side_voxels: 8,
+        }),
+    }
+}
+
+/// What the robot stand-in received.
+#[derive(Debug, Default)]
+struct Log {
+    commands: Vec<downlink::Body>,
+}
+
+/// The test's robot stand-in: answers the server's commands on a real session.
+async fn robot_stand_in(
+    addr: std::net::SocketAddr,
+    cert_pem: String,
+    hello: Hello,
+    map: VoxelMap,
+    start: [f64; 3],
+    log: Arc<Mutex<Log>>,
+) {
+    let tls = ClientTlsConfig::new()
+        .ca_certificate(Certificate::from_pem(&cert_pem))
+        .domain_name("localhost");
+    let channel = Endpoint::from_shared(format!("https://{addr}"))
+        .expect("uri")
+        .tls_config(tls)
+        .expect("tls")
+        .connect()
+        .await
+        .expect("TLS connect");
+    let mut client = LinkClient::new(channel);
+    let (tx, rx) = mpsc::channel::<Uplink>(64);
+    let mut seq = 0u64;
+    let mut send = {
+        let tx = tx.clone();
+        move |body: uplink::Body| {
+            seq += 1;
+            let tx = tx.clone();
+            async move {
+                let _ = tx
+                    .send(Uplink {
+                        msg_seq: seq,
+                        stamp: None,
+                        body: Some(body),
+                    })
+                    .await;
+            }
+        }
+    };
+    send(uplink::Body::Hello(hello)).await;
+    let mut down = client
+        .session(ReceiverStream::new(rx))
+        .await
+        .expect("session accepted")
+        .into_inner();
+    let mut pose = start;
+    let mut yaw = 0.0f64;
+    let mut action: Option<(u64, ActionStatus)> = None;
+    let mut keyframe_id = 0u64;
+    let state = |pose: [f64; 3], yaw: f64, action: Option<(u64, ActionStatus)>| {
+        let iso = Isometry3::from_parts(
+            Translation3::new(pose[0], pose[1], pose[2]),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+        );
+        uplink::Body::State(State {
+            world_from_body: Some(Pose::from_isometry(&iso)),
+            action_command_id: action.map(|a| a.0),
+            action_status: action.map_or(ActionStatus::None, |a| a.1).into(),
+            ..Default::default()
+        })
+    };
+    while let Ok(Some(msg)) = down.message().await {
+        let Some(body) = msg.body else { continue };
+        match &body {
+            downlink::Body::Resync(_) => {
+                let d = map.snapshot().expect("snapshot");
+                send(uplink::Body::MapDelta(MapDelta {
+                    delta_seq: 1,
+                    base_version: d.base_version,
+                    version: d.version,
+                    block_count: d.block_count,
+                    payload: d.bytes.clone(),
+                    content_hash: d.content_hash.to_vec(),
+                    full: d.full,
+                }))
+                .await;
+                send(state(pose, yaw, action)).await;
+            }
+            downlink::Body::Scan(s) => {
+                send(uplink::Body::CommandAck(CommandAck {
+                    command_id: s.command_id,
+                    accepted: true,
+                    ..Default::default()
+                }))
+                .await;
+                for k in 0..4u32 {
+                    keyframe_id += 1;
+                    let heading = yaw + f64::from(k) * std::f64::consts::FRAC_PI_2;
+                    let cam =
+                        camera_looking_along(Point3::new(pose[0], pose[1], 0.5), heading, 0.3);
+                    send(uplink::Body::Keyframe(Keyframe {
+                        keyframe_id,
+                        world_from_camera: Some(Pose::from_isometry(&cam)),
+                        intrinsics: Some(intrinsics()),
+                        color_jpeg: JPEG.to_vec(),
+                        scan_angle_index: Some(k),
+                        ..Default::default()
+                    }))
+                    .await;
+                }
+                action = Some((s.command_id, ActionStatus::Succeeded));
+                send(state(pose, yaw, action)).await;
+            }
+            downlink::Body::GoTo(g) => {
+                send(uplink::Body::CommandAck(CommandAck {
+                    command_id: g.command_id,
+                    accepted: true,
+                    ..Default::default()
+                }))
+                .await;
+                let t = g.target_m.expect("GoTo has a target");
+                // "Executes" it: there at once, facing along the move.
+                yaw = (t.y - pose[1]).atan2(t.x - pose[0]);
+                pose = [t.x, t.y, t.z];
+                action = Some((g.command_id, ActionStatus::Succeeded));
+                send(state(pose, yaw, action)).await;
+            }
+            downlink::Body::Hold(h) => {
+                send(uplink::Body::CommandAck(CommandAck {
+                    command_id: h.command_id,
+                    accepted: true,
+                    ..Default::default()
+                }))
+                .await;
+            }
+            _ => {}
+        }
+        if !matches!(
+            body,
+            downlink::Body::MapAck(_) | downlink::Body::Welcome(_) | downlink::Body::Resync(_)
+        ) {
+            log.lock().expect("log").commands.push(body);
+        }
+    }
+}
+
+fn settings(retries: u32) -> EpisodeSettings {
+    EpisodeSettings {
+        step: StepSection {
+            retries,
+            ack_timeout_s: 5.0,
+            goto_timeout_s: 10.0,
+            scan_timeout_s: 10.0,
+            ..StepSection::default()
+        },
+        limits: EpisodeSection {
+            max_steps: 12,
+            max_time_s: 60.0,
+        },
+    }
+}
+
+struct Server {
+    server: link::RunningServer,
+    creds: ServerCredentials,
+    token: String,
+}
+
+async fn server() -> Server {
+    let creds = ServerCredentials::generate_localhost().expect("credentials");
+    let mut tokens = TokenStore::new();
+    let token = tokens.issue("r1").expect("token");
+    let server = link::serve(
+        "127.0.0.1:0".parse().expect("addr"),
+        &creds,
+        ServerConfig::new(tokens),
+    )
+    .await
+    .expect("serve");
+    Server {
+        server,
+        creds,
+        token,
+    }
+}
+
+async fn wait_connected(hub: &link::Hub) {
+    tokio::time::timeout(Duration::from_secs(10), async {
+        while !hub.robots().iter().any(|r| r.connected) {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await
+    .expect("the robot stand-in connected");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_oracle_episode_reaches_the_goal_and_stops() {
+    let s = server().await;
+    let map = Room::with_table().build(default_params()).expect("room");
+    let log = Arc::new(Mutex::new(Log::default()));
+    let robot = tokio::spawn(robot_stand_in(
+        s.server.addr,
+        s.creds.cert_pem.clone(),
+        hello("r1", &s.token),
+        map,
+        [1.0, 1.0, 0.0],
+        log.clone(),
+    ));
+    let hub = s.server.hub.clone();
+    wait_connected(&hub).await;
+    let manager = EpisodeManager::new(
+        hub.clone(),
+        Arc::new(SystemClock::new()),
+        settings(2),
+        BrainSource::Oracle(OracleSection::default()),
+    );
+    let goal = [4.8, 3.2, 0.0];
+    let spec = EpisodeSpec {
+        instruction: "Walk past the table and stop in the far corner.".into(),
+        oracle: Some(OracleSpec {
+            reference_path: vec![[1.0, 1.0, 0.0], [3.0, 1.0, 0.0], [3.0, 3.2, 0.0], goal],
+            goal,
+        }),
+    };
+    manager.start("r1", spec.clone()).expect("started");
+    // A second start while it runs is refused.
+    assert!(manager.start("r1", spec).is_err());
+    let report = manager
+        .wait_finished("r1", Duration::from_secs(60))
+        .await
+        .expect("the episode ends");
+    assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
+    assert_eq!(report.brain, "oracle (privileged)");
+    assert_eq!(report.checklist_exchanges.len(), 1);
+    let last = report.steps.last().expect("steps");
+    assert_eq!(last.outcome, "stop");
+    assert!(report.steps.len() >= 3, "{} steps", report.steps.len());
+    // Every move was validated and reached; the robot ended within 1 m of the goal.
+    for st in &report.steps[..report.steps.len() - 1] {
+        assert_eq!(st.outcome, "reached", "step {}: {st:?}", st.step);
+        assert!(st.waypoint_m.is_some() && st.command_id.is_some());
+        assert!(st.exchanges[0].images.first().is_some_and(|l| l == "bev"));
+        assert_eq!(st.exchanges[0].images.len(), 5, "bev + 4 ego views");
+    }
+    let end = report.trajectory_m.last().expect("trajectory");
+    assert!(
+        (end[0] - goal[0]).hypot(end[1] - goal[1]) <= 1.0,
+        "ended at {end:?}"
+    );
+    assert!(manager.bev_png("r1").is_some_and(|p| p.starts_with(b"\x89PNG")));
+    let commands = log.lock().expect("log").commands.clone();
+    assert!(matches!(commands[0], downlink::Body::Scan(_)), "{commands:?}");
+    let gotos: Vec<u64> = commands
+        .iter()
+        .filter_map(|c| match c {
+            downlink::Body::GoTo(g) => Some(g.command_id),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(gotos.len(), report.steps.len() - 1);
+    assert!(gotos.windows(2).all(|w| w[0] < w[1]), "ids increase");
+    s.server.shutdown().await.expect("shutdown");
+    let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
+}
+
+/// A brain that answers from a script (the test's own, to drive an answer the oracle never
+/// gives) and keeps every request it got.
+#[derive(Debug, Default)]
+struct ScriptedBrain {
+    step_answer: String,
+    requests: Mutex<Vec<ChatRequest>>,
+}
+
+impl Brain for ScriptedBrain {
+    fn name(&self) -> String {
+        "scripted (test)".into()
+    }
+
+    fn complete<'a>(&'a self, request: &'a ChatRequest) -> BrainFuture<'a> {
+        Box::pin(async move {
+            self.requests.lock().expect("requests").push(request.clone());
+            let text = if request.purpose == Purpose::Checklist {
+                r#"{"checklist": ["Enter the closet"]}"#.to_owned()
+            } else {
+                let ctx = request.context.expect("a step has its context");
+                let [u, v] = ctx.bev.world_to_uv(1.0, 1.0);
+                self.step_answer
+                    .replace("{u}", &format!("{u:.0}"))
+                    .replace("{v}", &format!("{v:.0}"))
+            };
+            Ok(ChatReply {
+                text,
+                model: "scripted".into(),
+                usage: Usage::default(),
+                latency: Duration::ZERO,
+                attempts: 1,
+            })
+        })
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held() {
+    let s = server().await;
+    // A closed closet: its floor is mapped but no path leads in.
+    let mut room = Room::with_table();
+    room.boxes.extend(closet(0.4, 1.6, 0.1));
+    let map = room.build(default_params()).expect("room");
+    let log = Arc::new(Mutex::new(Log::default()));
+    let robot = tokio::spawn(robot_stand_in(
+        s.server.addr,
+        s.creds.cert_pem.clone(),
+        hello("r1", &s.token),
+        map,
+        [2.5, 1.0, 0.0],
+        log.clone(),
+    ));
+    let hub = s.server.hub.clone();
+    wait_connected(&hub).await;
+    let brain = Arc::new(ScriptedBrain {
+        step_answer: r#"{"reasoning": "into the closet", "checklist": [],
+            "action": {"kind": "move", "view": "bev", "u": {u}, "v": {v}}}"#
+            .into(),
+        ..ScriptedBrain::default()
+    });
+    let manager = EpisodeManager::new(
+        hub.clone(),
+        Arc::new(SystemClock::new()),
+        settings(2),
+        BrainSource::Shared(brain.clone()),
+    );
+    manager
+        .start(
+            "r1",
+            EpisodeSpec {
+                instruction: "Go into the closet.".into(),
+                oracle: None,
+            },
+        )
+        .expect("started");
+    let report = manager
+        .wait_finished("r1", Duration::from_secs(60))
+        .await
+        .expect("the episode ends");
+    assert_eq!(report.status, EpisodeStatus::Failed, "{:?}", report.reason);
+    let reason = report.reason.clone().unwrap_or_default();
+    assert!(reason.contains("cannot be reached"), "{reason}");
+    let step = &report.steps[0];
+    assert_eq!(step.exchanges.len(), 3, "the first answer and 2 retries");
+    assert!(step.waypoint_m.is_none());
+    // The retries carried the exact error back to the model.
+    let requests = brain.requests.lock().expect("requests").clone();
+    let steps: Vec<&ChatRequest> = requests
+        .iter()
+        .filter(|r| r.purpose == Purpose::Step)
+        .collect();
+    assert_eq!(steps.len(), 3);
+    let last = steps[2];
+    assert_eq!(last.messages.len(), 5, "prompt, (answer, error) x 2");
+    let Part::Text(feedback) = &last.messages[4].parts[0] else {
+        panic!("feedback text")
+    };
+    assert!(feedback.contains("cannot be reached"), "{feedback}");
+    // No GoTo was ever sent; the robot was held after the retries.
+    let wait_hold = async {
+        loop {
+            let held = log
+                .lock()
+                .expect("log")
+                .commands
+                .iter()
+                .any(|c| matches!(c, downlink::Body::Hold(_)));
+            if held {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    };
+    tokio::time::timeout(Duration::from_secs(5), wait_hold)
+        .await
+        .expect("a Hold reached the robot");
+    let commands = log.lock().expect("log").commands.clone();
+    assert!(
+        !commands
+            .iter()
+            .any(|c| matches!(c, downlink::Body::GoTo(_))),
+        "{commands:?}"
+    );
+    s.server.shutdown().await.expect("shutdown");
+    let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
+}
