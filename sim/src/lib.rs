@@ -16,7 +16,8 @@
 //!   RealSense-like depth model, `CameraInfo` intrinsics, ray-cast ground truth.
 //!
 //! - [`clock`]: the lockstep simulation clock and its pacing (real time × speed, as fast as
-//!   possible, paused).
+//!   possible, paused); [`control`]: pausing, stepping and pacing a running simulator from
+//!   outside (in process, or over a loopback TCP line protocol).
 //! - [`vehicle`], [`mavlink_fc`], [`serve`]: the quadrotor, its emulated flight controller
 //!   (PX4-like or ArduPilot-like) and its `MAVLink` 2 link over UDP, behind `gta-sim serve`.
 //!
@@ -27,6 +28,7 @@
 
 pub mod camera;
 pub mod clock;
+pub mod control;
 pub mod episode;
 pub mod eval;
 pub mod mavlink_fc;

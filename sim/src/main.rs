@@ -10,6 +10,9 @@
 //!   generates VLN episodes of a house in the R2R-CE layout (and their dense references).
 //! - `gta-sim benchmark [--out DIR] [--check]` builds the shipped benchmark set (`sim/benchmark`)
 //!   or checks that it is what the generator gives.
+//! - `gta-sim serve --scene S|--episode ID --vehicle drone|rover [--start X,Y,YAW] [--control
+//!   tcp:127.0.0.1:PORT] …` runs a vehicle behind its real interfaces until Ctrl-C; `--control`
+//!   pauses, steps and paces it from outside (`gta_sim::control`).
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -102,7 +105,7 @@ enum Command {
     },
     /// Run the simulator by itself: a vehicle in a scene behind its real interfaces (the drone:
     /// an emulated flight controller speaking MAVLink 2 over UDP) until Ctrl-C.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Time the drone simulation (physics + flight controller, no camera, no UDP) hovering and
     /// flying as fast as possible; prints JSON.
     DroneBench {
@@ -118,12 +121,28 @@ enum Command {
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// The scene: a seed (3, gta:seed:3), "empty" (a bare floor) or an MJCF file (.xml).
-    #[arg(long)]
-    scene: String,
+    /// Required unless --episode gives it.
+    #[arg(long, required_unless_present = "episode")]
+    scene: Option<String>,
     /// Start the vehicle here instead of the scene's start pose: world X,Y on the floor and a
     /// heading YAW in radians (counter-clockwise from +x).
-    #[arg(long, value_name = "X,Y,YAW", value_parser = parse_start)]
+    #[arg(long, value_name = "X,Y,YAW", value_parser = parse_start, allow_hyphen_values = true)]
     start: Option<[f64; 3]>,
+    /// The height of the floor under the --start point (the drone stands on it; default 0).
+    #[arg(long, requires = "start", allow_hyphen_values = true)]
+    start_z: Option<f64>,
+    /// Put the vehicle at this episode's start in its scene: an id of the shipped benchmark
+    /// (its house is rebuilt from the seed), or of --episodes. --start overrides the pose.
+    #[arg(long)]
+    episode: Option<String>,
+    /// The episode file (R2R-CE layout) --episode looks in (default: the shipped benchmark).
+    #[arg(long, requires = "episode")]
+    episodes: Option<PathBuf>,
+    /// Serve the control line protocol (pause, resume, step N, status, `set_speed X`; JSON
+    /// replies) on this loopback TCP address, e.g. tcp:127.0.0.1:7600 (port 0: any free port,
+    /// printed at start). See the `gta_sim::control` docs.
+    #[arg(long, value_name = "tcp:127.0.0.1:PORT")]
+    control: Option<String>,
     /// The vehicle.
     #[arg(long, value_enum)]
     vehicle: VehicleArg,
@@ -136,7 +155,8 @@ struct ServeArgs {
     /// Where the flight controller listens (port 0: any free port; printed at start).
     #[arg(long, default_value = "udp:127.0.0.1:14580")]
     mavlink_listen: String,
-    /// Simulation speed: 1 is real time, 5 five times faster; "inf" as fast as possible.
+    /// Simulation speed: 1 is real time, 5 five times faster; "inf" as fast as possible; 0
+    /// starts paused (resume or step over --control).
     #[arg(long, default_value_t = 1.0)]
     speed: f64,
     /// Stop after this much simulation time (default: run until Ctrl-C).
@@ -441,8 +461,85 @@ fn udp_addr(text: &str) -> Result<std::net::SocketAddr> {
     Ok(addr)
 }
 
+/// A start: `[x, y, yaw]` and the floor height.
+type Start = ([f64; 3], f64);
+
+/// The scene and the start of a serve run: --episode's, then
+/// --scene and --start over them.
+fn scene_and_start(args: &ServeArgs) -> Result<(String, Option<Start>)> {
+    let mut scene = args.scene.clone();
+    let mut start = None;
+    if let Some(id_text) = &args.episode {
+        let episode = if let Some(path) = &args.episodes {
+            let file: EpisodeFile = episode::load(path).context("reading the episodes")?;
+            file.episodes
+                .into_iter()
+                .find(|e| e.episode_id.to_string() == *id_text)
+                .with_context(|| format!("no episode {id_text} in {}", path.display()))?
+        } else {
+            let id: u64 = id_text
+                .parse()
+                .with_context(|| format!("benchmark episode ids are numbers, not {id_text:?}"))?;
+            episode::benchmark::episode(id)
+                .with_context(|| format!("the shipped benchmark has no episode {id}"))?
+        };
+        let (p, yaw) = episode.start_world();
+        if let Some(s) = &scene {
+            let a: gta_sim::serve::SceneSpec = s.parse()?;
+            let b: gta_sim::serve::SceneSpec = episode.scene_id.parse()?;
+            anyhow::ensure!(
+                a == b,
+                "--scene {s} is not episode {id_text}'s scene {}",
+                episode.scene_id
+            );
+        }
+        scene = Some(episode.scene_id);
+        start = Some(([p[0], p[1], yaw], p[2]));
+    }
+    if let Some(s) = args.start {
+        start = Some((s, args.start_z.unwrap_or(0.0)));
+    }
+    let scene = scene.context("give --scene or --episode")?;
+    Ok((scene, start))
+}
+
+/// `tcp:HOST:PORT` (or `HOST:PORT`) on loopback.
+fn tcp_addr(text: &str) -> Result<std::net::SocketAddr> {
+    let addr: std::net::SocketAddr = text
+        .strip_prefix("tcp:")
+        .unwrap_or(text)
+        .parse()
+        .with_context(|| format!("{text:?} is not tcp:HOST:PORT"))?;
+    anyhow::ensure!(
+        addr.ip().is_loopback(),
+        "{text}: the simulator only talks on loopback (127.0.0.1)"
+    );
+    Ok(addr)
+}
+
+/// The control port of --control, serving `handle` until `stop`; prints where it listens.
+fn start_control(
+    args: &ServeArgs,
+    handle: &gta_sim::control::ControlHandle,
+    stop: &std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> Result<Option<std::thread::JoinHandle<()>>> {
+    let Some(text) = &args.control else {
+        return Ok(None);
+    };
+    let addr = tcp_addr(text)?;
+    let listener = gta_sim::control::bind(addr)
+        .with_context(|| format!("binding the control port at {addr}"))?;
+    let local = listener.local_addr()?;
+    let thread = gta_sim::control::serve_tcp(listener, handle.clone(), std::sync::Arc::clone(stop))
+        .context("starting the control port")?;
+    write_stdout(&format!(
+        "control listening tcp:{local} (pause, resume, step N, status, set_speed X)\n"
+    ))?;
+    Ok(Some(thread))
+}
+
 fn serve(args: &ServeArgs) -> Result<()> {
-    use gta_sim::clock::{Pacer, Pacing};
+    use gta_sim::control::Controller;
     use gta_sim::serve::{DroneSim, MavlinkUdp, SceneSpec, Server};
     use gta_sim::vehicle::fc::{Autopilot, OffboardLossAction};
 
@@ -453,12 +550,12 @@ fn serve(args: &ServeArgs) -> Result<()> {
         AutopilotArg::Px4 => Autopilot::Px4,
         AutopilotArg::Ardupilot => Autopilot::ArduPilot,
     };
-    let scene: SceneSpec = args.scene.parse()?;
+    let (scene_text, start) = scene_and_start(args)?;
+    let scene: SceneSpec = scene_text.parse()?;
     let target = udp_addr(&args.mavlink)?;
     let listen = udp_addr(&args.mavlink_listen)?;
-    let start = args
-        .start
-        .map(|[x, y, yaw]| gta_sim::vehicle::drone::StartPose::on_ground(x, y, 0.0, yaw));
+    let start =
+        start.map(|([x, y, yaw], z)| gta_sim::vehicle::drone::StartPose::on_ground(x, y, z, yaw));
     let mut sim =
         DroneSim::with_start(&scene, autopilot, start).context("building the drone's world")?;
     sim.fc_mut()
@@ -476,7 +573,7 @@ fn serve(args: &ServeArgs) -> Result<()> {
         ctrlc::set_handler(move || stop.store(true, std::sync::atomic::Ordering::Relaxed))
             .context("installing the Ctrl-C handler")?;
     }
-    let pacing = Pacing::from_speed(args.speed);
+    let (mut controller, handle) = Controller::new(gta_sim::clock::Pacing::from_speed(args.speed));
     let [x, y, z] = start.position;
     write_stdout(&format!(
         "gta-sim serve: scene {} vehicle drone autopilot {} speed {} physics {} Hz\n\
@@ -514,9 +611,15 @@ fn serve(args: &ServeArgs) -> Result<()> {
             topics::CAMERA_INFO,
         ))?;
     }
+    let control = start_control(args, &handle, &stop)?;
     let report = server
-        .run(&mut Pacer::new(pacing), &stop, args.duration_s)
-        .context("running the simulator")?;
+        .run_controlled(&mut controller, &stop, args.duration_s)
+        .context("running the simulator");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    if let Some(t) = control {
+        let _ = t.join();
+    }
+    let report = report?;
     eprintln!(
         "gta-sim serve: stopped at {:.3} s simulation time after {} steps; {} MAVLink messages in, {} out; {} camera frames; {} collisions",
         report.sim_s,
@@ -611,14 +714,21 @@ fn camera_arg(text: &str) -> Result<Option<gta_sim::ros2::server::CameraOptions>
 
 /// `gta-sim serve --vehicle rover`: the rover behind an emulated Nav2 over ROS 2.
 fn serve_rover(args: &ServeArgs) -> Result<()> {
-    use gta_sim::clock::{Pacer, Pacing};
+    use gta_sim::control::Controller;
     use gta_sim::ros2::node::{domain_id_from_env, loopback_context, topics};
     use gta_sim::ros2::server::{RoverOptions, RoverServer};
     use gta_sim::serve::SceneSpec;
 
-    let SceneSpec::Seed(seed) = args.scene.parse::<SceneSpec>()? else {
+    let (scene_text, start) = scene_and_start(args)?;
+    let SceneSpec::Seed(seed) = scene_text.parse::<SceneSpec>()? else {
         anyhow::bail!("the rover drives in a house: give --scene SEED");
     };
+    if let Some((_, z)) = start {
+        anyhow::ensure!(
+            z.abs() < 1e-9,
+            "the rover drives on the ground floor (--start-z 0)"
+        );
+    }
     let domain = match args.ros_domain {
         Some(d) => d,
         None => domain_id_from_env()?.unwrap_or(0),
@@ -634,8 +744,8 @@ fn serve_rover(args: &ServeArgs) -> Result<()> {
         ..RoverOptions::default()
     };
     let context = loopback_context(domain).context("making the DDS participant")?;
-    let mut server =
-        RoverServer::for_seed(seed, &context, &options).context("building the rover's world")?;
+    let mut server = RoverServer::for_seed_at(seed, start.map(|(s, _)| s), &context, &options)
+        .context("building the rover's world")?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     {
         let stop = std::sync::Arc::clone(&stop);
@@ -666,13 +776,16 @@ fn serve_rover(args: &ServeArgs) -> Result<()> {
         camera_text,
         start.yaw_rad,
     ))?;
+    let (mut controller, handle) = Controller::new(gta_sim::clock::Pacing::from_speed(args.speed));
+    let control = start_control(args, &handle, &stop)?;
     let report = server
-        .run(
-            &mut Pacer::new(Pacing::from_speed(args.speed)),
-            &stop,
-            args.duration_s,
-        )
-        .context("running the simulator")?;
+        .run_controlled(&mut controller, &stop, args.duration_s)
+        .context("running the simulator");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    if let Some(t) = control {
+        let _ = t.join();
+    }
+    let report = report?;
     eprintln!(
         "gta-sim serve: stopped at {:.3} s simulation time after {} steps; {} goals ended; {} camera frames; {} collisions",
         report.sim_s,

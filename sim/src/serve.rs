@@ -36,6 +36,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use nalgebra::Vector3;
 
 use crate::clock::{Pacer, SimClock};
+use crate::control::{self, ControlError, ControlHandle, Controller, Status, Steppable};
 use crate::mavlink_fc::{self, MavlinkFc};
 use crate::physics::{self, Physics};
 use crate::truth::{NavGrid, Vehicle};
@@ -64,6 +65,9 @@ pub enum Error {
     /// The UDP socket failed.
     #[error("MAVLink UDP: {0}")]
     Io(#[from] io::Error),
+    /// The ROS 2 side could not start.
+    #[error("ROS 2: {0}")]
+    Ros(#[source] crate::ros2::drone::Error),
 }
 
 /// Which world the drone flies in.
@@ -498,20 +502,19 @@ impl Server {
         stop: &AtomicBool,
         until_s: Option<f64>,
     ) -> io::Result<RunReport> {
-        let until_ns = until_s.map(|s| (s * 1e9) as i64);
-        while !stop.load(Ordering::Relaxed) {
-            if until_ns.is_some_and(|u| self.sim.clock().now_ns() >= u) {
-                break;
-            }
-            if pacer.pacing() == crate::clock::Pacing::Paused {
-                // Paused: keep answering the link, do not advance time.
-                self.link.poll(&mut self.sim)?;
-                pacer.pace(self.sim.clock().now_ns());
-                continue;
-            }
-            self.step()?;
-            pacer.pace(self.sim.clock().now_ns());
-        }
+        let (mut controller, _handle) = Controller::new(pacer.pacing());
+        self.run_controlled(&mut controller, stop, until_s)
+    }
+
+    /// Runs until `stop` is set or `until_s` of simulation time, paused, stepped and paced as
+    /// `controller` says (see [`crate::control`]).
+    pub fn run_controlled(
+        &mut self,
+        controller: &mut Controller,
+        stop: &AtomicBool,
+        until_s: Option<f64>,
+    ) -> io::Result<RunReport> {
+        control::run(self, controller, stop, until_s.map(|s| (s * 1e9) as i64))?;
         Ok(self.report())
     }
 
@@ -535,6 +538,32 @@ impl Server {
     }
 }
 
+impl Steppable for Server {
+    type Error = io::Error;
+
+    fn step(&mut self) -> io::Result<()> {
+        Server::step(self)
+    }
+
+    /// Paused: keep answering the link, do not advance time.
+    fn idle(&mut self) -> io::Result<()> {
+        self.link.poll(&mut self.sim)
+    }
+
+    fn now_ns(&self) -> i64 {
+        self.sim.clock().now_ns()
+    }
+
+    fn steps(&self) -> u64 {
+        self.sim.clock().steps()
+    }
+
+    fn pose(&self) -> ([f64; 3], f64) {
+        let s = self.sim.state();
+        (s.position.into(), crate::vehicle::fc::yaw_of(&s.attitude))
+    }
+}
+
 /// Everything [`spawn`] needs to run the drone simulator on its own thread.
 #[derive(Debug, Clone)]
 pub struct ServeConfig {
@@ -554,6 +583,21 @@ pub struct ServeConfig {
     pub offboard_loss: crate::vehicle::fc::OffboardLossAction,
     /// Stop after this much simulation time (`None`: until [`RunningServer::stop`]).
     pub until_s: Option<f64>,
+    /// Also serve the control line protocol ([`crate::control`]) on this loopback TCP address
+    /// (port 0: any free port; [`RunningServer::control_addr`]). The in-process handle works
+    /// without it.
+    pub control: Option<SocketAddr>,
+    /// Also speak ROS 2 as `gta-sim serve --ros-domain` does (`None`: `MAVLink` only).
+    pub ros: Option<RosConfig>,
+}
+
+/// The drone's ROS 2 side in [`spawn`]: the same as `gta-sim serve --ros-domain N --camera …`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RosConfig {
+    /// The DDS domain id (the participant stays on 127.0.0.1).
+    pub domain: u16,
+    /// The camera stream (`None`: `/clock` and `/tf` only).
+    pub camera: Option<crate::ros2::server::CameraOptions>,
 }
 
 impl ServeConfig {
@@ -569,6 +613,8 @@ impl ServeConfig {
             pacing: crate::clock::Pacing::RealTime { speed: 1.0 },
             offboard_loss: crate::vehicle::fc::OffboardLossAction::Land,
             until_s: None,
+            control: None,
+            ros: None,
         }
     }
 }
@@ -580,8 +626,12 @@ pub struct RunningServer {
     pub mavlink_addr: SocketAddr,
     /// Where the drone started (the local NED origin).
     pub start: StartPose,
+    /// Where the control line protocol listens (with [`ServeConfig::control`]).
+    pub control_addr: Option<SocketAddr>,
+    control: ControlHandle,
     stop: std::sync::Arc<AtomicBool>,
     thread: std::thread::JoinHandle<Result<RunReport, Error>>,
+    control_thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl RunningServer {
@@ -590,12 +640,47 @@ impl RunningServer {
         self.thread.is_finished()
     }
 
+    /// The handle that pauses, steps and paces the simulator (see [`crate::control`]).
+    pub fn control(&self) -> &ControlHandle {
+        &self.control
+    }
+
+    /// Stops advancing simulation time; returns the frozen status.
+    pub fn pause(&self) -> Result<Status, ControlError> {
+        self.control.pause()
+    }
+
+    /// Advances again at the set speed.
+    pub fn resume(&self) -> Result<Status, ControlError> {
+        self.control.resume()
+    }
+
+    /// While paused: exactly `n` physics steps; returns the status after them.
+    pub fn step(&self, n: u64) -> Result<Status, ControlError> {
+        self.control.step(n)
+    }
+
+    /// Simulation time, pause state, speed and the drone's pose.
+    pub fn status(&self) -> Result<Status, ControlError> {
+        self.control.status()
+    }
+
+    /// Real time × `speed` (`f64::INFINITY`: as fast as possible).
+    pub fn set_speed(&self, speed: f64) -> Result<Status, ControlError> {
+        self.control.set_speed(speed)
+    }
+
     /// Stops the simulator and returns its run report.
     pub fn stop(self) -> Result<RunReport, Error> {
         self.stop.store(true, Ordering::Relaxed);
-        self.thread
+        let report = self
+            .thread
             .join()
-            .unwrap_or_else(|_| Err(Error::Io(io::Error::other("the simulator thread panicked"))))
+            .unwrap_or_else(|_| Err(Error::Io(io::Error::other("the simulator thread panicked"))));
+        if let Some(t) = self.control_thread {
+            let _ = t.join();
+        }
+        report
     }
 }
 
@@ -605,6 +690,20 @@ pub fn spawn(config: ServeConfig) -> Result<RunningServer, Error> {
     let stop = std::sync::Arc::new(AtomicBool::new(false));
     let (ready_tx, ready_rx) = std::sync::mpsc::channel();
     let thread_stop = std::sync::Arc::clone(&stop);
+    let (mut controller, control_handle) = Controller::new(config.pacing);
+    let (control_addr, control_thread) = match config.control {
+        Some(addr) => {
+            let listener = control::bind(addr)?;
+            let local = listener.local_addr()?;
+            let thread = control::serve_tcp(
+                listener,
+                control_handle.clone(),
+                std::sync::Arc::clone(&stop),
+            )?;
+            (Some(local), Some(thread))
+        }
+        None => (None, None),
+    };
     let thread = std::thread::Builder::new()
         .name("gta-sim-drone".into())
         .spawn(move || {
@@ -622,23 +721,51 @@ pub fn spawn(config: ServeConfig) -> Result<RunningServer, Error> {
                     return Err(Error::Io(io::Error::other(text)));
                 }
             };
-            let addr = link.local_addr()?;
-            let _ = ready_tx.send(Ok((addr, *sim.start())));
             let mut server = Server::new(sim, link);
-            Ok(server.run(&mut Pacer::new(config.pacing), &thread_stop, config.until_s)?)
+            if let Some(ros) = config.ros {
+                // The renderer is not `Send`: the ROS 2 side is made here, on the physics thread.
+                let made = crate::ros2::node::loopback_context(ros.domain)
+                    .map_err(crate::ros2::drone::Error::from)
+                    .and_then(|context| {
+                        crate::ros2::drone::DroneRos::new(&context, server.sim(), ros.camera)
+                    });
+                match made {
+                    Ok(r) => server = server.with_ros(r),
+                    Err(e) => {
+                        let text = e.to_string();
+                        let _ = ready_tx.send(Err(Error::Ros(e)));
+                        return Err(Error::Io(io::Error::other(text)));
+                    }
+                }
+            }
+            let addr = server.link().local_addr()?;
+            let _ = ready_tx.send(Ok((addr, *server.sim().start())));
+            Ok(server.run_controlled(&mut controller, &thread_stop, config.until_s)?)
         })?;
+    let fail = |e: Error| {
+        stop.store(true, Ordering::Relaxed);
+        if let Some(t) = &control_thread {
+            while !t.is_finished() {
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+        }
+        Err(e)
+    };
     match ready_rx.recv() {
         Ok(Ok((mavlink_addr, start))) => Ok(RunningServer {
             mavlink_addr,
             start,
+            control_addr,
+            control: control_handle,
             stop,
             thread,
+            control_thread,
         }),
         Ok(Err(e)) => {
             let _ = thread.join();
-            Err(e)
+            fail(e)
         }
-        Err(_) => Err(Error::Io(io::Error::other(
+        Err(_) => fail(Error::Io(io::Error::other(
             "the simulator thread ended before binding its socket",
         ))),
     }
@@ -724,6 +851,141 @@ mod tests {
             "{report:?}"
         );
         assert_eq!(report.start.position, [0.0, 0.0, drone::STANDING_HEIGHT_M]);
+    }
+
+    /// Sends `msg` to the FC until it is accepted (arming is refused for the first 0.5 s).
+    fn until_accepted(
+        socket: &UdpSocket,
+        to: SocketAddr,
+        msg: &mavlink::dialects::common::MavMessage,
+    ) {
+        use mavlink::dialects::common::{MavMessage, MavResult};
+        let header = mavlink::MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence: 0,
+        };
+        let mut buf = [0u8; 2048];
+        for _ in 0..200 {
+            socket
+                .send_to(&mavlink_fc::encode(header, msg), to)
+                .unwrap();
+            let mut ack = None;
+            while ack.is_none() {
+                let (n, _) = socket.recv_from(&mut buf).expect("an ack within 100 ms");
+                for (_, m) in mavlink_fc::decode_all(&buf[..n]) {
+                    if let MavMessage::COMMAND_ACK(a) = m {
+                        ack = Some(a.result);
+                    }
+                }
+            }
+            if ack == Some(MavResult::MAV_RESULT_ACCEPTED) {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        panic!("{msg:?} never accepted");
+    }
+
+    #[test]
+    #[expect(
+        clippy::disallowed_methods,
+        reason = "the test listens for 0.5 s of wall time to a simulator on another thread"
+    )]
+    fn a_paused_simulator_stands_still_and_steps_exactly_when_told() {
+        use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage};
+        use std::time::Duration;
+        let mut config = ServeConfig::new(SceneSpec::Empty, Autopilot::Px4);
+        config.pacing = crate::clock::Pacing::RealTime { speed: 4.0 };
+        let running = spawn(config).unwrap();
+        let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
+        socket
+            .set_read_timeout(Some(Duration::from_millis(100)))
+            .unwrap();
+        let command = |command, param7| {
+            MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                param1: 1.0,
+                param7,
+                command,
+                target_system: 1,
+                target_component: 1,
+                ..COMMAND_LONG_DATA::DEFAULT
+            })
+        };
+        until_accepted(
+            &socket,
+            running.mavlink_addr,
+            &command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 0.0),
+        );
+        until_accepted(
+            &socket,
+            running.mavlink_addr,
+            &command(MavCmd::MAV_CMD_NAV_TAKEOFF, 2.0),
+        );
+        // Climbing: pause on the way up, so a moving drone must stand still.
+        let mut s = running.status().unwrap();
+        for _ in 0..400 {
+            if s.position[2] > 0.5 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+            s = running.status().unwrap();
+        }
+        assert!(s.position[2] > 0.5 && !s.paused, "{s:?}");
+        let frozen = running.pause().unwrap();
+        assert!(frozen.paused);
+        // Drain what was sent before the pause, then listen for 0.5 s of wall time.
+        let mut buf = [0u8; 2048];
+        while socket.recv_from(&mut buf).is_ok() {}
+        let t0 = std::time::Instant::now();
+        let mut latest_boot_ms = 0;
+        while t0.elapsed() < Duration::from_millis(500) {
+            if let Ok((n, _)) = socket.recv_from(&mut buf) {
+                for (_, m) in mavlink_fc::decode_all(&buf[..n]) {
+                    if let MavMessage::LOCAL_POSITION_NED(p) = m {
+                        latest_boot_ms = latest_boot_ms.max(p.time_boot_ms);
+                    }
+                }
+            }
+        }
+        let later = running.status().unwrap();
+        assert_eq!(later.sim_time_ns, frozen.sim_time_ns);
+        assert_eq!(later.steps, frozen.steps);
+        assert_eq!(later.position, frozen.position);
+        assert!(
+            i64::from(latest_boot_ms) * 1_000_000 <= frozen.sim_time_ns,
+            "telemetry stamped {latest_boot_ms} ms after a pause at {frozen:?}"
+        );
+        assert_eq!(
+            running.resume().ok().map(|_| ()),
+            Some(()),
+            "resume answers"
+        );
+        assert!(running.pause().unwrap().paused);
+        let before = running.status().unwrap();
+        let stepped = running.step(500).unwrap();
+        assert_eq!(stepped.sim_time_ns, before.sim_time_ns + 500 * 2_000_000);
+        assert_eq!(stepped.steps, before.steps + 500);
+        assert!(stepped.paused);
+        assert!(
+            stepped.position[2] > before.position[2] + 0.05,
+            "1 s of climbing: {before:?} → {stepped:?}"
+        );
+        assert_eq!(running.status().unwrap().sim_time_ns, stepped.sim_time_ns);
+        running.resume().unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+        let resumed = running.status().unwrap();
+        assert!(!resumed.paused);
+        assert!(
+            resumed.sim_time_ns > stepped.sim_time_ns + 200_000_000,
+            "{resumed:?}"
+        );
+        assert_eq!(
+            running.step(1),
+            Err(crate::control::ControlError::NotPaused)
+        );
+        let report = running.stop().unwrap();
+        assert_eq!(report.collisions, 0);
     }
 
     #[test]

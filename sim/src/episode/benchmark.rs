@@ -23,6 +23,25 @@ pub const EPISODES_PER_HOUSE: usize = 5;
 /// The name of the set (its file stem).
 pub const NAME: &str = "gta_bench_v1";
 
+/// The benchmark episode `id` (`seed · 100 + k`) in the file layout, rebuilt from its house's
+/// seed alone (the same as its line in the shipped file); `None` if the set has no such id.
+pub fn episode(id: u64) -> Option<super::Episode> {
+    let seed = id / 100;
+    if !SEEDS.contains(&seed) {
+        return None;
+    }
+    let scene = generate_house(seed);
+    let truth = GroundTruth::new(&scene);
+    let params = GenerateParams {
+        first_id: seed * 100,
+        ..GenerateParams::new(&scene, EPISODES_PER_HOUSE)
+    };
+    generate_episodes(&scene, &truth, &params)
+        .into_iter()
+        .find(|e| e.episode_id == super::EpisodeId::Number(id))
+        .map(|e| e.to_episode())
+}
+
 /// The built set.
 #[derive(Debug, Clone)]
 pub struct Benchmark {
@@ -168,3 +187,22 @@ fn serde_line<T: serde::Serialize + ?Sized>(value: &T) -> Result<String, Error> 
 
 /// The vehicle the set's reference paths are for.
 pub const VEHICLE: Vehicle = Vehicle::Rover;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_episode_rebuilt_from_its_seed_is_the_shipped_one() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("benchmark/gta_bench_v1.json");
+        let shipped: EpisodeFile = super::super::load(&path).unwrap();
+        let want = shipped
+            .episodes
+            .iter()
+            .find(|e| e.episode_id == super::super::EpisodeId::Number(1302))
+            .unwrap();
+        assert_eq!(episode(1302).as_ref(), Some(want));
+        assert_eq!(episode(2105), None);
+        assert_eq!(episode(1399), None);
+    }
+}

@@ -124,6 +124,17 @@ pub struct Episode {
     pub extra: BTreeMap<String, Value>,
 }
 
+impl Episode {
+    /// Where the agent starts in the world frame (z up): the position and the yaw
+    /// (counter-clockwise from +x).
+    pub fn start_world(&self) -> ([f64; 3], f64) {
+        (
+            habitat_to_world(self.start_position),
+            habitat_rotation_to_yaw(self.start_rotation),
+        )
+    }
+}
+
 /// A file of episodes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeFile {

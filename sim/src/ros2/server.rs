@@ -7,7 +7,7 @@
 //! `/clock` 100 Hz, `/odom` and `/tf` 50 Hz, the Nav2 controller 20 Hz, servo state 20 Hz,
 //! feedback 10 Hz, the camera at its own rate.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use ros2_client::action::GoalStatusEnum;
@@ -20,7 +20,8 @@ use super::msgs::{
 use super::nav2::{NavParams, NavStatus, Navigator, Pose2};
 use super::node::{self, ActionEvent, RoverNode};
 use crate::camera::{self, CameraConfig, RgbdCamera};
-use crate::clock::{Pacer, Pacing};
+use crate::clock::Pacer;
+use crate::control::{self, Controller, Steppable};
 use crate::truth::{NavGrid, Vehicle};
 use crate::vehicle::rover::{self, RoverSim, StartPose, Twist};
 use crate::world::{generate_house, mjcf};
@@ -31,6 +32,9 @@ pub enum Error {
     /// The scene has no navigable start point.
     #[error("scene {0} has no navigable start point for the rover")]
     NoStart(String),
+    /// The start asked for is not navigable for the rover.
+    #[error("scene {0}: the start ({1:.3}, {2:.3}) is not navigable for the rover")]
+    BlockedStart(String, f64, f64),
     /// Building the rover failed.
     #[error(transparent)]
     Rover(#[from] rover::Error),
@@ -161,16 +165,36 @@ impl RoverServer {
     /// The rover in the house of `seed`, starting in the first room that has a navigable point,
     /// its node on `context`.
     pub fn for_seed(seed: u64, context: &Context, options: &RoverOptions) -> Result<Self, Error> {
+        Self::for_seed_at(seed, None, context, options)
+    }
+
+    /// Like [`RoverServer::for_seed`], starting at `start` (world `[x, y, yaw]` on the floor;
+    /// `None`: the first room's navigable point, facing +x). A start the rover's grid calls
+    /// blocked is refused.
+    pub fn for_seed_at(
+        seed: u64,
+        start: Option<[f64; 3]>,
+        context: &Context,
+        options: &RoverOptions,
+    ) -> Result<Self, Error> {
         let scene = generate_house(seed);
         let grid = NavGrid::new(&scene, Vehicle::Rover);
-        let start = scene
-            .rooms
-            .iter()
-            .find_map(|room| grid.navigable_point_in(&room.interior))
-            .ok_or_else(|| Error::NoStart(scene.scene_id.clone()))?;
+        let [x, y, yaw] = if let Some(s) = start {
+            if !grid.is_navigable([s[0], s[1]]) {
+                return Err(Error::BlockedStart(scene.scene_id.clone(), s[0], s[1]));
+            }
+            s
+        } else {
+            let p = scene
+                .rooms
+                .iter()
+                .find_map(|room| grid.navigable_point_in(&room.interior))
+                .ok_or_else(|| Error::NoStart(scene.scene_id.clone()))?;
+            [p[0], p[1], 0.0]
+        };
         let sim = RoverSim::from_mjcf(
             &mjcf::write_mjcf(&scene),
-            rover::start_on_ground(start[0], start[1], 0.0, 0.0),
+            rover::start_on_ground(x, y, 0.0, yaw),
         )?;
         Self::new(sim, grid, scene.scene_id.clone(), context, options)
     }
@@ -450,18 +474,20 @@ impl RoverServer {
         stop: &AtomicBool,
         until_s: Option<f64>,
     ) -> Result<RoverReport, Error> {
-        let until_ns = until_s.map(|s| (s * 1e9) as i64);
-        while !stop.load(Ordering::Relaxed) {
-            if until_ns.is_some_and(|u| self.sim.clock().now_ns() >= u) {
-                break;
-            }
-            if pacer.pacing() == Pacing::Paused {
-                pacer.pace(self.sim.clock().now_ns());
-                continue;
-            }
-            self.step()?;
-            pacer.pace(self.sim.clock().now_ns());
-        }
+        let (mut controller, _handle) = Controller::new(pacer.pacing());
+        self.run_controlled(&mut controller, stop, until_s)
+    }
+
+    /// Runs until `stop` is set or `until_s` of simulation time, paused, stepped and paced as
+    /// `controller` says (see [`crate::control`]). While paused nothing is published and
+    /// requests (goals, cancels, `/cmd_vel`) wait for the next step.
+    pub fn run_controlled(
+        &mut self,
+        controller: &mut Controller,
+        stop: &AtomicBool,
+        until_s: Option<f64>,
+    ) -> Result<RoverReport, Error> {
+        control::run(self, controller, stop, until_s.map(|s| (s * 1e9) as i64))?;
         Ok(self.report())
     }
 
@@ -477,6 +503,31 @@ impl RoverServer {
             frames: self.frames,
             trajectory: self.trajectory.clone(),
         }
+    }
+}
+
+impl Steppable for RoverServer {
+    type Error = Error;
+
+    fn step(&mut self) -> Result<(), Error> {
+        RoverServer::step(self)
+    }
+
+    fn idle(&mut self) -> Result<(), Error> {
+        Ok(())
+    }
+
+    fn now_ns(&self) -> i64 {
+        self.sim.clock().now_ns()
+    }
+
+    fn steps(&self) -> u64 {
+        self.sim.clock().steps()
+    }
+
+    fn pose(&self) -> ([f64; 3], f64) {
+        let s = self.sim.state();
+        (s.position.into(), s.yaw_rad())
     }
 }
 

@@ -1,0 +1,529 @@
+//! Pausing, stepping and pacing a running simulator from outside its loop.
+//!
+//! A closed-loop evaluation must keep the world still while the brain thinks, then let it go
+//! on: [`ControlHandle`] (in process; `Clone + Send`) and the TCP control port of
+//! `gta-sim serve --control 127.0.0.1:PORT` ([`serve_tcp`]) both send requests to the
+//! [`Controller`] that the simulator's loop ([`run`]) consults between physics steps, so every
+//! request takes effect on a step boundary.
+//!
+//! Requests:
+//! - `pause`: stop advancing. While paused nothing the simulator emits advances: no physics
+//!   step, no `/clock`, no telemetry, no camera frame; the `MAVLink` link still answers commands
+//!   (stamped with the frozen time).
+//! - `resume`: advance again at the set speed (the wall-clock pacing re-anchors, so there is no
+//!   burst to catch up the paused time).
+//! - `step N`: while paused, run exactly N physics steps back to back (with everything due at
+//!   them: telemetry, `/clock`, camera), then reply with the new time; the simulator stays
+//!   paused. Refused while running.
+//! - `status`: the simulation time, steps, whether paused, the speed and the vehicle's pose.
+//! - `set_speed X`: real time × X from now on (X > 0; `inf` for as fast as possible); while
+//!   paused it sets the speed `resume` will use.
+//!
+//! Every request is answered with the status after it took effect.
+//!
+//! # The TCP protocol
+//! Line oriented on 127.0.0.1: one request per line, one JSON object per reply line, in order.
+//! A request is the words above (`step 500`, `set_speed 2.5`) or the same as JSON
+//! (`{"cmd":"step","n":500}`, `{"cmd":"set_speed","speed":2.5}`). A reply is the [`Status`] with
+//! `"ok":true`, or `{"ok":false,"error":"…"}`:
+//! ```text
+//! > step 500
+//! < {"ok":true,"sim_time_s":2.0,"sim_time_ns":2000000000,"steps":1000,"paused":true,"speed":1.0,"position":[0.0,0.0,0.06],"yaw_rad":0.0}
+//! ```
+//! `speed` is a number, or the string `"inf"` for as fast as possible.
+
+use std::io::{self, BufRead as _, BufReader, Write as _};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::Duration;
+
+use crate::clock::{Pacer, Pacing};
+
+/// A request to the simulator's loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Request {
+    /// Stop advancing.
+    Pause,
+    /// Advance again at the set speed.
+    Resume,
+    /// While paused: this many physics steps, then reply.
+    Step(u64),
+    /// Only the status.
+    Status,
+    /// Real time × this (`f64::INFINITY`: as fast as possible).
+    SetSpeed(f64),
+}
+
+impl std::str::FromStr for Request {
+    type Err = ControlError;
+
+    /// `pause`, `resume`, `step N`, `status`, `set_speed X`, or the JSON form
+    /// `{"cmd":"step","n":N}` / `{"cmd":"set_speed","speed":X}`.
+    fn from_str(line: &str) -> Result<Self, Self::Err> {
+        let line = line.trim();
+        let bad = |why: &str| ControlError::BadRequest(format!("{line:?}: {why}"));
+        let (cmd, arg): (String, Option<String>) = if line.starts_with('{') {
+            let v: serde_json::Value =
+                serde_json::from_str(line).map_err(|e| bad(&e.to_string()))?;
+            let cmd = v
+                .get("cmd")
+                .and_then(serde_json::Value::as_str)
+                .ok_or_else(|| bad("no \"cmd\""))?
+                .to_owned();
+            let arg = v
+                .get("n")
+                .or_else(|| v.get("speed"))
+                .map(|a| a.as_str().map_or_else(|| a.to_string(), str::to_owned));
+            (cmd, arg)
+        } else {
+            let mut words = line.split_whitespace();
+            let cmd = words.next().ok_or_else(|| bad("empty"))?.to_owned();
+            let arg = words.next().map(str::to_owned);
+            if words.next().is_some() {
+                return Err(bad("too many words"));
+            }
+            (cmd, arg)
+        };
+        let no_arg = |r: Self| match arg {
+            None => Ok(r),
+            Some(_) => Err(bad("takes no argument")),
+        };
+        match cmd.as_str() {
+            "pause" => no_arg(Self::Pause),
+            "resume" => no_arg(Self::Resume),
+            "status" => no_arg(Self::Status),
+            "step" => arg
+                .as_deref()
+                .map_or(Ok(1), str::parse)
+                .map(Self::Step)
+                .map_err(|_| bad("step takes a whole number of physics steps")),
+            "set_speed" => {
+                let speed: f64 = arg
+                    .as_deref()
+                    .ok_or_else(|| bad("set_speed takes a speed"))?
+                    .parse()
+                    .map_err(|_| bad("the speed is a number or inf"))?;
+                if speed > 0.0 {
+                    Ok(Self::SetSpeed(speed))
+                } else {
+                    Err(bad("the speed must be > 0 (use pause to stop)"))
+                }
+            }
+            _ => Err(bad(
+                "unknown request (pause, resume, step N, status, set_speed X)",
+            )),
+        }
+    }
+}
+
+/// Errors of a control request.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ControlError {
+    /// The request could not be parsed or is out of range.
+    #[error("bad request {0}")]
+    BadRequest(String),
+    /// `step` while the simulator is running.
+    #[error("step needs the simulator paused: send pause first")]
+    NotPaused,
+    /// The simulator's loop has ended.
+    #[error("the simulator has stopped")]
+    Stopped,
+}
+
+/// Where the simulator is, as every reply reports it.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Status {
+    /// Simulation time (s).
+    pub sim_time_s: f64,
+    /// Simulation time (ns), exact.
+    pub sim_time_ns: i64,
+    /// Physics steps taken since the start.
+    pub steps: u64,
+    /// Whether the simulator is paused.
+    pub paused: bool,
+    /// Real time × this when running (`f64::INFINITY`: as fast as possible; `"inf"` in JSON).
+    #[serde(serialize_with = "speed_json")]
+    pub speed: f64,
+    /// The vehicle's world position (m, z up).
+    pub position: [f64; 3],
+    /// The vehicle's heading (rad, counter-clockwise from +x).
+    pub yaw_rad: f64,
+}
+
+#[expect(
+    clippy::trivially_copy_pass_by_ref,
+    reason = "serde's serialize_with passes the field by reference"
+)]
+fn speed_json<S: serde::Serializer>(speed: &f64, s: S) -> Result<S::Ok, S::Error> {
+    if speed.is_finite() {
+        s.serialize_f64(*speed)
+    } else {
+        s.serialize_str("inf")
+    }
+}
+
+impl Status {
+    /// The reply line of the TCP protocol (without the newline).
+    pub fn to_json_line(&self) -> String {
+        let mut v = serde_json::to_value(self).unwrap_or_default();
+        if let Some(map) = v.as_object_mut() {
+            map.insert("ok".into(), true.into());
+        }
+        v.to_string()
+    }
+}
+
+type Reply = mpsc::Sender<Result<Status, ControlError>>;
+
+/// Sends requests to a running simulator's [`Controller`]; cheap to clone, `Send`.
+#[derive(Debug, Clone)]
+pub struct ControlHandle {
+    tx: mpsc::Sender<(Request, Reply)>,
+}
+
+impl ControlHandle {
+    /// Sends a request and waits for its reply (for `step N`, until the N steps are done).
+    pub fn request(&self, request: Request) -> Result<Status, ControlError> {
+        let (reply_tx, reply_rx) = mpsc::channel();
+        self.tx
+            .send((request, reply_tx))
+            .map_err(|_| ControlError::Stopped)?;
+        reply_rx.recv().map_err(|_| ControlError::Stopped)?
+    }
+
+    /// Stops advancing; returns the frozen status.
+    pub fn pause(&self) -> Result<Status, ControlError> {
+        self.request(Request::Pause)
+    }
+
+    /// Advances again at the set speed.
+    pub fn resume(&self) -> Result<Status, ControlError> {
+        self.request(Request::Resume)
+    }
+
+    /// While paused: exactly `n` physics steps, then the status after them.
+    pub fn step(&self, n: u64) -> Result<Status, ControlError> {
+        self.request(Request::Step(n))
+    }
+
+    /// The status.
+    pub fn status(&self) -> Result<Status, ControlError> {
+        self.request(Request::Status)
+    }
+
+    /// Real time × `speed` (> 0; `f64::INFINITY`: as fast as possible).
+    pub fn set_speed(&self, speed: f64) -> Result<Status, ControlError> {
+        if speed > 0.0 {
+            self.request(Request::SetSpeed(speed))
+        } else {
+            Err(ControlError::BadRequest(format!(
+                "speed {speed}: must be > 0"
+            )))
+        }
+    }
+}
+
+/// What a simulator's loop steps: one physics step with everything due at it, and what it does
+/// while paused.
+pub trait Steppable {
+    /// The error of a step.
+    type Error;
+    /// One physics step with everything due at it.
+    fn step(&mut self) -> Result<(), Self::Error>;
+    /// While paused: answer the links without advancing time.
+    fn idle(&mut self) -> Result<(), Self::Error>;
+    /// The simulation time (ns).
+    fn now_ns(&self) -> i64;
+    /// Physics steps taken.
+    fn steps(&self) -> u64;
+    /// The vehicle's world position and heading.
+    fn pose(&self) -> ([f64; 3], f64);
+}
+
+/// The loop's side of the control: pause state, speed, the wall-clock pacer and the requests
+/// waiting.
+#[derive(Debug)]
+pub struct Controller {
+    rx: mpsc::Receiver<(Request, Reply)>,
+    paused: bool,
+    speed: f64,
+    pacer: Pacer,
+    /// Steps left of a `step N` and whom to answer.
+    stepping: Option<(u64, Reply)>,
+}
+
+impl Controller {
+    /// A controller starting with `pacing` ([`Pacing::Paused`]: paused, resuming at 1×), and
+    /// the handle that sends it requests.
+    pub fn new(pacing: Pacing) -> (Self, ControlHandle) {
+        let (tx, rx) = mpsc::channel();
+        let (paused, speed) = match pacing {
+            Pacing::RealTime { speed } => (false, speed),
+            Pacing::AsFastAsPossible => (false, f64::INFINITY),
+            Pacing::Paused => (true, 1.0),
+        };
+        (
+            Self {
+                rx,
+                paused,
+                speed,
+                pacer: Pacer::new(Pacing::from_speed(speed)),
+                stepping: None,
+            },
+            ControlHandle { tx },
+        )
+    }
+
+    /// Whether paused.
+    pub fn paused(&self) -> bool {
+        self.paused
+    }
+
+    /// The status of `sim` now.
+    pub fn status<S: Steppable>(&self, sim: &S) -> Status {
+        let now_ns = sim.now_ns();
+        let (position, yaw_rad) = sim.pose();
+        Status {
+            sim_time_s: now_ns as f64 * 1e-9,
+            sim_time_ns: now_ns,
+            steps: sim.steps(),
+            paused: self.paused,
+            speed: self.speed,
+            position,
+            yaw_rad,
+        }
+    }
+
+    fn handle<S: Steppable>(&mut self, sim: &S, request: Request, reply: Reply) {
+        let answer = match request {
+            Request::Pause => {
+                self.paused = true;
+                Ok(())
+            }
+            Request::Resume => {
+                if self.paused {
+                    self.paused = false;
+                    self.pacer = Pacer::new(Pacing::from_speed(self.speed));
+                }
+                Ok(())
+            }
+            Request::Status => Ok(()),
+            Request::SetSpeed(speed) if speed > 0.0 => {
+                self.speed = speed;
+                self.pacer = Pacer::new(Pacing::from_speed(speed));
+                Ok(())
+            }
+            Request::SetSpeed(speed) => Err(ControlError::BadRequest(format!(
+                "speed {speed}: must be > 0"
+            ))),
+            Request::Step(_) if !self.paused => Err(ControlError::NotPaused),
+            Request::Step(_) if self.stepping.is_some() => Err(ControlError::BadRequest(
+                "a step request is still running".into(),
+            )),
+            Request::Step(n) => {
+                if n > 0 {
+                    self.stepping = Some((n, reply));
+                    return;
+                }
+                Ok(())
+            }
+        };
+        let _ = reply.send(answer.map(|()| self.status(sim)));
+    }
+
+    /// Handles every request waiting.
+    fn poll<S: Steppable>(&mut self, sim: &S) {
+        while let Ok((request, reply)) = self.rx.try_recv() {
+            self.handle(sim, request, reply);
+        }
+    }
+}
+
+/// Runs `sim` until `stop` is set or simulation time reaches `until_ns`, as `controller` says:
+/// paced at its speed, paused (links answered every millisecond, time still), or stepped.
+pub fn run<S: Steppable>(
+    sim: &mut S,
+    controller: &mut Controller,
+    stop: &AtomicBool,
+    until_ns: Option<i64>,
+) -> Result<(), S::Error> {
+    while !stop.load(Ordering::Relaxed) {
+        controller.poll(sim);
+        if until_ns.is_some_and(|u| sim.now_ns() >= u) {
+            break;
+        }
+        if let Some((left, reply)) = controller.stepping.take() {
+            sim.step()?;
+            if left <= 1 {
+                let _ = reply.send(Ok(controller.status(sim)));
+            } else {
+                controller.stepping = Some((left - 1, reply));
+            }
+            continue;
+        }
+        if controller.paused {
+            sim.idle()?;
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        }
+        sim.step()?;
+        controller.pacer.pace(sim.now_ns());
+    }
+    Ok(())
+}
+
+/// How often the TCP threads look at their stop flag.
+const POLL: Duration = Duration::from_millis(50);
+
+/// Serves the line protocol (module docs) on `listener` (loopback), one thread per connection,
+/// until `stop` is set; each request goes to `handle`.
+pub fn serve_tcp(
+    listener: TcpListener,
+    handle: ControlHandle,
+    stop: Arc<AtomicBool>,
+) -> io::Result<std::thread::JoinHandle<()>> {
+    listener.set_nonblocking(true)?;
+    std::thread::Builder::new()
+        .name("gta-sim-control".into())
+        .spawn(move || {
+            while !stop.load(Ordering::Relaxed) {
+                match listener.accept() {
+                    Ok((stream, peer)) => {
+                        let handle = handle.clone();
+                        let stop = Arc::clone(&stop);
+                        let spawned = std::thread::Builder::new()
+                            .name("gta-sim-control-conn".into())
+                            .spawn(move || {
+                                if let Err(e) = connection(stream, &handle, &stop) {
+                                    eprintln!("gta-sim control: {peer}: {e}");
+                                }
+                            });
+                        if let Err(e) = spawned {
+                            eprintln!("gta-sim control: {peer}: no thread: {e}");
+                        }
+                    }
+                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => std::thread::sleep(POLL),
+                    Err(e) => {
+                        eprintln!("gta-sim control: accept: {e}");
+                        std::thread::sleep(POLL);
+                    }
+                }
+            }
+        })
+}
+
+/// Binds the control port; only loopback addresses are accepted.
+pub fn bind(addr: SocketAddr) -> io::Result<TcpListener> {
+    if !addr.ip().is_loopback() {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!("control port {addr}: the simulator only listens on loopback (127.0.0.1)"),
+        ));
+    }
+    TcpListener::bind(addr)
+}
+
+fn connection(stream: TcpStream, handle: &ControlHandle, stop: &AtomicBool) -> io::Result<()> {
+    stream.set_nonblocking(false)?;
+    stream.set_read_timeout(Some(POLL))?;
+    let _ = stream.set_nodelay(true);
+    let mut writer = stream.try_clone()?;
+    let mut reader = BufReader::new(stream);
+    let mut line = String::new();
+    while !stop.load(Ordering::Relaxed) {
+        match reader.read_line(&mut line) {
+            Ok(0) => return Ok(()),
+            Ok(_) => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
+                ) =>
+            {
+                continue;
+            }
+            Err(e) => return Err(e),
+        }
+        if line.trim().is_empty() {
+            line.clear();
+            continue;
+        }
+        let reply = line
+            .parse::<Request>()
+            .and_then(|r| handle.request(r))
+            .map_or_else(
+                |e| serde_json::json!({"ok": false, "error": e.to_string()}).to_string(),
+                |s| s.to_json_line(),
+            );
+        line.clear();
+        writer.write_all(reply.as_bytes())?;
+        writer.write_all(b"\n")?;
+        writer.flush()?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn requests_parse_as_words_and_as_json() {
+        assert_eq!("pause".parse::<Request>(), Ok(Request::Pause));
+        assert_eq!(" resume \n".parse::<Request>(), Ok(Request::Resume));
+        assert_eq!("step 500".parse::<Request>(), Ok(Request::Step(500)));
+        assert_eq!("step".parse::<Request>(), Ok(Request::Step(1)));
+        assert_eq!("status".parse::<Request>(), Ok(Request::Status));
+        assert_eq!(
+            "set_speed 2.5".parse::<Request>(),
+            Ok(Request::SetSpeed(2.5))
+        );
+        assert_eq!(
+            "set_speed inf".parse::<Request>(),
+            Ok(Request::SetSpeed(f64::INFINITY))
+        );
+        assert_eq!(
+            r#"{"cmd":"step","n":7}"#.parse::<Request>(),
+            Ok(Request::Step(7))
+        );
+        assert_eq!(
+            r#"{"cmd":"set_speed","speed":"inf"}"#.parse::<Request>(),
+            Ok(Request::SetSpeed(f64::INFINITY))
+        );
+        for bad in [
+            "",
+            "jump",
+            "step -3",
+            "step 1.5",
+            "set_speed 0",
+            "set_speed",
+            "pause now",
+            "{\"n\":1}",
+        ] {
+            assert!(
+                matches!(bad.parse::<Request>(), Err(ControlError::BadRequest(_))),
+                "{bad:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_status_line_is_json_with_ok_and_inf_speed() {
+        let s = Status {
+            sim_time_s: 1.0,
+            sim_time_ns: 1_000_000_000,
+            steps: 500,
+            paused: true,
+            speed: f64::INFINITY,
+            position: [1.0, 2.0, 3.0],
+            yaw_rad: 0.5,
+        };
+        let v: serde_json::Value = serde_json::from_str(&s.to_json_line()).unwrap();
+        assert_eq!(v["ok"], true);
+        assert_eq!(v["speed"], "inf");
+        assert_eq!(v["steps"], 500);
+        assert_eq!(v["paused"], true);
+    }
+}
