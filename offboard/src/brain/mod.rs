@@ -18,8 +18,6 @@ use std::time::Duration;
 use crate::render::bev::BevTransform;
 
 pub mod openai;
-pub mod record;
-pub mod replay;
 pub mod oracle;
 
 /// Who says a message.
