@@ -13,6 +13,7 @@
 //! - [`validate`]: `GoTo` validation on the local TSDF (geofence, `d_max`, surface, path).
 //! - [`mavlink`]: the drone's flight controller over MAVLink 2 (PX4 or ArduPilot).
 //! - [`ros2`]: the ROS 2 camera, odometry and Nav2 client (ros2-client, no ROS 2 install).
+//! - [`record`]: the always-on MCAP recorder and `replay` of a recording.
 //! - [`mapping`]: projective TSDF integration of depth frames into the shared
 //!   [`gta_proto::map::VoxelMap`].
 //!
@@ -27,6 +28,7 @@ pub mod mapping;
 pub mod mavlink;
 pub mod pose;
 pub mod preflight;
+pub mod record;
 pub mod ros2;
 pub mod safety;
 pub mod topo;

@@ -2,11 +2,16 @@
 //!
 //! ```text
 //! gta-onboard check --config onboard/config/sim-drone.toml
+//! gta-onboard replay recordings/gta-sim-drone-20260101T120000.000Z.mcap [--rate 1]
 //! ```
 //!
 //! `check` runs the preflight checks that need no hardware (config valid, recording directory
 //! writable with enough free space, system clock set) and prints one line per check; it exits
 //! with status 1 if any fails.
+//!
+//! `replay` re-runs mapping from a recording's frames and camera poses, with the config stored
+//! in it, prints the map's content hash and whether it equals the one recorded at the end; it
+//! exits with status 1 on a mismatch (or when the recording has no final hash).
 
 // A command-line tool: its report is its stdout.
 #![allow(clippy::print_stdout)]
@@ -37,11 +42,28 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
     },
+    /// Re-run mapping from a recording; exit status 1 if the map hash differs from the
+    /// recorded one.
+    Replay {
+        /// The MCAP recording.
+        recording: PathBuf,
+        /// Pace the frames at this multiple of the recorded rate (default: as fast as possible).
+        #[arg(long)]
+        rate: Option<f64>,
+        /// Mapping threads (default: as the recorded config says).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
+        Command::Replay {
+            recording,
+            rate,
+            threads,
+        } => replay(&recording, rate, threads),
         Command::Check { config } => {
             let checks = preflight::run(&config, &SystemClock::new());
             for c in &checks {
@@ -52,6 +74,53 @@ fn main() -> ExitCode {
             } else {
                 ExitCode::FAILURE
             }
+        }
+    }
+}
+
+fn replay(path: &std::path::Path, rate: Option<f64>, threads: Option<usize>) -> ExitCode {
+    use gta_onboard::record::replay::{self, ReplayOptions};
+    let options = ReplayOptions { rate, threads };
+    let report = match replay::replay(path, &options, &SystemClock::new()) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("gta-onboard replay: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    println!("robot: {}", report.robot_id);
+    println!(
+        "frames: {} read, {} integrated, {} poses without a frame",
+        report.frames, report.integrated, report.unmatched
+    );
+    println!(
+        "time: {:.3} s, integration {:.3} s",
+        report.elapsed.as_secs_f64(),
+        report.integrate_time.as_secs_f64()
+    );
+    println!(
+        "map: version {}, content hash {}",
+        report.map_version, report.content_hash
+    );
+    match (report.recorded_hash(), report.matches()) {
+        (Some(h), Some(true)) => {
+            println!("recorded hash {h}: equal");
+            ExitCode::SUCCESS
+        }
+        (Some(h), _) => {
+            let dropped = report
+                .recorded
+                .as_ref()
+                .and_then(|m| m.get("dropped_integrated"))
+                .map_or("?", String::as_str);
+            println!(
+                "recorded hash {h}: DIFFERENT (integrated frames the recorder dropped: {dropped})"
+            );
+            ExitCode::FAILURE
+        }
+        (None, _) => {
+            println!("recorded hash: none (the recording was not finished)");
+            ExitCode::FAILURE
         }
     }
 }
