@@ -14,6 +14,7 @@
 //! - [`mavlink`]: the drone's flight controller over MAVLink 2 (PX4 or ArduPilot).
 //! - [`ros2`]: the ROS 2 camera, odometry and Nav2 client (ros2-client, no ROS 2 install).
 //! - [`record`]: the always-on MCAP recorder and `replay` of a recording.
+//! - [`runtime`]: `gta-onboard run`, the run loop that ties the parts together.
 //! - [`mapping`]: projective TSDF integration of depth frames into the shared
 //!   [`gta_proto::map::VoxelMap`].
 //!
@@ -30,6 +31,7 @@ pub mod pose;
 pub mod preflight;
 pub mod record;
 pub mod ros2;
+pub mod runtime;
 pub mod safety;
 pub mod topo;
 pub mod uplink;

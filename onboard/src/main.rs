@@ -3,7 +3,12 @@
 //! ```text
 //! gta-onboard check --config onboard/config/sim-drone.toml
 //! gta-onboard replay recordings/gta-sim-drone-20260101T120000.000Z.mcap [--rate 1]
+//! gta-onboard run --config onboard/config/sim-drone.toml [--sim-time]
 //! ```
+//!
+//! `run` runs the robot (capture, mapping, control, safety, uplink) until Ctrl-C; a flying
+//! drone lands first. It exits with status 1 and a message when a part cannot start or the
+//! flight controller is lost.
 //!
 //! `check` runs the preflight checks that need no hardware (config valid, recording directory
 //! writable with enough free space, system clock set) and prints one line per check; it exits
@@ -54,6 +59,15 @@ enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Run the robot until Ctrl-C (a flying drone lands first).
+    Run {
+        /// The robot's TOML config.
+        #[arg(long)]
+        config: PathBuf,
+        /// Follow the simulator's `/clock` (ROS's `use_sim_time`) instead of the system clock.
+        #[arg(long)]
+        sim_time: bool,
+    },
 }
 
 fn main() -> ExitCode {
@@ -64,6 +78,7 @@ fn main() -> ExitCode {
             rate,
             threads,
         } => replay(&recording, rate, threads),
+        Command::Run { config, sim_time } => run(&config, sim_time),
         Command::Check { config } => {
             let checks = preflight::run(&config, &SystemClock::new());
             for c in &checks {
@@ -74,6 +89,39 @@ fn main() -> ExitCode {
             } else {
                 ExitCode::FAILURE
             }
+        }
+    }
+}
+
+fn run(path: &std::path::Path, sim_time: bool) -> ExitCode {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    use gta_onboard::runtime::{self, Recorder, RunOptions};
+
+    let config = match gta_onboard::config::Config::load(path) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("gta-onboard run: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)) {
+        eprintln!("gta-onboard run: cannot handle Ctrl-C: {e}");
+        return ExitCode::FAILURE;
+    }
+    let options = RunOptions {
+        sim_time,
+        stop,
+        recorder: Recorder::default(),
+    };
+    match runtime::run(&config, &options) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("gta-onboard run: {e}");
+            ExitCode::FAILURE
         }
     }
 }

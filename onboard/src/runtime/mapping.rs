@@ -1,0 +1,238 @@
+//! The mapping thread of the run loop: frames from the capture queue, the camera pose at each
+//! frame's capture time, TSDF integration into the shared map, keyframes for the server.
+//!
+//! It never waits on the network: the uplink reads the shared map on its own schedule and
+//! keyframes go to the uplink's bounded queue. When integration is slower than the camera the
+//! capture queue drops its oldest frames (counted there); a frame without a bracketing pose
+//! or one the integrator refuses is dropped and counted here.
+
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use gta_proto::wire::Timestamp;
+use nalgebra::Isometry3;
+
+use super::{Level, Recorder, ScanWant, log};
+use crate::config::Config;
+use crate::keyframe::KeyframeSelector;
+use crate::keyframe::encode::{EncodeParams, encode};
+use crate::mapping::TsdfIntegrator;
+use crate::ros2::CapturedFrame;
+use crate::ros2::capture::FrameReceiver;
+use crate::uplink::{SharedMap, UplinkHandle};
+
+/// The body pose at a capture time.
+pub type PoseLookup = Box<dyn Fn(Timestamp) -> Result<Isometry3<f64>, String> + Send>;
+
+/// What the control loop and the mapping thread share about the scan.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ScanShared {
+    /// The view wanted now (set by the control loop).
+    pub want: Option<ScanWant>,
+    /// The view last taken, `(command_id, index)` (set by the mapping thread, taken by the
+    /// control loop).
+    pub taken: Option<(u64, u32)>,
+}
+
+/// The mapping's counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MappingStats {
+    /// Frames integrated.
+    pub integrated: u64,
+    /// Frames not integrated here (no pose at their time, refused by the integrator).
+    pub dropped: u64,
+    /// Keyframes sent.
+    pub keyframes: u64,
+    /// Capture time of the last frame integrated.
+    pub last_frame: Option<Timestamp>,
+    /// The map version after it.
+    pub map_version: u64,
+    /// Frames integrated over the last second (of capture time).
+    pub rate_hz: f32,
+}
+
+/// What the mapping thread needs.
+pub struct MappingSetup {
+    /// The robot's config (mapping, extrinsics, keyframes).
+    pub config: Config,
+    /// The capture queue.
+    pub frames: FrameReceiver,
+    /// A frame already taken from the queue (the one that gave the intrinsics).
+    pub first: Option<CapturedFrame>,
+    /// The map it writes.
+    pub map: SharedMap,
+    /// The body pose at a capture time.
+    pub pose: PoseLookup,
+    /// Where keyframes and map changes go.
+    pub uplink: Arc<UplinkHandle>,
+    /// The scan views to mark.
+    pub scan: Arc<Mutex<ScanShared>>,
+    /// Where records go.
+    pub recorder: Recorder,
+}
+
+impl std::fmt::Debug for MappingSetup {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("MappingSetup").finish_non_exhaustive()
+    }
+}
+
+/// The running mapping thread.
+#[derive(Debug)]
+pub struct Mapper {
+    stats: Arc<Mutex<MappingStats>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Mapper {
+    /// The counters so far.
+    pub fn stats(&self) -> MappingStats {
+        *self.stats.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Stops the thread and waits for it.
+    pub fn stop(mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Mapper {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+    }
+}
+
+/// Starts the mapping thread.
+pub fn spawn(setup: MappingSetup) -> std::io::Result<Mapper> {
+    let stats = Arc::new(Mutex::new(MappingStats::default()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let (st, flag) = (stats.clone(), stop.clone());
+    let integrator = TsdfIntegrator::new(setup.config.mapping.integrator_config())
+        .map_err(|e| std::io::Error::other(e.to_string()))?;
+    let thread = std::thread::Builder::new()
+        .name("gta-mapping".into())
+        .spawn(move || mapping_loop(setup, integrator, &st, &flag))?;
+    Ok(Mapper {
+        stats,
+        stop,
+        thread: Some(thread),
+    })
+}
+
+fn mapping_loop(
+    mut setup: MappingSetup,
+    mut integrator: TsdfIntegrator,
+    stats: &Mutex<MappingStats>,
+    stop: &AtomicBool,
+) {
+    let extrinsics = setup.config.extrinsics.extrinsics();
+    let mut selector = KeyframeSelector::new(setup.config.keyframe_params());
+    let encode_params = EncodeParams::default();
+    let mut recent: VecDeque<Timestamp> = VecDeque::new();
+    let mut last_error_logged: Option<String> = None;
+    while !stop.load(Ordering::SeqCst) {
+        let frame = match setup.first.take() {
+            Some(f) => f,
+            None => match setup.frames.recv_timeout(Duration::from_millis(100)) {
+                Some(f) => f,
+                None => continue,
+            },
+        };
+        let body = match (setup.pose)(frame.stamp) {
+            Ok(p) => p,
+            Err(e) => {
+                setup.recorder.with(|s| s.frame(&frame, None));
+                let mut s = stats.lock().unwrap_or_else(PoisonError::into_inner);
+                s.dropped += 1;
+                if last_error_logged.as_deref() != Some(e.as_str()) {
+                    log(
+                        &setup.recorder,
+                        frame.stamp,
+                        Level::Warn,
+                        &format!("frame not integrated: {e}"),
+                    );
+                    last_error_logged = Some(e);
+                }
+                continue;
+            }
+        };
+        let world_from_camera = extrinsics.world_from_camera(&body, 0.0);
+        let result = {
+            let mut m = setup.map.write().unwrap_or_else(PoisonError::into_inner);
+            let r = integrator.integrate(&mut m, &frame.depth_frame(world_from_camera));
+            if r.is_ok() {
+                setup.recorder.with(|s| s.delta(frame.stamp, &m));
+            }
+            r
+        };
+        setup
+            .recorder
+            .with(|s| s.frame(&frame, Some(&world_from_camera)));
+        let version = match result {
+            Ok(r) => r.map_version,
+            Err(e) => {
+                stats.lock().unwrap_or_else(PoisonError::into_inner).dropped += 1;
+                log(
+                    &setup.recorder,
+                    frame.stamp,
+                    Level::Warn,
+                    &format!("integration: {e}"),
+                );
+                continue;
+            }
+        };
+        setup.uplink.map_changed();
+
+        // Keyframes: scan views always (marked), otherwise when the view changed enough.
+        let scan_index = {
+            let s = setup.scan.lock().unwrap_or_else(PoisonError::into_inner);
+            s.want.filter(|w| {
+                frame.stamp.ns >= w.since.ns && s.taken != Some((w.command_id, w.index))
+            })
+        };
+        let mut sent = false;
+        if let Some(selected) = selector.offer(&world_from_camera, scan_index.map(|w| w.index)) {
+            match encode(&frame, &world_from_camera, selected, &encode_params) {
+                Ok(kf) => {
+                    setup.recorder.with(|s| s.keyframe(&kf));
+                    setup.uplink.push_keyframe(kf);
+                    sent = true;
+                    if let Some(w) = scan_index {
+                        setup
+                            .scan
+                            .lock()
+                            .unwrap_or_else(PoisonError::into_inner)
+                            .taken = Some((w.command_id, w.index));
+                    }
+                }
+                Err(e) => log(
+                    &setup.recorder,
+                    frame.stamp,
+                    Level::Warn,
+                    &format!("keyframe: {e}"),
+                ),
+            }
+        }
+
+        recent.push_back(frame.stamp);
+        while recent
+            .front()
+            .is_some_and(|t| frame.stamp.ns - t.ns > 1_000_000_000)
+        {
+            recent.pop_front();
+        }
+        let mut s = stats.lock().unwrap_or_else(PoisonError::into_inner);
+        s.integrated += 1;
+        s.keyframes += u64::from(sent);
+        s.last_frame = Some(frame.stamp);
+        s.map_version = version;
+        s.rate_hz = recent.len() as f32;
+    }
+}

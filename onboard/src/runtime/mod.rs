@@ -1,0 +1,603 @@
+//! `gta-onboard run`: the run loop that ties the parts together (DESIGN §2).
+//!
+//! Threads:
+//! - **clock** (with `--sim-time`): follows the simulator's `/clock` into the one [`Clock`]
+//!   everything reads (ROS's `use_sim_time`; the camera's stamps are simulation time);
+//! - **capture** ([`crate::ros2::capture::spawn`]): the ROS 2 camera into a bounded frame queue
+//!   (the oldest frame is dropped when the mapping is behind, and counted);
+//! - **mapping** ([`mapping`]): each frame's camera pose at its capture time (the MAVLink pose
+//!   buffer), TSDF integration into the shared map, `map_changed` to the uplink, keyframe
+//!   selection (scan views always, marked) and encoding. It never waits on the network;
+//! - **uplink** ([`crate::uplink::start`]): the session with the server;
+//! - **control** (the caller's thread, 40 Hz): the server's commands and the vehicle's inputs
+//!   into [`Runtime`] (validation, safety supervisor, executor, scan, state, graph), whose
+//!   [`Effects`] are carried out on the flight controller and sent to the server.
+//!
+//! Recording: every part that crosses a boundary goes through one [`Recorder`], which forwards
+//! to a [`RecordSink`] when one is installed (the MCAP recorder).
+//!
+//! Shutdown: on the stop flag (Ctrl-C) a flying drone lands first; when the flight controller
+//! stays silent for [`AUTOPILOT_DEAD_AFTER`] the supervisor has already stopped the setpoints
+//! (the flight controller's own failsafe lands it), a landing is tried, and [`run`] returns
+//! [`RunError::AutopilotLost`].
+//!
+//! Not built yet: the rover (Nav2) loop; `run` refuses a rover config with a clear error.
+
+pub mod core;
+pub mod mapping;
+
+#[cfg(test)]
+mod tests;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError, RwLock};
+use std::time::Duration;
+
+use gta_proto::map::VoxelMap;
+use gta_proto::wire::{
+    self, Alert, AlertKind, AlertSeverity, CommandAck, Hello, Keyframe, Timestamp, downlink,
+};
+use nalgebra::Isometry3;
+use thiserror::Error;
+
+pub use self::core::{Effects, Phase, Runtime, ScanWant, VehicleInputs};
+use crate::config::{AutopilotBackend, CameraBackend, Config, VehicleKind};
+use crate::hal::{Clock, SystemClock};
+use crate::mavlink::{LinkParams, MavlinkAutopilot, age_s};
+use crate::ros2::CapturedFrame;
+use crate::uplink::{self, UplinkConfig};
+use crate::{control, ros2};
+
+/// The flight controller silent this long ends the run.
+pub const AUTOPILOT_DEAD_AFTER: Duration = Duration::from_secs(5);
+/// The control loop's period (wall time).
+const CONTROL_PERIOD: Duration = Duration::from_millis(25);
+/// How long startup waits for each part (the clock, the flight controller, the first frame).
+const STARTUP_WAIT: Duration = Duration::from_mins(1);
+/// How often the run logs a status line (clock time).
+const STATUS_PERIOD_NS: i64 = 5_000_000_000;
+
+/// Severity of a log line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Level {
+    /// For information.
+    Info,
+    /// Needs attention.
+    Warn,
+    /// Something failed.
+    Error,
+}
+
+/// Where the run loop's records go (the MCAP recorder implements it). Every method has a
+/// default that drops the record.
+pub trait RecordSink: Send {
+    /// A camera frame and the camera pose it was integrated at (`None`: no pose).
+    fn frame(&mut self, frame: &CapturedFrame, world_from_camera: Option<&Isometry3<f64>>) {
+        let _ = (frame, world_from_camera);
+    }
+    /// The body pose at `stamp`.
+    fn pose(&mut self, stamp: Timestamp, world_from_body: &Isometry3<f64>) {
+        let _ = (stamp, world_from_body);
+    }
+    /// The map after an integration (its version and dirty blocks tell what changed).
+    fn delta(&mut self, stamp: Timestamp, map: &VoxelMap) {
+        let _ = (stamp, map);
+    }
+    /// A keyframe sent to the server.
+    fn keyframe(&mut self, keyframe: &Keyframe) {
+        let _ = keyframe;
+    }
+    /// A command from the server.
+    fn command(&mut self, stamp: Timestamp, command: &downlink::Body) {
+        let _ = (stamp, command);
+    }
+    /// An acknowledgement sent.
+    fn ack(&mut self, stamp: Timestamp, ack: &CommandAck) {
+        let _ = (stamp, ack);
+    }
+    /// An alert sent.
+    fn alert(&mut self, alert: &Alert) {
+        let _ = alert;
+    }
+    /// A log line.
+    fn log(&mut self, stamp: Timestamp, level: Level, text: &str) {
+        let _ = (stamp, level, text);
+    }
+}
+
+/// The one place records go: clones share the sink; with none installed every call is a no-op.
+#[derive(Clone, Default)]
+pub struct Recorder {
+    sink: Arc<Mutex<Option<Box<dyn RecordSink>>>>,
+}
+
+impl std::fmt::Debug for Recorder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recorder")
+            .field("installed", &self.lock().is_some())
+            .finish()
+    }
+}
+
+impl Recorder {
+    /// Records into `sink`.
+    pub fn new(sink: Box<dyn RecordSink>) -> Self {
+        Self {
+            sink: Arc::new(Mutex::new(Some(sink))),
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Option<Box<dyn RecordSink>>> {
+        self.sink.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Runs `f` on the sink, if one is installed.
+    pub fn with(&self, f: impl FnOnce(&mut dyn RecordSink)) {
+        if let Some(s) = self.lock().as_mut() {
+            f(s.as_mut());
+        }
+    }
+
+    /// Whether a sink is installed.
+    pub fn is_recording(&self) -> bool {
+        self.lock().is_some()
+    }
+
+    /// Removes the sink (dropping it closes it).
+    pub fn close(&self) {
+        self.lock().take();
+    }
+}
+
+/// How [`run`] runs.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Follow the simulator's `/clock` instead of the system clock.
+    pub sim_time: bool,
+    /// Set (by Ctrl-C) to land or hold and end the run.
+    pub stop: Arc<AtomicBool>,
+    /// Where records go.
+    pub recorder: Recorder,
+}
+
+/// Why the run ended with an error.
+#[derive(Debug, Error)]
+pub enum RunError {
+    /// The config cannot run.
+    #[error("config: {0}")]
+    Config(String),
+    /// A part could not be started.
+    #[error("starting {what}: {message}")]
+    Start {
+        /// The part.
+        what: &'static str,
+        /// Why.
+        message: String,
+    },
+    /// The flight controller stopped answering.
+    #[error("the flight controller has been silent for {silent_s:.1} s; {landing}")]
+    AutopilotLost {
+        /// How long.
+        silent_s: f64,
+        /// What happened to the landing request.
+        landing: String,
+    },
+}
+
+fn start_err(what: &'static str) -> impl FnOnce(String) -> RunError {
+    move |message| RunError::Start { what, message }
+}
+
+/// Logs a line to stderr (stamped) and the recorder.
+pub fn log(recorder: &Recorder, stamp: Timestamp, level: Level, text: &str) {
+    let tag = match level {
+        Level::Info => "info",
+        Level::Warn => "warn",
+        Level::Error => "error",
+    };
+    eprintln!("gta-onboard [{:.3}] {tag}: {text}", stamp.ns as f64 * 1e-9);
+    recorder.with(|s| s.log(stamp, level, text));
+}
+
+/// Sleeps in steps of `step` (wall time) until `done` or `limit` passed.
+fn wait_until(limit: Duration, step: Duration, mut done: impl FnMut() -> bool) -> bool {
+    let mut waited = Duration::ZERO;
+    while !done() {
+        if waited >= limit {
+            return false;
+        }
+        std::thread::sleep(step);
+        waited += step;
+    }
+    true
+}
+
+/// The clock of a run: the system clock, or `/clock` followed on its own thread.
+struct RunClock {
+    clock: Arc<dyn Clock>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    stop: Arc<AtomicBool>,
+}
+
+impl Drop for RunClock {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn run_clock(ctx: &ros2_client::Context, sim_time: bool) -> Result<RunClock, RunError> {
+    let stop = Arc::new(AtomicBool::new(false));
+    if !sim_time {
+        return Ok(RunClock {
+            clock: Arc::new(SystemClock::new()),
+            thread: None,
+            stop,
+        });
+    }
+    let mut node = ros2::node(ctx, "gta_onboard_clock").map_err(|e| RunError::Start {
+        what: "the /clock node",
+        message: e.to_string(),
+    })?;
+    let mut sim = ros2::SimClock::new(&mut node).map_err(|e| RunError::Start {
+        what: "the /clock subscription",
+        message: e.to_string(),
+    })?;
+    let clock = sim.clock();
+    let received = Arc::new(AtomicBool::new(false));
+    let (flag, got) = (stop.clone(), received.clone());
+    let thread = std::thread::Builder::new()
+        .name("gta-sim-clock".into())
+        .spawn(move || {
+            let _node = node;
+            while !flag.load(Ordering::SeqCst) {
+                sim.poll();
+                if sim.received() {
+                    got.store(true, Ordering::SeqCst);
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        })
+        .map_err(|e| RunError::Start {
+            what: "the clock thread",
+            message: e.to_string(),
+        })?;
+    let rc = RunClock {
+        clock: Arc::new(clock),
+        thread: Some(thread),
+        stop,
+    };
+    if !wait_until(STARTUP_WAIT, Duration::from_millis(10), || {
+        received.load(Ordering::SeqCst)
+    }) {
+        return Err(RunError::Start {
+            what: "the simulation clock",
+            message: format!("no /clock message within {} s", STARTUP_WAIT.as_secs()),
+        });
+    }
+    Ok(rc)
+}
+
+fn hello(config: &Config, intrinsics: &crate::mapping::CameraIntrinsics) -> Hello {
+    Hello {
+        robot_id: config.robot.id.clone(),
+        vehicle_kind: match config.robot.kind {
+            VehicleKind::Drone => wire::VehicleKind::Drone,
+            VehicleKind::Rover => wire::VehicleKind::Rover,
+        }
+        .into(),
+        protocol_version: wire::PROTOCOL_VERSION,
+        auth_token: String::new(),
+        intrinsics: Some(crate::keyframe::encode::wire_intrinsics(intrinsics)),
+        map_params: Some(wire::MapParams {
+            voxel_size_m: config.mapping.voxel_size_m,
+            truncation_m: config.mapping.truncation_m,
+            block_side_voxels: gta_proto::map::BLOCK_SIDE as u32,
+        }),
+    }
+}
+
+/// Runs the robot until `options.stop` is set (then a flying drone lands first) or the flight
+/// controller is lost (then the result is [`RunError::AutopilotLost`]).
+pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
+    if config.robot.kind != VehicleKind::Drone
+        || config.autopilot.backend != AutopilotBackend::Mavlink
+    {
+        return Err(RunError::Config(
+            "`run` drives a drone over MAVLink only so far; the rover (Nav2) loop is not built yet"
+                .into(),
+        ));
+    }
+    if config.camera.backend != CameraBackend::Ros2 {
+        return Err(RunError::Config(format!(
+            "`run` takes the camera from ROS 2 only so far (camera.backend = {:?})",
+            config.camera.backend
+        )));
+    }
+    let rec = &options.recorder;
+    let ctx = ros2::context_from_config(&config.ros2)
+        .map_err(|e| start_err("the ROS 2 participant")(e.to_string()))?;
+    let run_clock = run_clock(&ctx, options.sim_time)?;
+    let clock = run_clock.clock.clone();
+    log(
+        rec,
+        clock.now(),
+        Level::Info,
+        &format!(
+            "starting {} ({:?}), {} time",
+            config.robot.id,
+            config.robot.kind,
+            if options.sim_time {
+                "simulation"
+            } else {
+                "system"
+            }
+        ),
+    );
+
+    // The camera.
+    let mut node =
+        ros2::node(&ctx, "gta_onboard").map_err(|e| start_err("the ROS 2 node")(e.to_string()))?;
+    let camera = ros2::Ros2Camera::from_config(&mut node, &config.camera)
+        .map_err(|e| start_err("the camera")(e.to_string()))?;
+    let (frames, capture) =
+        ros2::capture::spawn(camera, clock.clone(), 2, Duration::from_millis(5))
+            .map_err(|e| start_err("the capture thread")(e.to_string()))?;
+
+    // The flight controller.
+    let ap = Arc::new(
+        MavlinkAutopilot::connect(&config.autopilot, clock.clone(), LinkParams::default())
+            .map_err(|e| start_err("the flight controller link")(e.to_string()))?,
+    );
+    ap.wait_ready(STARTUP_WAIT)
+        .map_err(|e| start_err("the flight controller")(e.to_string()))?;
+    log(rec, clock.now(), Level::Info, "flight controller ready");
+
+    // The first frame gives the intrinsics for the Hello.
+    let mut first = None;
+    wait_until(STARTUP_WAIT, Duration::ZERO, || {
+        first = frames.recv_timeout(Duration::from_millis(100));
+        first.is_some() || options.stop.load(Ordering::SeqCst)
+    });
+    let Some(first) = first else {
+        return Err(RunError::Start {
+            what: "the camera",
+            message: format!(
+                "no frame on {} within {} s",
+                config.camera.depth_topic,
+                STARTUP_WAIT.as_secs()
+            ),
+        });
+    };
+    log(
+        rec,
+        clock.now(),
+        Level::Info,
+        &format!(
+            "camera {}x{} ready",
+            first.intrinsics.width, first.intrinsics.height
+        ),
+    );
+
+    // The map and the uplink.
+    let params = config
+        .mapping
+        .map_params()
+        .map_err(|e| RunError::Config(e.to_string()))?;
+    let map: uplink::SharedMap = Arc::new(RwLock::new(VoxelMap::new(params)));
+    let up_config =
+        UplinkConfig::from_server_config(&config.server, hello(config, &first.intrinsics))
+            .map_err(|e| RunError::Config(e.to_string()))?;
+    let (up, mut commands) = uplink::start(up_config, map.clone(), clock.clone())
+        .map_err(|e| start_err("the uplink")(e.to_string()))?;
+    let up = Arc::new(up);
+
+    // Mapping.
+    let scan = Arc::new(Mutex::new(mapping::ScanShared::default()));
+    let mapper = mapping::spawn(mapping::MappingSetup {
+        config: config.clone(),
+        frames: frames.clone(),
+        first: Some(first),
+        map: map.clone(),
+        pose: {
+            let ap = ap.clone();
+            Box::new(move |t| ap.pose_at(t).map_err(|e| e.to_string()))
+        },
+        uplink: up.clone(),
+        scan: scan.clone(),
+        recorder: rec.clone(),
+    })
+    .map_err(|e| start_err("the mapping thread")(e.to_string()))?;
+
+    // Control.
+    let mut rt = Runtime::new(config);
+    let mut refusal_logged = false;
+    let mut last_status = clock.now();
+    let result = loop {
+        let now = clock.now();
+        let fc_pose = ap.pose();
+        let pose = fc_pose.map(|p| p.world_from_body);
+        while let Ok(cmd) = commands.try_recv() {
+            rec.with(|s| s.command(now, &cmd));
+            let m = map.read().unwrap_or_else(PoisonError::into_inner);
+            rt.command(now, &cmd, pose.as_ref(), &m);
+        }
+        let t = ap.telemetry();
+        let stats = mapper.stats();
+        let mut vin = VehicleInputs {
+            pose,
+            velocity_mps: fc_pose.and_then(|p| p.velocity_mps),
+            battery_voltage_v: t.battery_voltage_v,
+            armed: t.armed(),
+            landed: Some(t.landed),
+            mode_text: t.mode().map(|m| format!("{m:?}")).unwrap_or_default(),
+            link_connected: up.stats().connected,
+            last_frame: stats.last_frame,
+            map_version: stats.map_version,
+            integration_rate_hz: stats.rate_hz,
+            frames_dropped: stats.dropped + frames.stats().dropped(),
+            ..VehicleInputs::default()
+        };
+        ap.fill_safety_inputs(&mut vin.safety);
+        if let (Some(p), Some(fp)) = (pose.as_ref(), fc_pose) {
+            rec.with(|s| s.pose(fp.received, p));
+        }
+        let fx = {
+            let m = map.read().unwrap_or_else(PoisonError::into_inner);
+            rt.tick(now, &vin, &m)
+        };
+        if let Some(h) = fx.take_off_m {
+            log(rec, now, Level::Info, &format!("taking off to {h:.2} m"));
+            if let Err(e) = ap.take_off(h) {
+                rt.autopilot_refused(now, "take off", &e.to_string(), pose.as_ref());
+            }
+        }
+        if let Some(tick) = &fx.tick
+            && let Err(e) = control::apply(&ap, tick)
+        {
+            let what = match tick.request {
+                Some(control::Request::Land) => "land",
+                Some(control::Request::Disarm) => "disarm",
+                None => "follow the setpoint",
+            };
+            rt.autopilot_refused(now, what, &e.to_string(), pose.as_ref());
+        }
+        publish(&up, rec, now, fx, &mut rt);
+        {
+            let mut s = scan.lock().unwrap_or_else(PoisonError::into_inner);
+            if let Some((id, index)) = s.taken.take() {
+                rt.scan_view_taken(id, index);
+            }
+            s.want = rt.scan_want();
+        }
+        if now.ns - last_status.ns >= STATUS_PERIOD_NS {
+            last_status = now;
+            let u = up.stats();
+            log(
+                rec,
+                now,
+                Level::Info,
+                &format!(
+                    "status: {:?}, {} frames integrated ({:.0} Hz), {} dropped, map v{}, {} keyframes; uplink {} sessions, {} deltas, {} B",
+                    rt.phase(),
+                    stats.integrated,
+                    stats.rate_hz,
+                    vin.frames_dropped,
+                    stats.map_version,
+                    stats.keyframes,
+                    u.sessions,
+                    u.deltas_sent,
+                    u.bytes_sent
+                ),
+            );
+        }
+        if up.is_finished() && !refusal_logged {
+            refusal_logged = true;
+            log(
+                rec,
+                now,
+                Level::Error,
+                &format!(
+                    "the uplink ended: {}",
+                    up.stats().last_error.unwrap_or_default()
+                ),
+            );
+        }
+
+        if options.stop.load(Ordering::SeqCst) {
+            log(rec, now, Level::Info, "stopping");
+            land_and_wait(&ap, &rt, rec, &clock);
+            break Ok(());
+        }
+        if let Some(silent) = age_s(now, ap.last_heartbeat())
+            && silent > AUTOPILOT_DEAD_AFTER.as_secs_f64()
+        {
+            let landing = match ap.land() {
+                Ok(()) => "a landing was requested".to_owned(),
+                Err(e) => {
+                    format!("the landing request failed ({e}); its own failsafe must land it")
+                }
+            };
+            let err = RunError::AutopilotLost {
+                silent_s: silent,
+                landing,
+            };
+            log(rec, now, Level::Error, &err.to_string());
+            break Err(err);
+        }
+        std::thread::sleep(CONTROL_PERIOD);
+    };
+    let alerts = rt.take_alerts();
+    for a in &alerts {
+        up.push_alert(a.clone());
+    }
+    // Give the uplink a moment to send the last alerts and state.
+    std::thread::sleep(Duration::from_millis(300));
+    mapper.stop();
+    drop(capture);
+    rec.close();
+    if let Ok(up) = Arc::try_unwrap(up) {
+        let _ = up.stop();
+    }
+    drop(node);
+    drop(run_clock);
+    result
+}
+
+fn publish(
+    up: &uplink::UplinkHandle,
+    rec: &Recorder,
+    now: Timestamp,
+    fx: Effects,
+    rt: &mut Runtime,
+) {
+    let _ = rt;
+    for a in fx.acks {
+        let text = if a.accepted {
+            format!("command {} accepted", a.command_id)
+        } else {
+            format!("command {} refused: {}", a.command_id, a.reason_text)
+        };
+        log(rec, now, Level::Info, &text);
+        rec.with(|s| s.ack(now, &a));
+        up.push_ack(a);
+    }
+    for a in fx.alerts {
+        let level = if a.severity >= i32::from(AlertSeverity::Error) {
+            Level::Error
+        } else if a.severity >= i32::from(AlertSeverity::Warn) {
+            Level::Warn
+        } else {
+            Level::Info
+        };
+        let kind = AlertKind::try_from(a.kind).unwrap_or(AlertKind::Unspecified);
+        log(rec, now, level, &format!("alert {kind:?}: {}", a.text));
+        rec.with(|s| s.alert(&a));
+        up.push_alert(a);
+    }
+    if let Some(s) = fx.state {
+        up.set_state(s);
+    }
+    if let Some(g) = fx.topo {
+        up.set_topo(g);
+    }
+}
+
+/// Ends a run: a drone in the air lands, and the run waits for it to touch down.
+fn land_and_wait(ap: &MavlinkAutopilot, rt: &Runtime, rec: &Recorder, clock: &Arc<dyn Clock>) {
+    if matches!(rt.phase(), Phase::Ground { .. }) {
+        return;
+    }
+    log(rec, clock.now(), Level::Info, "landing before exit");
+    if let Err(e) = ap.land() {
+        log(rec, clock.now(), Level::Error, &format!("landing: {e}"));
+    }
+    match ap.wait_for("touch down and disarm", Duration::from_mins(1), |t| {
+        t.landed == crate::mavlink::Landed::OnGround && !t.armed()
+    }) {
+        Ok(_) => log(rec, clock.now(), Level::Info, "landed"),
+        Err(e) => log(rec, clock.now(), Level::Error, &format!("landing: {e}")),
+    }
+}
