@@ -619,11 +619,12 @@ fn utc_name(ns: i64) -> String {
     )
 }
 
-/// Observed voxels within half a voxel of the surface, as `PointCloud2` data (x, y, z, rgb
-/// packed in an f32, 16 bytes a point), in block-key order.
+/// Observed voxels within ¾ of a voxel of the surface (one or two layers: a surface halfway
+/// between voxel centres keeps both), as `PointCloud2` data (x, y, z, rgb packed in an f32, 16
+/// bytes a point), in block-key order.
 pub fn surface_points(map: &VoxelMap) -> Vec<u8> {
     let params = *map.params();
-    let band = 0.5 * params.voxel_size_m;
+    let band = 0.75 * params.voxel_size_m;
     let mut out = Vec::new();
     for key in map.sorted_keys() {
         let Some(block) = map.block(key) else {
