@@ -479,3 +479,75 @@ async fn connection_refused_is_exhausted() {
     assert!(last.contains("connection error"), "{err}");
     assert!(s.received().is_empty());
 }
+
+#[tokio::test]
+async fn record_then_replay_gives_the_same_replies() {
+    use gta_offboard::brain::record::RecordingBrain;
+    use gta_offboard::brain::replay::ReplayBrain;
+
+    let s = server().await;
+    let checklist = r#"{"checklist": ["Leave the bedroom", "Find the stairs"]}"#;
+    s.push([
+        Reply::Text(checklist.into()),
+        Reply::Status(500, None),
+        Reply::Text(GOOD.into()),
+        Reply::Raw(
+            400,
+            r#"{"error": {"message": "context length exceeded"}}"#.into(),
+        ),
+    ]);
+    let dir = std::env::temp_dir().join(format!("gta-mllm-record-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("brain.mcap");
+    let rec = RecordingBrain::create(
+        client(config(&s, Preset::OpenAi)),
+        &path,
+        Arc::new(SystemClock::new()),
+    )
+    .expect("recording");
+    let mut first = step_request();
+    first.purpose = Purpose::Checklist;
+    first.schema = Some(ResponseSchema {
+        name: "checklist".into(),
+        schema: answer::checklist_answer_schema(),
+    });
+    let requests = [first, step_request(), step_request()];
+    let mut live = Vec::new();
+    for r in &requests {
+        live.push(rec.complete(r).await);
+    }
+    assert!(live[0].is_ok() && live[1].is_ok());
+    assert!(matches!(live[2], Err(BrainError::Refused(_))));
+    assert_eq!(rec.inner().accounting().snapshot().attempts, 4);
+    rec.finish().expect("finished");
+    drop(rec);
+
+    let bytes = std::fs::read(&path).expect("read");
+    assert!(
+        !bytes.windows(TOKEN.len()).any(|w| w == TOKEN.as_bytes()),
+        "the API key must not be recorded"
+    );
+
+    let replay = ReplayBrain::open(&path).expect("open").strict(true);
+    assert_eq!(replay.exchanges().len(), 3);
+    // Two distinct PNGs, each stored once although three requests carried them.
+    assert_eq!(replay.images().len(), 2);
+    assert_eq!(replay.images()[0].png, png([200, 10, 10]));
+    assert_eq!(replay.exchanges()[1].raw["schema_name"], "step_answer");
+    for (r, l) in requests.iter().zip(&live) {
+        let got = replay.complete(r).await;
+        match (l, &got) {
+            (Ok(a), Ok(b)) => assert_eq!(a, b),
+            (Err(a), Err(b)) => assert_eq!(a.to_string(), b.to_string()),
+            _ => panic!("live {l:?}, replayed {got:?}"),
+        }
+    }
+    assert_eq!(
+        answer::parse_checklist_answer(&live[0].as_ref().expect("ok").text)
+            .expect("checklist")
+            .len(),
+        2
+    );
+    assert_eq!(s.received().len(), 4, "the replay never touched the server");
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}

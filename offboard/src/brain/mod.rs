@@ -18,6 +18,8 @@ use std::time::Duration;
 use crate::render::bev::BevTransform;
 
 pub mod openai;
+pub mod record;
+pub mod replay;
 pub mod oracle;
 
 /// Who says a message.
