@@ -28,6 +28,7 @@ pub mod decode;
 pub mod episode;
 pub mod link;
 pub mod nav;
+pub mod operator;
 pub mod prompt;
 pub mod raster;
 pub mod render;

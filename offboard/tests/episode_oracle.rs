@@ -5,197 +5,20 @@
 //! reported pose to the target and reporting the action succeeded. (The real robot closes this
 //! loop in issue 6.)
 
+mod common;
+
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use common::{Log, hello, robot_stand_in, server, wait_connected};
 use gta_offboard::brain::{Brain, BrainFuture, ChatReply, ChatRequest, Part, Purpose, Usage};
 use gta_offboard::config::{EpisodeSection, OracleSection, StepSection};
 use gta_offboard::episode::{
     BrainSource, EpisodeManager, EpisodeSettings, EpisodeSpec, EpisodeStatus, OracleSpec,
 };
-use gta_offboard::link::{self, ServerConfig, ServerCredentials, SystemClock, TokenStore};
-use gta_offboard::render::camera_looking_along;
+use gta_offboard::link::SystemClock;
 use gta_offboard::synth::{Room, closet, default_params};
-use gta_proto::map::VoxelMap;
-use gta_proto::wire::link_client::LinkClient;
-use gta_proto::wire::{
-    self, ActionStatus, CameraIntrinsics, CommandAck, Hello, Keyframe, MapDelta, Pose, State,
-    Uplink, VehicleKind, downlink, uplink,
-};
-use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
-
-const JPEG: &[u8] = include_bytes!("fixtures/split_32x16.jpg");
-
-fn intrinsics() -> CameraIntrinsics {
-    CameraIntrinsics {
-        width_px: 32,
-        height_px: 16,
-        fx_px: 20.0,
-        fy_px: 20.0,
-        cx_px: 15.5,
-        cy_px: 7.5,
-        depth_scale_m: 0.001,
-    }
-}
-
-fn hello(robot: &str, token: &str) -> Hello {
-    Hello {
-        robot_id: robot.into(),
-        vehicle_kind: VehicleKind::Rover.into(),
-        protocol_version: 1,
-        auth_token: token.into(),
-        intrinsics: Some(intrinsics()),
-        map_params: Some(wire::MapParams {
-            voxel_size_m: 0.05,
-            truncation_m: 0.15,
-            block_side_voxels: 8,
-        }),
-    }
-}
-
-/// What the robot stand-in received.
-#[derive(Debug, Default)]
-struct Log {
-    commands: Vec<downlink::Body>,
-}
-
-/// The test's robot stand-in: answers the server's commands on a real session.
-async fn robot_stand_in(
-    addr: std::net::SocketAddr,
-    cert_pem: String,
-    hello: Hello,
-    map: VoxelMap,
-    start: [f64; 3],
-    log: Arc<Mutex<Log>>,
-) {
-    let tls = ClientTlsConfig::new()
-        .ca_certificate(Certificate::from_pem(&cert_pem))
-        .domain_name("localhost");
-    let channel = Endpoint::from_shared(format!("https://{addr}"))
-        .expect("uri")
-        .tls_config(tls)
-        .expect("tls")
-        .connect()
-        .await
-        .expect("TLS connect");
-    let mut client = LinkClient::new(channel);
-    let (tx, rx) = mpsc::channel::<Uplink>(64);
-    let mut seq = 0u64;
-    let mut send = {
-        let tx = tx.clone();
-        move |body: uplink::Body| {
-            seq += 1;
-            let tx = tx.clone();
-            async move {
-                let _ = tx
-                    .send(Uplink {
-                        msg_seq: seq,
-                        stamp: None,
-                        body: Some(body),
-                    })
-                    .await;
-            }
-        }
-    };
-    send(uplink::Body::Hello(hello)).await;
-    let mut down = client
-        .session(ReceiverStream::new(rx))
-        .await
-        .expect("session accepted")
-        .into_inner();
-    let mut pose = start;
-    let mut yaw = 0.0f64;
-    let mut action: Option<(u64, ActionStatus)> = None;
-    let mut keyframe_id = 0u64;
-    let state = |pose: [f64; 3], yaw: f64, action: Option<(u64, ActionStatus)>| {
-        let iso = Isometry3::from_parts(
-            Translation3::new(pose[0], pose[1], pose[2]),
-            UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
-        );
-        uplink::Body::State(State {
-            world_from_body: Some(Pose::from_isometry(&iso)),
-            action_command_id: action.map(|a| a.0),
-            action_status: action.map_or(ActionStatus::None, |a| a.1).into(),
-            ..Default::default()
-        })
-    };
-    while let Ok(Some(msg)) = down.message().await {
-        let Some(body) = msg.body else { continue };
-        match &body {
-            downlink::Body::Resync(_) => {
-                let d = map.snapshot().expect("snapshot");
-                send(uplink::Body::MapDelta(MapDelta {
-                    delta_seq: 1,
-                    base_version: d.base_version,
-                    version: d.version,
-                    block_count: d.block_count,
-                    payload: d.bytes.clone(),
-                    content_hash: d.content_hash.to_vec(),
-                    full: d.full,
-                }))
-                .await;
-                send(state(pose, yaw, action)).await;
-            }
-            downlink::Body::Scan(s) => {
-                send(uplink::Body::CommandAck(CommandAck {
-                    command_id: s.command_id,
-                    accepted: true,
-                    ..Default::default()
-                }))
-                .await;
-                for k in 0..4u32 {
-                    keyframe_id += 1;
-                    let heading = yaw + f64::from(k) * std::f64::consts::FRAC_PI_2;
-                    let cam =
-                        camera_looking_along(Point3::new(pose[0], pose[1], 0.5), heading, 0.3);
-                    send(uplink::Body::Keyframe(Keyframe {
-                        keyframe_id,
-                        world_from_camera: Some(Pose::from_isometry(&cam)),
-                        intrinsics: Some(intrinsics()),
-                        color_jpeg: JPEG.to_vec(),
-                        scan_angle_index: Some(k),
-                        ..Default::default()
-                    }))
-                    .await;
-                }
-                action = Some((s.command_id, ActionStatus::Succeeded));
-                send(state(pose, yaw, action)).await;
-            }
-            downlink::Body::GoTo(g) => {
-                send(uplink::Body::CommandAck(CommandAck {
-                    command_id: g.command_id,
-                    accepted: true,
-                    ..Default::default()
-                }))
-                .await;
-                let t = g.target_m.expect("GoTo has a target");
-                // "Executes" it: there at once, facing along the move.
-                yaw = (t.y - pose[1]).atan2(t.x - pose[0]);
-                pose = [t.x, t.y, t.z];
-                action = Some((g.command_id, ActionStatus::Succeeded));
-                send(state(pose, yaw, action)).await;
-            }
-            downlink::Body::Hold(h) => {
-                send(uplink::Body::CommandAck(CommandAck {
-                    command_id: h.command_id,
-                    accepted: true,
-                    ..Default::default()
-                }))
-                .await;
-            }
-            _ => {}
-        }
-        if !matches!(
-            body,
-            downlink::Body::MapAck(_) | downlink::Body::Welcome(_) | downlink::Body::Resync(_)
-        ) {
-            log.lock().expect("log").commands.push(body);
-        }
-    }
-}
+use gta_proto::wire::downlink;
 
 fn settings(retries: u32) -> EpisodeSettings {
     EpisodeSettings {
@@ -211,40 +34,6 @@ fn settings(retries: u32) -> EpisodeSettings {
             max_time_s: 60.0,
         },
     }
-}
-
-struct Server {
-    server: link::RunningServer,
-    creds: ServerCredentials,
-    token: String,
-}
-
-async fn server() -> Server {
-    let creds = ServerCredentials::generate_localhost().expect("credentials");
-    let mut tokens = TokenStore::new();
-    let token = tokens.issue("r1").expect("token");
-    let server = link::serve(
-        "127.0.0.1:0".parse().expect("addr"),
-        &creds,
-        ServerConfig::new(tokens),
-    )
-    .await
-    .expect("serve");
-    Server {
-        server,
-        creds,
-        token,
-    }
-}
-
-async fn wait_connected(hub: &link::Hub) {
-    tokio::time::timeout(Duration::from_secs(10), async {
-        while !hub.robots().iter().any(|r| r.connected) {
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
-    })
-    .await
-    .expect("the robot stand-in connected");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

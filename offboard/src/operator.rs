@@ -1,0 +1,453 @@
+//! The operator HTTP API (plain HTTP/1.1 on 127.0.0.1, JSON), for the web console (issue 7)
+//! and `gta-sim run` (issue 6).
+//!
+//! Every `/api` request needs `Authorization: Bearer TOKEN` (the token from the env variable
+//! `[operator] token_env`); a missing or wrong token is `401 {"error": "..."}`. A robot the
+//! server has never seen is `404`. Errors are always `{"error": "text"}`.
+//!
+//! | method and path | answer |
+//! |---|---|
+//! | `GET /api/robots` | `{"robots": [{"robot_id", "vehicle_kind", "connected", "map_version", "hash_matches", "uplink_bytes", "episode_status"}]}` |
+//! | `GET /api/robots/{id}/state` | the live state, below |
+//! | `POST /api/robots/{id}/episode` | body `{"instruction": "...", "oracle": {"reference_path": [[x,y,z], ...], "goal": [x,y,z]}}` (`oracle` only for the oracle brain, simulation); `200` the new episode (as `GET .../episode`), `400` bad body or missing oracle block, `409` not connected or already running |
+//! | `POST /api/robots/{id}/episode/pause`, `/resume`, `/stop` | `200` the episode; `404` none; `409` it has ended |
+//! | `POST /api/robots/{id}/hold`, `/land`, `/estop` | sent as downlink commands: `200 {"command_id", "ack": {"accepted", "reason", "reason_text"}}`, `504 {"error", "command_id"}` when no `CommandAck` came in time, `409` not connected. `hold` also pauses the episode, `land` and `estop` stop it |
+//! | `GET /api/robots/{id}/episode` | the episode: `{"episode_id", "robot_id", "instruction", "brain", "status", "reason", "step", "checklist", "checklist_exchanges", "steps": [{"step", "position_m", "yaw_rad", "exchanges": [{"purpose", "prompt", "images", "reply", "model", "latency_ms", "error"}], "thought", "checklist", "action", "view", "waypoint_m", "command_id", "outcome"}], "trajectory_m": [[x,y,z]...], "usage": {"prompt_tokens", "completion_tokens"}, "started_ns", "ended_ns"}`; `status` is `starting`, `running`, `paused`, `stopped` (the brain said stop), `failed`, `aborted` or `limit_reached` |
+//! | `GET /api/robots/{id}/bev.png` | the last BEV the model saw (`image/png`) |
+//!
+//! The live state:
+//! ```json
+//! {"robot_id": "r1", "vehicle_kind": "rover",
+//!  "link": {"connected": true, "uplink_bytes": 123, "rtt_ms": 1.5, "reconnects": 0},
+//!  "pose": {"x_m": 1.0, "y_m": 2.0, "z_m": 0.0, "yaw_rad": 0.3},
+//!  "mode": "autonomous", "mode_text": "...", "armed": true,
+//!  "battery": {"percent": 80.0, "voltage_v": 15.1},
+//!  "action": {"command_id": 17, "status": "running"},
+//!  "map": {"version": 40, "robot_version": 40, "blocks": 900, "hash_matches": true,
+//!          "awaiting_snapshot": false, "resyncs": 0, "keyframes": 12},
+//!  "episode": {"episode_id": 1, "status": "running", "reason": null, "step": 3,
+//!              "checklist": ["[ ] ..."], "last_thought": "...", "last_action": "...",
+//!              "last_outcome": "reached", "last_waypoint_m": [x, y, z]},
+//!  "alerts": [{"severity": "warn", "kind": "action_failed", "text": "..."}]}
+//! ```
+//! (`pose`, `battery`, `action`, `episode` are `null` when unknown; `alerts` are the last 10.)
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Router;
+use axum::body::Bytes;
+use axum::extract::{FromRequestParts, Path, State};
+use axum::http::request::Parts;
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use gta_proto::wire::{self, downlink};
+use serde_json::{Value, json};
+
+use crate::episode::{Control, EpisodeError, EpisodeManager, EpisodeSpec};
+use crate::link::{Event, SendError};
+
+/// The API's shared state.
+#[derive(Clone)]
+pub struct ApiState {
+    manager: EpisodeManager,
+    token: Arc<str>,
+    ack_timeout: Duration,
+}
+
+impl std::fmt::Debug for ApiState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ApiState")
+            .field("token", &"<redacted>")
+            .finish_non_exhaustive()
+    }
+}
+
+/// An error answer: a status and `{"error": text}`.
+#[derive(Debug)]
+pub struct ApiError(StatusCode, Value);
+
+impl ApiError {
+    fn new(status: StatusCode, text: impl Into<String>) -> Self {
+        Self(status, json!({ "error": text.into() }))
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        (self.0, axum::Json(self.1)).into_response()
+    }
+}
+
+/// Proof that a request carried the operator token.
+#[derive(Debug)]
+pub struct Authorized;
+
+impl FromRequestParts<ApiState> for Authorized {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &ApiState) -> Result<Self, ApiError> {
+        let given = parts
+            .headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .map(str::trim);
+        let Some(given) = given else {
+            return Err(ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "missing Authorization: Bearer token",
+            ));
+        };
+        let (a, b) = (given.as_bytes(), state.token.as_bytes());
+        let equal = a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0;
+        if equal {
+            Ok(Self)
+        } else {
+            Err(ApiError::new(StatusCode::UNAUTHORIZED, "the operator token is not valid"))
+        }
+    }
+}
+
+/// The router of the API.
+pub fn router(manager: EpisodeManager, token: &str, ack_timeout: Duration) -> Router {
+    let state = ApiState {
+        manager,
+        token: Arc::from(token),
+        ack_timeout,
+    };
+    Router::new()
+        .route("/api/robots", get(list_robots))
+        .route("/api/robots/{id}/state", get(robot_state))
+        .route("/api/robots/{id}/episode", get(get_episode).post(start_episode))
+        .route("/api/robots/{id}/episode/{control}", post(control_episode))
+        .route("/api/robots/{id}/bev.png", get(bev_png))
+        .route("/api/robots/{id}/{command}", post(command))
+        .with_state(state)
+}
+
+/// A running API server.
+#[derive(Debug)]
+pub struct RunningOperator {
+    /// Where it listens.
+    pub addr: SocketAddr,
+    stop: tokio::sync::watch::Sender<bool>,
+    task: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl RunningOperator {
+    /// Stops listening and waits for open requests.
+    pub async fn shutdown(self) -> std::io::Result<()> {
+        self.stop.send_replace(true);
+        self.task.await.unwrap_or(Ok(()))
+    }
+}
+
+/// Serves the API on `addr` (port 0: any free port).
+pub async fn serve(
+    addr: SocketAddr,
+    manager: EpisodeManager,
+    token: &str,
+    ack_timeout: Duration,
+) -> std::io::Result<RunningOperator> {
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    let addr = listener.local_addr()?;
+    let app = router(manager, token, ack_timeout);
+    let (stop, mut rx) = tokio::sync::watch::channel(false);
+    let task = tokio::spawn(async move {
+        axum::serve(listener, app)
+            .with_graceful_shutdown(async move {
+                let _ = rx.wait_for(|s| *s).await;
+            })
+            .await
+    });
+    Ok(RunningOperator { addr, stop, task })
+}
+
+/// `VEHICLE_KIND_ROVER` → `rover`.
+fn enum_name(full: &str, prefix: &str) -> String {
+    full.strip_prefix(prefix).unwrap_or(full).to_ascii_lowercase()
+}
+
+fn known(state: &ApiState, id: &str) -> Result<(), ApiError> {
+    if state.manager.hub().with_mirror(id, |_| ()).is_some() {
+        Ok(())
+    } else {
+        Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no robot {id:?} has connected to this server"),
+        ))
+    }
+}
+
+async fn list_robots(_: Authorized, State(state): State<ApiState>) -> axum::Json<Value> {
+    let robots: Vec<Value> = state
+        .manager
+        .hub()
+        .robots()
+        .into_iter()
+        .map(|r| {
+            let episode = state.manager.report(&r.robot_id).map(|e| e.status);
+            json!({
+                "robot_id": r.robot_id,
+                "vehicle_kind": enum_name(r.vehicle_kind.as_str_name(), "VEHICLE_KIND_"),
+                "connected": r.connected,
+                "map_version": r.map_version,
+                "hash_matches": r.hash_matches,
+                "uplink_bytes": r.uplink_bytes,
+                "episode_status": episode,
+            })
+        })
+        .collect();
+    axum::Json(json!({ "robots": robots }))
+}
+
+async fn robot_state(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path(id): Path<String>,
+) -> Result<axum::Json<Value>, ApiError> {
+    known(&state, &id)?;
+    let info = state
+        .manager
+        .hub()
+        .robots()
+        .into_iter()
+        .find(|r| r.robot_id == id);
+    let mirror = state
+        .manager
+        .hub()
+        .with_mirror(&id, |m| {
+            let s = m.state();
+            let pose = s.and_then(|s| wire::isometry(s.world_from_body.as_ref(), "pose").ok());
+            let skip = m.alerts().len().saturating_sub(10);
+            let alerts: Vec<Value> = m
+                .alerts()
+                .skip(skip)
+                .map(|a| {
+                    json!({
+                        "severity": enum_name(a.severity().as_str_name(), "ALERT_SEVERITY_"),
+                        "kind": enum_name(a.kind().as_str_name(), "ALERT_KIND_"),
+                        "text": a.text,
+                        "command_id": a.command_id,
+                    })
+                })
+                .collect();
+            json!({
+                "vehicle_kind": enum_name(m.hello().vehicle_kind().as_str_name(), "VEHICLE_KIND_"),
+                "link": s.and_then(|s| s.link.as_ref()).map(|l| json!({
+                    "rtt_ms": l.rtt_ns as f64 / 1e6,
+                    "reconnects": l.reconnect_count,
+                    "queued_bytes": l.queued_bytes,
+                })),
+                "pose": pose.map(|p| json!({
+                    "x_m": p.translation.x,
+                    "y_m": p.translation.y,
+                    "z_m": p.translation.z,
+                    "yaw_rad": p.rotation.euler_angles().2,
+                })),
+                "mode": s.map(|s| enum_name(s.mode().as_str_name(), "CONTROL_MODE_")),
+                "mode_text": s.map(|s| s.mode_text.clone()),
+                "armed": s.map(|s| s.armed),
+                "battery": s.and_then(|s| s.battery.as_ref()).map(|b| json!({
+                    "percent": b.percent,
+                    "voltage_v": b.voltage_v,
+                })),
+                "action": s.and_then(|s| s.action_command_id.map(|id| json!({
+                    "command_id": id,
+                    "status": enum_name(s.action_status().as_str_name(), "ACTION_STATUS_"),
+                }))),
+                "map": {
+                    "version": m.version(),
+                    "robot_version": s.map(|s| s.map_version),
+                    "blocks": m.map().block_count(),
+                    "hash_matches": m.hash_matches(),
+                    "awaiting_snapshot": m.awaiting_snapshot(),
+                    "resyncs": m.resyncs(),
+                    "keyframes": m.keyframes().len(),
+                },
+                "alerts": alerts,
+            })
+        })
+        .ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no robot {id:?}")))?;
+    let mut out = mirror;
+    let connected = info.as_ref().is_some_and(|i| i.connected);
+    let uplink_bytes = info.as_ref().map_or(0, |i| i.uplink_bytes);
+    if let Some(obj) = out.as_object_mut() {
+        let mut link = json!({ "connected": connected, "uplink_bytes": uplink_bytes });
+        if let (Some(l), Some(extra)) = (link.as_object_mut(), obj.get("link").and_then(Value::as_object)) {
+            for (k, v) in extra {
+                l.insert(k.clone(), v.clone());
+            }
+        }
+        obj.insert("link".into(), link);
+        obj.insert("robot_id".into(), json!(id));
+        let episode = state.manager.report(&id).map(|e| {
+            let last = e.steps.last();
+            json!({
+                "episode_id": e.episode_id,
+                "status": e.status,
+                "reason": e.reason,
+                "step": e.step,
+                "checklist": e.checklist,
+                "last_thought": last.map(|l| l.thought.clone()),
+                "last_action": last.and_then(|l| l.action.clone()),
+                "last_outcome": last.map(|l| l.outcome.clone()),
+                "last_waypoint_m": last.and_then(|l| l.waypoint_m),
+            })
+        });
+        obj.insert("episode".into(), episode.unwrap_or(Value::Null));
+    }
+    Ok(axum::Json(out))
+}
+
+fn episode_error(e: &EpisodeError) -> ApiError {
+    let status = match e {
+        EpisodeError::NotConnected(_) | EpisodeError::AlreadyRunning(_) | EpisodeError::Finished(_) => {
+            StatusCode::CONFLICT
+        }
+        EpisodeError::NoEpisode(_) => StatusCode::NOT_FOUND,
+        EpisodeError::BadRequest(_) => StatusCode::BAD_REQUEST,
+    };
+    ApiError::new(status, e.to_string())
+}
+
+fn report_json(r: &crate::episode::EpisodeReport) -> Result<axum::Json<Value>, ApiError> {
+    serde_json::to_value(r)
+        .map(axum::Json)
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
+}
+
+async fn start_episode(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path(id): Path<String>,
+    body: Bytes,
+) -> Result<axum::Json<Value>, ApiError> {
+    known(&state, &id)?;
+    let spec: EpisodeSpec = serde_json::from_slice(&body).map_err(|e| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!("the body is not an episode ({{\"instruction\", \"oracle\"?}}): {e}"),
+        )
+    })?;
+    let report = state
+        .manager
+        .start(&id, spec)
+        .map_err(|e| episode_error(&e))?;
+    report_json(&report)
+}
+
+async fn get_episode(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path(id): Path<String>,
+) -> Result<axum::Json<Value>, ApiError> {
+    known(&state, &id)?;
+    let r = state
+        .manager
+        .report(&id)
+        .ok_or_else(|| episode_error(&EpisodeError::NoEpisode(id.clone())))?;
+    report_json(&r)
+}
+
+async fn control_episode(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path((id, control)): Path<(String, String)>,
+) -> Result<axum::Json<Value>, ApiError> {
+    known(&state, &id)?;
+    let c = match control.as_str() {
+        "pause" => Control::Pause,
+        "resume" => Control::Run,
+        "stop" => Control::Stop,
+        other => {
+            return Err(ApiError::new(
+                StatusCode::NOT_FOUND,
+                format!("no episode control {other:?} (pause, resume, stop)"),
+            ));
+        }
+    };
+    let r = state
+        .manager
+        .control(&id, c)
+        .map_err(|e| episode_error(&e))?;
+    report_json(&r)
+}
+
+async fn bev_png(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    known(&state, &id)?;
+    let png = state.manager.bev_png(&id).ok_or_else(|| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("robot {id:?} has no BEV yet (no episode step)"),
+        )
+    })?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png.to_vec()).into_response())
+}
+
+async fn command(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path((id, command)): Path<(String, String)>,
+) -> Result<axum::Json<Value>, ApiError> {
+    known(&state, &id)?;
+    let command_id = state.manager.next_command_id();
+    let (body, control) = match command.as_str() {
+        "hold" => (downlink::Body::Hold(wire::Hold { command_id }), Control::Pause),
+        "land" => (downlink::Body::Land(wire::Land { command_id }), Control::Stop),
+        "estop" => (downlink::Body::Estop(wire::EStop { command_id }), Control::Stop),
+        other => {
+            return Err(ApiError::new(
+                StatusCode::NOT_FOUND,
+                format!("no command {other:?} (hold, land, estop)"),
+            ));
+        }
+    };
+    let mut events = state.manager.hub().subscribe();
+    state.manager.hub().send(&id, body).map_err(|e| match e {
+        SendError::NotConnected(_) => ApiError::new(StatusCode::CONFLICT, e.to_string()),
+        _ => ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
+    })?;
+    // The episode must not send another GoTo after this.
+    let _ = state.manager.control(&id, control);
+    let wait = async {
+        loop {
+            match events.recv().await {
+                Ok(Event::CommandAck { robot_id, ack })
+                    if robot_id == id && ack.command_id == command_id =>
+                {
+                    return Some(ack);
+                }
+                Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}
+                Err(tokio::sync::broadcast::error::RecvError::Closed) => return None,
+            }
+        }
+    };
+    match tokio::time::timeout(state.ack_timeout, wait).await {
+        Ok(Some(ack)) => Ok(axum::Json(json!({
+            "command_id": command_id,
+            "ack": {
+                "accepted": ack.accepted,
+                "reason": enum_name(ack.reason().as_str_name(), "ACK_REASON_"),
+                "reason_text": ack.reason_text,
+            },
+        }))),
+        _ => Err(ApiError(
+            StatusCode::GATEWAY_TIMEOUT,
+            json!({
+                "error": format!(
+                    "no CommandAck for {command} (command {command_id}) within {:.1} s",
+                    state.ack_timeout.as_secs_f64()
+                ),
+                "command_id": command_id,
+            }),
+        )),
+    }
+}
