@@ -340,7 +340,10 @@ impl Config {
             ("step.goto_timeout_s", s.goto_timeout_s),
             ("step.scan_timeout_s", s.scan_timeout_s),
             ("episode.max_time_s", self.episode.max_time_s),
-            ("brain.oracle.stop_radius_m", self.brain.oracle.stop_radius_m),
+            (
+                "brain.oracle.stop_radius_m",
+                self.brain.oracle.stop_radius_m,
+            ),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(field, format!("must be positive, not {v}")));

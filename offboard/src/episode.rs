@@ -326,7 +326,7 @@ impl EpisodeManager {
 
     /// Starts an episode for a connected robot (replacing an ended one). Must run inside a
     /// tokio runtime.
-    pub fn start(&self, robot_id: &str, spec: EpisodeSpec) -> Result<EpisodeReport, EpisodeError> {
+    pub fn start(&self, robot_id: &str, spec: &EpisodeSpec) -> Result<EpisodeReport, EpisodeError> {
         if spec.instruction.trim().is_empty() {
             return Err(EpisodeError::BadRequest("the instruction is empty".into()));
         }
@@ -355,7 +355,13 @@ impl EpisodeManager {
                             .into(),
                     ));
                 };
-                if or.reference_path.iter().flatten().chain(&or.goal).any(|v| !v.is_finite()) {
+                if or
+                    .reference_path
+                    .iter()
+                    .flatten()
+                    .chain(&or.goal)
+                    .any(|v| !v.is_finite())
+                {
                     return Err(EpisodeError::BadRequest(
                         "oracle.reference_path and oracle.goal must be finite".into(),
                     ));
@@ -473,7 +479,7 @@ impl EpisodeManager {
 pub fn step_config(vehicle: VehicleKind, s: &StepSection) -> StepConfig {
     let mut c = StepConfig::ground();
     if vehicle == VehicleKind::Drone {
-        c.robot_kind = "drone".to_owned();
+        "drone".clone_into(&mut c.robot_kind);
         c.decode = DecodeConfig::drone();
     }
     if let Some(d) = s.d_max_m {
@@ -637,10 +643,7 @@ impl Runner {
     }
 
     /// The episode; `Err((status, reason))` ends it (a stop too).
-    async fn run_inner(
-        &mut self,
-        started: wire::Timestamp,
-    ) -> Result<(), (EpisodeStatus, String)> {
+    async fn run_inner(&mut self, started: wire::Timestamp) -> Result<(), (EpisodeStatus, String)> {
         let s = self.settings.step;
         let fail = |r: String| (EpisodeStatus::Failed, r);
         self.wait_ready(Duration::from_secs_f64(s.scan_timeout_s))
@@ -663,7 +666,9 @@ impl Runner {
                 ActionEnd::Aborted => {
                     return Err((EpisodeStatus::Aborted, "stopped by the operator".into()));
                 }
-                ActionEnd::Failed(why) => return Err(fail(format!("the first scan failed: {why}"))),
+                ActionEnd::Failed(why) => {
+                    return Err(fail(format!("the first scan failed: {why}")));
+                }
             }
         }
         self.checklist().await?;
@@ -678,14 +683,20 @@ impl Runner {
             if step_no > self.settings.limits.max_steps {
                 return Err((
                     EpisodeStatus::LimitReached,
-                    format!("the step budget ({}) ran out", self.settings.limits.max_steps),
+                    format!(
+                        "the step budget ({}) ran out",
+                        self.settings.limits.max_steps
+                    ),
                 ));
             }
             let elapsed = duration_between(started, self.clock().now());
             if elapsed.as_secs_f64() > self.settings.limits.max_time_s {
                 return Err((
                     EpisodeStatus::LimitReached,
-                    format!("the time budget ({} s) ran out", self.settings.limits.max_time_s),
+                    format!(
+                        "the time budget ({} s) ran out",
+                        self.settings.limits.max_time_s
+                    ),
                 ));
             }
             self.update(|sh| sh.report.step = step_no);
@@ -824,8 +835,13 @@ impl Runner {
                         .pending_alerts
                         .iter()
                         .rev()
-                        .find(|a| a.command_id == Some(id) || a.kind() == wire::AlertKind::ActionFailed)
-                        .map_or_else(|| "the robot reported it failed".to_owned(), |a| a.text.clone());
+                        .find(|a| {
+                            a.command_id == Some(id) || a.kind() == wire::AlertKind::ActionFailed
+                        })
+                        .map_or_else(
+                            || "the robot reported it failed".to_owned(),
+                            |a| a.text.clone(),
+                        );
                     return ActionEnd::Failed(why);
                 }
                 Some(ActionStatus::Cancelled) => {
@@ -887,7 +903,10 @@ impl Runner {
                     latency_ms: 0.0,
                     error: Some(e.to_string()),
                 });
-                Err((EpisodeStatus::Failed, format!("the brain gave no answer: {e}")))
+                Err((
+                    EpisodeStatus::Failed,
+                    format!("the brain gave no answer: {e}"),
+                ))
             }
         }
     }
@@ -912,7 +931,7 @@ impl Runner {
             let r = match r {
                 Ok(r) => r,
                 Err(e) => {
-                    self.update(|sh| sh.report.checklist_exchanges = exchanges.clone());
+                    self.update(|sh| sh.report.checklist_exchanges.clone_from(&exchanges));
                     return Err(e);
                 }
             };
@@ -925,8 +944,12 @@ impl Runner {
                     if let Some(x) = exchanges.last_mut() {
                         x.error = Some(e.to_string());
                     }
-                    request.messages.push(Message::text(Role::Assistant, r.text));
-                    request.messages.push(Message::text(Role::User, e.feedback()));
+                    request
+                        .messages
+                        .push(Message::text(Role::Assistant, r.text));
+                    request
+                        .messages
+                        .push(Message::text(Role::User, e.feedback()));
                     result = Err(e.to_string());
                 }
             }
@@ -934,7 +957,7 @@ impl Runner {
         let items: Vec<ChecklistItem> = match result {
             Ok(items) => items,
             Err(e) => {
-                self.update(|sh| sh.report.checklist_exchanges = exchanges.clone());
+                self.update(|sh| sh.report.checklist_exchanges.clone_from(&exchanges));
                 return Err((
                     EpisodeStatus::Failed,
                     format!("no usable checklist after the retries: {e}"),
@@ -1116,7 +1139,10 @@ impl Runner {
         self.waypoints
             .push([waypoint.target_m[0], waypoint.target_m[1]]);
         let end = self
-            .await_action(id, Duration::from_secs_f64(self.settings.step.goto_timeout_s))
+            .await_action(
+                id,
+                Duration::from_secs_f64(self.settings.step.goto_timeout_s),
+            )
             .await;
         record.outcome = match &end {
             ActionEnd::Done => "reached".to_owned(),
@@ -1218,7 +1244,9 @@ impl Runner {
                         request
                             .messages
                             .push(Message::text(Role::Assistant, reply.text));
-                        request.messages.push(Message::text(Role::User, e.feedback()));
+                        request
+                            .messages
+                            .push(Message::text(Role::User, e.feedback()));
                         last = e.to_string();
                     }
                 }
@@ -1277,7 +1305,8 @@ impl Runner {
                 schema: answer::step_answer_schema(),
             });
         }
-        self.answer_loop(request, prepared, mirror, robot, record).await
+        self.answer_loop(request, prepared, mirror, robot, record)
+            .await
     }
 
     /// Parses and decodes answers to `request`, sending errors back, until one is usable.

@@ -138,7 +138,10 @@ fn robots(action: RobotsAction) -> Result<()> {
     match action {
         RobotsAction::Add { dir, id, address } => {
             let creds = ServerCredentials::read_from(&dir).with_context(|| {
-                format!("no credentials in {} (run gta-offboard init)", dir.display())
+                format!(
+                    "no credentials in {} (run gta-offboard init)",
+                    dir.display()
+                )
             })?;
             if config::robot_ids(&dir)?.contains(&id) {
                 bail!("robot {id} already has a token (remove it first to issue a new one)");
@@ -150,7 +153,9 @@ fn robots(action: RobotsAction) -> Result<()> {
             if !config::remove_robot(&dir, &id)? {
                 bail!("robot {id} has no token in {}", dir.display());
             }
-            eprintln!("gta-offboard: robot {id} removed (a running server keeps its session until restarted)");
+            eprintln!(
+                "gta-offboard: robot {id} removed (a running server keeps its session until restarted)"
+            );
         }
         RobotsAction::List { dir } => {
             for id in config::robot_ids(&dir)? {

@@ -102,11 +102,15 @@ impl FromRequestParts<ApiState> for Authorized {
             ));
         };
         let (a, b) = (given.as_bytes(), state.token.as_bytes());
-        let equal = a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0;
+        let equal =
+            a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0;
         if equal {
             Ok(Self)
         } else {
-            Err(ApiError::new(StatusCode::UNAUTHORIZED, "the operator token is not valid"))
+            Err(ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "the operator token is not valid",
+            ))
         }
     }
 }
@@ -121,7 +125,10 @@ pub fn router(manager: EpisodeManager, token: &str, ack_timeout: Duration) -> Ro
     Router::new()
         .route("/api/robots", get(list_robots))
         .route("/api/robots/{id}/state", get(robot_state))
-        .route("/api/robots/{id}/episode", get(get_episode).post(start_episode))
+        .route(
+            "/api/robots/{id}/episode",
+            get(get_episode).post(start_episode),
+        )
         .route("/api/robots/{id}/episode/{control}", post(control_episode))
         .route("/api/robots/{id}/bev.png", get(bev_png))
         .route("/api/robots/{id}/{command}", post(command))
@@ -168,7 +175,9 @@ pub async fn serve(
 
 /// `VEHICLE_KIND_ROVER` → `rover`.
 fn enum_name(full: &str, prefix: &str) -> String {
-    full.strip_prefix(prefix).unwrap_or(full).to_ascii_lowercase()
+    full.strip_prefix(prefix)
+        .unwrap_or(full)
+        .to_ascii_lowercase()
 }
 
 fn known(state: &ApiState, id: &str) -> Result<(), ApiError> {
@@ -277,7 +286,10 @@ async fn robot_state(
     let uplink_bytes = info.as_ref().map_or(0, |i| i.uplink_bytes);
     if let Some(obj) = out.as_object_mut() {
         let mut link = json!({ "connected": connected, "uplink_bytes": uplink_bytes });
-        if let (Some(l), Some(extra)) = (link.as_object_mut(), obj.get("link").and_then(Value::as_object)) {
+        if let (Some(l), Some(extra)) = (
+            link.as_object_mut(),
+            obj.get("link").and_then(Value::as_object),
+        ) {
             for (k, v) in extra {
                 l.insert(k.clone(), v.clone());
             }
@@ -305,9 +317,9 @@ async fn robot_state(
 
 fn episode_error(e: &EpisodeError) -> ApiError {
     let status = match e {
-        EpisodeError::NotConnected(_) | EpisodeError::AlreadyRunning(_) | EpisodeError::Finished(_) => {
-            StatusCode::CONFLICT
-        }
+        EpisodeError::NotConnected(_)
+        | EpisodeError::AlreadyRunning(_)
+        | EpisodeError::Finished(_) => StatusCode::CONFLICT,
         EpisodeError::NoEpisode(_) => StatusCode::NOT_FOUND,
         EpisodeError::BadRequest(_) => StatusCode::BAD_REQUEST,
     };
@@ -335,7 +347,7 @@ async fn start_episode(
     })?;
     let report = state
         .manager
-        .start(&id, spec)
+        .start(&id, &spec)
         .map_err(|e| episode_error(&e))?;
     report_json(&report)
 }
@@ -400,9 +412,18 @@ async fn command(
     known(&state, &id)?;
     let command_id = state.manager.next_command_id();
     let (body, control) = match command.as_str() {
-        "hold" => (downlink::Body::Hold(wire::Hold { command_id }), Control::Pause),
-        "land" => (downlink::Body::Land(wire::Land { command_id }), Control::Stop),
-        "estop" => (downlink::Body::Estop(wire::EStop { command_id }), Control::Stop),
+        "hold" => (
+            downlink::Body::Hold(wire::Hold { command_id }),
+            Control::Pause,
+        ),
+        "land" => (
+            downlink::Body::Land(wire::Land { command_id }),
+            Control::Stop,
+        ),
+        "estop" => (
+            downlink::Body::Estop(wire::EStop { command_id }),
+            Control::Stop,
+        ),
         other => {
             return Err(ApiError::new(
                 StatusCode::NOT_FOUND,

@@ -42,14 +42,14 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
     let map = Room::with_table().build(default_params()).expect("room");
     let log = Arc::new(Mutex::new(Log::default()));
     let robot = tokio::spawn(robot_stand_in(
-        s.server.addr,
+        s.link.addr,
         s.creds.cert_pem.clone(),
         hello("r1", &s.token),
         map,
         [1.0, 1.0, 0.0],
         log.clone(),
     ));
-    let hub = s.server.hub.clone();
+    let hub = s.link.hub.clone();
     wait_connected(&hub).await;
     let manager = EpisodeManager::new(
         hub.clone(),
@@ -65,11 +65,11 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
             goal,
         }),
     };
-    manager.start("r1", spec.clone()).expect("started");
+    manager.start("r1", &spec).expect("started");
     // A second start while it runs is refused.
-    assert!(manager.start("r1", spec).is_err());
+    assert!(manager.start("r1", &spec).is_err());
     let report = manager
-        .wait_finished("r1", Duration::from_secs(60))
+        .wait_finished("r1", Duration::from_mins(1))
         .await
         .expect("the episode ends");
     assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
@@ -90,9 +90,16 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
         (end[0] - goal[0]).hypot(end[1] - goal[1]) <= 1.0,
         "ended at {end:?}"
     );
-    assert!(manager.bev_png("r1").is_some_and(|p| p.starts_with(b"\x89PNG")));
+    assert!(
+        manager
+            .bev_png("r1")
+            .is_some_and(|p| p.starts_with(b"\x89PNG"))
+    );
     let commands = log.lock().expect("log").commands.clone();
-    assert!(matches!(commands[0], downlink::Body::Scan(_)), "{commands:?}");
+    assert!(
+        matches!(commands[0], downlink::Body::Scan(_)),
+        "{commands:?}"
+    );
     let gotos: Vec<u64> = commands
         .iter()
         .filter_map(|c| match c {
@@ -102,7 +109,7 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
         .collect();
     assert_eq!(gotos.len(), report.steps.len() - 1);
     assert!(gotos.windows(2).all(|w| w[0] < w[1]), "ids increase");
-    s.server.shutdown().await.expect("shutdown");
+    s.link.shutdown().await.expect("shutdown");
     let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
 }
 
@@ -121,7 +128,10 @@ impl Brain for ScriptedBrain {
 
     fn complete<'a>(&'a self, request: &'a ChatRequest) -> BrainFuture<'a> {
         Box::pin(async move {
-            self.requests.lock().expect("requests").push(request.clone());
+            self.requests
+                .lock()
+                .expect("requests")
+                .push(request.clone());
             let text = if request.purpose == Purpose::Checklist {
                 r#"{"checklist": ["Enter the closet"]}"#.to_owned()
             } else {
@@ -151,14 +161,14 @@ async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held(
     let map = room.build(default_params()).expect("room");
     let log = Arc::new(Mutex::new(Log::default()));
     let robot = tokio::spawn(robot_stand_in(
-        s.server.addr,
+        s.link.addr,
         s.creds.cert_pem.clone(),
         hello("r1", &s.token),
         map,
         [2.5, 1.0, 0.0],
         log.clone(),
     ));
-    let hub = s.server.hub.clone();
+    let hub = s.link.hub.clone();
     wait_connected(&hub).await;
     let brain = Arc::new(ScriptedBrain {
         step_answer: r#"{"reasoning": "into the closet", "checklist": [],
@@ -175,14 +185,14 @@ async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held(
     manager
         .start(
             "r1",
-            EpisodeSpec {
+            &EpisodeSpec {
                 instruction: "Go into the closet.".into(),
                 oracle: None,
             },
         )
         .expect("started");
     let report = manager
-        .wait_finished("r1", Duration::from_secs(60))
+        .wait_finished("r1", Duration::from_mins(1))
         .await
         .expect("the episode ends");
     assert_eq!(report.status, EpisodeStatus::Failed, "{:?}", report.reason);
@@ -229,6 +239,6 @@ async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held(
             .any(|c| matches!(c, downlink::Body::GoTo(_))),
         "{commands:?}"
     );
-    s.server.shutdown().await.expect("shutdown");
+    s.link.shutdown().await.expect("shutdown");
     let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
 }

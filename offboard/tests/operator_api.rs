@@ -36,7 +36,9 @@ async fn http(
         body.len()
     );
     if let Some(t) = token {
-        req.push_str(&format!("Authorization: Bearer {t}\r\n"));
+        req += "Authorization: Bearer ";
+        req += t;
+        req += "\r\n";
     }
     if !body.is_empty() {
         req.push_str("Content-Type: application/json\r\n");
@@ -68,7 +70,10 @@ async fn http(
         })
         .unwrap_or_default();
     let mut body = out[split + 4..].to_vec();
-    if head.to_ascii_lowercase().contains("transfer-encoding: chunked") {
+    if head
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked")
+    {
         body = dechunk(&body);
     }
     (status, ctype, body)
@@ -98,14 +103,17 @@ async fn json_of(
     body: Option<&Value>,
 ) -> (u16, Value) {
     let (status, ctype, body) = http(addr, method, path, token, body).await;
-    assert!(ctype.starts_with("application/json"), "{method} {path}: {ctype}");
+    assert!(
+        ctype.starts_with("application/json"),
+        "{method} {path}: {ctype}"
+    );
     (status, serde_json::from_slice(&body).expect("JSON body"))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_operator_api_guards_reports_and_drives_an_episode() {
     let s = server().await;
-    let hub = s.server.hub.clone();
+    let hub = s.link.hub.clone();
     let manager = EpisodeManager::new(
         hub.clone(),
         Arc::new(SystemClock::new()),
@@ -132,25 +140,34 @@ async fn the_operator_api_guards_reports_and_drives_an_episode() {
     // No token, a wrong token: 401 with a JSON error that does not echo the token.
     let (st, v) = json_of(a, "GET", "/api/robots", None, None).await;
     assert_eq!(st, 401, "{v}");
-    assert!(v["error"].as_str().is_some_and(|e| e.contains("token")), "{v}");
+    assert!(
+        v["error"].as_str().is_some_and(|e| e.contains("token")),
+        "{v}"
+    );
     let (st, v) = json_of(a, "GET", "/api/robots", Some("wrong"), None).await;
     assert_eq!(st, 401, "{v}");
     assert!(!v.to_string().contains("wrong"), "{v}");
     let (st, v) = json_of(a, "GET", "/api/robots/r1/state", Some("x"), None).await;
-    assert_eq!(st, 401, "a wrong token is refused before the robot is looked up: {v}");
+    assert_eq!(
+        st, 401,
+        "a wrong token is refused before the robot is looked up: {v}"
+    );
     // No robots yet; an unknown robot is 404.
     let (st, v) = json_of(a, "GET", "/api/robots", Some(TOKEN), None).await;
     assert_eq!((st, v.clone()), (200, json!({"robots": []})), "{v}");
     let (st, v) = json_of(a, "GET", "/api/robots/nobody/state", Some(TOKEN), None).await;
     assert_eq!(st, 404, "{v}");
-    assert!(v["error"].as_str().is_some_and(|e| e.contains("nobody")), "{v}");
+    assert!(
+        v["error"].as_str().is_some_and(|e| e.contains("nobody")),
+        "{v}"
+    );
 
     // The robot stand-in connects and sends its map and pose.
     let map = Room::with_table().build(default_params()).expect("room");
     let blocks = map.block_count();
     let log = Arc::new(Mutex::new(Log::default()));
     let robot = tokio::spawn(robot_stand_in(
-        s.server.addr,
+        s.link.addr,
         s.creds.cert_pem.clone(),
         hello("r1", &s.token),
         map,
@@ -193,7 +210,10 @@ async fn the_operator_api_guards_reports_and_drives_an_episode() {
     )
     .await;
     assert_eq!(st, 400, "{v}");
-    assert!(v["error"].as_str().is_some_and(|e| e.contains("oracle")), "{v}");
+    assert!(
+        v["error"].as_str().is_some_and(|e| e.contains("oracle")),
+        "{v}"
+    );
     let (st, _) = json_of(
         a,
         "POST",
@@ -218,7 +238,7 @@ async fn the_operator_api_guards_reports_and_drives_an_episode() {
     assert_eq!(st, 200, "{v}");
     assert_eq!(v["status"], "starting");
     assert_eq!(v["brain"], "oracle (privileged)");
-    let done = tokio::time::timeout(Duration::from_secs(60), async {
+    let done = tokio::time::timeout(Duration::from_mins(1), async {
         loop {
             let (st, v) = json_of(a, "GET", "/api/robots/r1/episode", Some(TOKEN), None).await;
             assert_eq!(st, 200, "{v}");
@@ -234,8 +254,16 @@ async fn the_operator_api_guards_reports_and_drives_an_episode() {
     let steps = done["steps"].as_array().expect("steps");
     assert!(steps.len() >= 2, "{steps:?}");
     assert_eq!(steps[0]["outcome"], "reached");
-    assert!(steps[0]["exchanges"][0]["prompt"].as_str().is_some_and(|p| p.contains("Go along the wall")));
-    assert!(done["trajectory_m"].as_array().is_some_and(|t| t.len() >= 2));
+    assert!(
+        steps[0]["exchanges"][0]["prompt"]
+            .as_str()
+            .is_some_and(|p| p.contains("Go along the wall"))
+    );
+    assert!(
+        done["trajectory_m"]
+            .as_array()
+            .is_some_and(|t| t.len() >= 2)
+    );
     // Controls on an ended episode are refused.
     let (st, _) = json_of(a, "POST", "/api/robots/r1/episode/pause", Some(TOKEN), None).await;
     assert_eq!(st, 409);
@@ -256,13 +284,17 @@ async fn the_operator_api_guards_reports_and_drives_an_episode() {
     let (st, v) = json_of(a, "POST", "/api/robots/r1/estop", Some(TOKEN), None).await;
     assert_eq!(st, 200, "{v}");
     let estop_id = v["command_id"].as_u64().expect("id");
-    assert!(log.lock().expect("log").commands.iter().any(
-        |c| matches!(c, downlink::Body::Estop(e) if e.command_id == estop_id)
-    ));
+    assert!(
+        log.lock()
+            .expect("log")
+            .commands
+            .iter()
+            .any(|c| matches!(c, downlink::Body::Estop(e) if e.command_id == estop_id))
+    );
     let (st, _) = json_of(a, "POST", "/api/robots/r1/fly", Some(TOKEN), None).await;
     assert_eq!(st, 404);
 
     op.shutdown().await.expect("operator shutdown");
-    s.server.shutdown().await.expect("shutdown");
+    s.link.shutdown().await.expect("shutdown");
     let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
 }

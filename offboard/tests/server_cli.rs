@@ -63,13 +63,20 @@ fn config_errors_name_the_setting() {
     let e = parse(&format!("{MINIMAL}\n[step]\nretrys = 3\n")).unwrap_err();
     assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
     assert!(e.to_string().contains("retrys"), "{e}");
-    let e = parse(&MINIMAL.replace("[operator]\nlisten = \"127.0.0.1:0\"", "[operator]\nlisten = \"0.0.0.0:8640\"")).unwrap_err();
+    let e = parse(&MINIMAL.replace(
+        "[operator]\nlisten = \"127.0.0.1:0\"",
+        "[operator]\nlisten = \"0.0.0.0:8640\"",
+    ))
+    .unwrap_err();
     assert!(e.to_string().contains("operator.listen"), "{e}");
     let e = parse(&MINIMAL.replace("kind = \"oracle\"", "kind = \"openai\"")).unwrap_err();
     assert!(e.to_string().contains("brain.openai"), "{e}");
     let e = parse(&MINIMAL.replace("kind = \"oracle\"", "kind = \"gpt\"")).unwrap_err();
     assert!(e.to_string().contains("gpt"), "{e}");
-    let e = parse(&format!("{MINIMAL}\n[step]\ncounterfactual = \"text\"\nk = 0\n")).unwrap_err();
+    let e = parse(&format!(
+        "{MINIMAL}\n[step]\ncounterfactual = \"text\"\nk = 0\n"
+    ))
+    .unwrap_err();
     assert!(e.to_string().contains("step.k"), "{e}");
     let e = parse(&format!("{MINIMAL}\n[episode]\nmax_time_s = -1.0\n")).unwrap_err();
     assert!(e.to_string().contains("episode.max_time_s"), "{e}");
@@ -83,7 +90,10 @@ fn config_errors_name_the_setting() {
 }
 
 fn run(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(BIN).args(args).output().expect("run gta-offboard");
+    let out = Command::new(BIN)
+        .args(args)
+        .output()
+        .expect("run gta-offboard");
     (
         out.status.success(),
         String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -99,7 +109,8 @@ fn mode(p: &Path) -> u32 {
 
 fn get(addr: &str, path: &str, token: &str) -> (u16, String) {
     let mut s = std::net::TcpStream::connect(addr).expect("connect");
-    s.set_read_timeout(Some(Duration::from_secs(10))).expect("timeout");
+    s.set_read_timeout(Some(Duration::from_secs(10)))
+        .expect("timeout");
     write!(
         s,
         "GET {path} HTTP/1.1\r\nHost: {addr}\r\nAuthorization: Bearer {token}\r\nConnection: close\r\n\r\n"
@@ -120,15 +131,23 @@ fn init_robots_and_serve_as_a_process() {
     let dir = temp_dir("cli");
     let creds = dir.join("creds");
     let creds_s = creds.to_str().expect("utf-8 path");
-    let (ok, stdout, stderr) = run(&["init", "--dir", creds_s, "--robot", "sim1", "--robot", "sim2"]);
+    let (ok, stdout, stderr) = run(&[
+        "init", "--dir", creds_s, "--robot", "sim1", "--robot", "sim2",
+    ]);
     assert!(ok, "{stderr}");
     let identity = ServerCredentials::read_from(&creds).expect("identity written");
     assert!(stdout.contains(&identity.fingerprint), "{stdout}");
-    assert!(stdout.contains("token_env = \"GTA_ROBOT_TOKEN\""), "{stdout}");
+    assert!(
+        stdout.contains("token_env = \"GTA_ROBOT_TOKEN\""),
+        "{stdout}"
+    );
     for r in ["sim1", "sim2"] {
         let f = creds.join("robots").join(format!("{r}.token"));
         let token = std::fs::read_to_string(&f).expect("token file");
-        assert!(!stdout.contains(token.trim()) && !stderr.contains(token.trim()), "a token was printed");
+        assert!(
+            !stdout.contains(token.trim()) && !stderr.contains(token.trim()),
+            "a token was printed"
+        );
         #[cfg(unix)]
         assert_eq!(mode(&f), 0o600);
     }
@@ -138,14 +157,19 @@ fn init_robots_and_serve_as_a_process() {
     let (ok, _, _) = run(&["init", "--dir", creds_s, "--robot", "sim1"]);
     assert!(ok);
     assert_eq!(
-        ServerCredentials::read_from(&creds).expect("identity").fingerprint,
+        ServerCredentials::read_from(&creds)
+            .expect("identity")
+            .fingerprint,
         identity.fingerprint
     );
     let (ok, list, _) = run(&["robots", "list", "--dir", creds_s]);
     assert!(ok);
     assert_eq!(list, "sim1\nsim2\n");
     assert!(run(&["robots", "remove", "--dir", creds_s, "sim2"]).0);
-    assert!(!run(&["robots", "remove", "--dir", creds_s, "sim2"]).0, "already gone");
+    assert!(
+        !run(&["robots", "remove", "--dir", creds_s, "sim2"]).0,
+        "already gone"
+    );
     assert!(run(&["robots", "add", "--dir", creds_s, "sim3"]).0);
     assert!(!run(&["robots", "add", "--dir", creds_s, "bad/id"]).0);
     let (_, list, _) = run(&["robots", "list", "--dir", creds_s]);
@@ -156,7 +180,10 @@ fn init_robots_and_serve_as_a_process() {
         .expect("sim.toml")
         .replace("127.0.0.1:50051", "127.0.0.1:0")
         .replace("127.0.0.1:8640", "127.0.0.1:0")
-        .replace("credentials_dir = \"credentials\"", &format!("credentials_dir = {creds_s:?}"))
+        .replace(
+            "credentials_dir = \"credentials\"",
+            &format!("credentials_dir = {creds_s:?}"),
+        )
         .replace("GTA_OPERATOR_TOKEN", "GTA_TEST_OPERATOR_TOKEN_CLI");
     let config = dir.join("serve.toml");
     std::fs::write(&config, text).expect("write config");
@@ -176,8 +203,14 @@ fn init_robots_and_serve_as_a_process() {
     BufReader::new(child.stdout.take().expect("stdout"))
         .read_line(&mut line)
         .expect("the listening line");
-    assert!(line.starts_with("gta-offboard listening link=127.0.0.1:"), "{line:?}");
-    assert!(line.contains(&format!("fingerprint={}", identity.fingerprint)), "{line}");
+    assert!(
+        line.starts_with("gta-offboard listening link=127.0.0.1:"),
+        "{line:?}"
+    );
+    assert!(
+        line.contains(&format!("fingerprint={}", identity.fingerprint)),
+        "{line}"
+    );
     let op = line
         .split_whitespace()
         .find_map(|w| w.strip_prefix("operator="))
@@ -189,7 +222,10 @@ fn init_robots_and_serve_as_a_process() {
     assert_eq!(get(&op, "/api/robots", "nope").0, 401);
 
     let pid = child.id().to_string();
-    let killed = Command::new("kill").args(["-TERM", &pid]).status().expect("kill");
+    let killed = Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .expect("kill");
     assert!(killed.success());
     let mut status = None;
     for _ in 0..100 {
@@ -204,7 +240,11 @@ fn init_robots_and_serve_as_a_process() {
         panic!("gta-offboard serve did not stop within 5 s of SIGTERM");
     };
     let mut err = String::new();
-    let _ = child.stderr.take().expect("stderr").read_to_string(&mut err);
+    let _ = child
+        .stderr
+        .take()
+        .expect("stderr")
+        .read_to_string(&mut err);
     assert!(status.success(), "{status:?}: {err}");
     assert!(err.contains("oracle (privileged)"), "{err}");
     assert!(err.contains("shutting down"), "{err}");

@@ -18,9 +18,9 @@ use std::time::Duration;
 use crate::render::bev::BevTransform;
 
 pub mod openai;
+pub mod oracle;
 pub mod record;
 pub mod replay;
-pub mod oracle;
 
 /// Who says a message.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

@@ -34,10 +34,7 @@ impl OracleBrain {
         stop_radius_m: f64,
     ) -> Self {
         let mut path = reference_path.to_vec();
-        if path
-            .last()
-            .is_none_or(|p| dist2(*p, goal) > 1e-6)
-        {
+        if path.last().is_none_or(|p| dist2(*p, goal) > 1e-6) {
             path.push(goal);
         }
         Self {
@@ -103,13 +100,16 @@ impl OracleBrain {
 
     fn answer(&self, request: &ChatRequest) -> Result<String, BrainError> {
         if request.purpose == Purpose::Checklist {
-            return Ok(json!({"checklist": ["Follow the instruction to its goal and stop there"]})
-                .to_string());
+            return Ok(
+                json!({"checklist": ["Follow the instruction to its goal and stop there"]})
+                    .to_string(),
+            );
         }
         let ctx = request.context.ok_or_else(|| {
             BrainError::Unavailable("the oracle needs the step's context (position, BEV)".into())
         })?;
-        let checklist = json!([{"done": false, "item": "Follow the instruction to its goal and stop there"}]);
+        let checklist =
+            json!([{"done": false, "item": "Follow the instruction to its goal and stop there"}]);
         let Some([x, y]) = self.target(ctx.position) else {
             let done = json!([{"done": true, "item": "Follow the instruction to its goal and stop there"}]);
             // The same shape ends a proposal and a step.
@@ -178,7 +178,9 @@ impl Brain for OracleBrain {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::answer::{Action, ViewRef, parse_checklist_answer, parse_proposal, parse_step_answer};
+    use crate::answer::{
+        Action, ViewRef, parse_checklist_answer, parse_proposal, parse_step_answer,
+    };
     use crate::brain::{Message, Role, StepContext};
     use crate::render::bev::BevTransform;
 
@@ -208,31 +210,56 @@ mod tests {
 
     #[test]
     fn aims_ahead_along_the_path_and_stops_at_the_goal() {
-        let o = OracleBrain::new(&[[1.0, 1.0, 0.0], [6.0, 1.0, 0.0]], [6.0, 5.0, 0.0], 2.0, 1.0);
+        let o = OracleBrain::new(
+            &[[1.0, 1.0, 0.0], [6.0, 1.0, 0.0]],
+            [6.0, 5.0, 0.0],
+            2.0,
+            1.0,
+        );
         let t = o.target([1.0, 1.2, 0.0]).unwrap();
-        assert!((t[0] - 2.8).abs() < 1e-6 && (t[1] - 1.0).abs() < 1e-6, "{t:?}");
+        assert!(
+            (t[0] - 2.8).abs() < 1e-6 && (t[1] - 1.0).abs() < 1e-6,
+            "{t:?}"
+        );
         // Around the corner.
         let t = o.target([5.5, 1.0, 0.0]).unwrap();
-        assert!((t[0] - 6.0).abs() < 1e-6 && (t[1] - 2.5).abs() < 1e-6, "{t:?}");
+        assert!(
+            (t[0] - 6.0).abs() < 1e-6 && (t[1] - 2.5).abs() < 1e-6,
+            "{t:?}"
+        );
         assert_eq!(o.target([6.0, 4.2, 0.0]), None);
         // Far off the path: straight towards it, no further than the lookahead.
         let t = o.target([1.0, 8.0, 0.0]).unwrap();
-        assert!(dist2([1.0, 8.0, 0.0], [t[0], t[1], 0.0]) <= 2.0 + 1e-9, "{t:?}");
+        assert!(
+            dist2([1.0, 8.0, 0.0], [t[0], t[1], 0.0]) <= 2.0 + 1e-9,
+            "{t:?}"
+        );
         assert!(t[1] < 8.0);
     }
 
     #[tokio::test]
     async fn answers_parse_with_the_same_parsers() {
         let o = OracleBrain::new(&[[1.0, 1.0, 0.0]], [6.0, 1.0, 0.0], 2.0, 1.0);
-        let r = o.complete(&request(Purpose::Step, [1.0, 1.0, 0.0])).await.unwrap();
+        let r = o
+            .complete(&request(Purpose::Step, [1.0, 1.0, 0.0]))
+            .await
+            .unwrap();
         let a = parse_step_answer(&r.text).unwrap();
-        let Action::Move(m) = a.action else { panic!("a move") };
+        let Action::Move(m) = a.action else {
+            panic!("a move")
+        };
         assert_eq!(m.view, ViewRef::Bev);
         let [x, y] = bev().uv_to_world(m.u, m.v);
         assert!((x - 3.0).abs() < 0.02 && (y - 1.0).abs() < 0.02, "{x} {y}");
-        let r = o.complete(&request(Purpose::Step, [5.5, 1.0, 0.0])).await.unwrap();
+        let r = o
+            .complete(&request(Purpose::Step, [5.5, 1.0, 0.0]))
+            .await
+            .unwrap();
         assert_eq!(parse_step_answer(&r.text).unwrap().action, Action::Stop);
-        let r = o.complete(&request(Purpose::Propose, [1.0, 1.0, 0.0])).await.unwrap();
+        let r = o
+            .complete(&request(Purpose::Propose, [1.0, 1.0, 0.0]))
+            .await
+            .unwrap();
         assert_eq!(parse_proposal(&r.text, 3).unwrap().candidates.len(), 1);
         let mut c = request(Purpose::Checklist, [0.0; 3]);
         c.context = None;
@@ -240,6 +267,9 @@ mod tests {
         assert_eq!(parse_checklist_answer(&r.text).unwrap().len(), 1);
         let mut s = request(Purpose::Step, [0.0; 3]);
         s.context = None;
-        assert!(matches!(o.complete(&s).await, Err(BrainError::Unavailable(_))));
+        assert!(matches!(
+            o.complete(&s).await,
+            Err(BrainError::Unavailable(_))
+        ));
     }
 }

@@ -199,7 +199,7 @@ pub async fn robot_stand_in(
 }
 
 pub struct Server {
-    pub server: link::RunningServer,
+    pub link: link::RunningServer,
     pub creds: ServerCredentials,
     pub token: String,
 }
@@ -216,7 +216,7 @@ pub async fn server() -> Server {
     .await
     .expect("serve");
     Server {
-        server,
+        link: server,
         creds,
         token,
     }
@@ -231,4 +231,3 @@ pub async fn wait_connected(hub: &link::Hub) {
     .await
     .expect("the robot stand-in connected");
 }
-
