@@ -106,6 +106,35 @@ impl NavGrid {
         Self { profile, grid }
     }
 
+    /// The grid of `vehicle` on one storey of a scene: the floor of the rooms of `level`, whose
+    /// floor is at `floor_z_m`, with the geoms in the vehicle's band above that floor as
+    /// obstacles and `holes` (openings in that floor, a stairwell) blocked.
+    pub fn for_level(
+        scene: &Scene,
+        vehicle: Vehicle,
+        level: u32,
+        floor_z_m: f64,
+        holes: &[Rect],
+    ) -> Self {
+        let profile = vehicle.profile();
+        let mut grid = Grid::new(scene.bounds.expanded(CELL_M), CELL_M, false);
+        for room in scene.rooms.iter().filter(|r| r.level == level) {
+            grid.set_free_inside(&room.rect);
+        }
+        let inflation = profile.inflation_m();
+        let band = [floor_z_m + profile.band_m[0], floor_z_m + profile.band_m[1]];
+        for geom in scene.solid_geoms() {
+            let [z0, z1] = geom.z_range();
+            if z1 > band[0] && z0 < band[1] {
+                grid.block(&geom.footprint(), inflation);
+            }
+        }
+        for hole in holes {
+            grid.block(&crate::world::Footprint::Rect(*hole), inflation);
+        }
+        Self { profile, grid }
+    }
+
     /// The occupancy grid.
     pub fn grid(&self) -> &Grid {
         &self.grid

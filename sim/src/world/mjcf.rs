@@ -104,12 +104,14 @@ pub fn write_mjcf(scene: &Scene) -> String {
     );
     for room in &scene.rooms {
         let c = room.rect.centre();
+        // The floor of the room's storey (0 on the ground floor, see `storey`).
+        let floor_z = f64::from(room.level) * (scene.wall_height_m + super::storey::SLAB_M);
         let _ = writeln!(
             out,
             "    <light name=\"light:{}\" pos=\"{} {}\" dir=\"0 0 -1\" directional=\"false\" castshadow=\"false\" diffuse=\"0.3 0.3 0.3\" specular=\"0 0 0\"/>",
             room.id,
             nums(&c),
-            num(scene.wall_height_m - 0.05),
+            num(floor_z + scene.wall_height_m - 0.05),
         );
         let i = room.interior;
         let finish = Geom {
@@ -117,7 +119,7 @@ pub fn write_mjcf(scene: &Scene) -> String {
             shape: Shape::Box {
                 half_size: [i.size_x() / 2.0, i.size_y() / 2.0, 0.001],
             },
-            centre: [i.centre()[0], i.centre()[1], 0.001],
+            centre: [i.centre()[0], i.centre()[1], floor_z + 0.001],
             colour: room.floor_colour.clone(),
             collides: false,
         };

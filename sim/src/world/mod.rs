@@ -8,6 +8,7 @@
 pub mod colour;
 pub mod house;
 pub mod mjcf;
+pub mod storey;
 
 use serde::{Deserialize, Serialize};
 

@@ -1,0 +1,120 @@
+//! The optional second storey: same seed → same two-storey house; `MuJoCo` loads it; the stair's
+//! steps stop the rover and the drone reaches the upper floor through the stairwell, by the
+//! ground truth; the rest of the seed's single-storey house is kept.
+
+#![allow(
+    clippy::unwrap_used,
+    reason = "test helpers: a failure there is the test failing"
+)]
+
+use gta_sim::physics::Physics;
+use gta_sim::truth::Vehicle;
+use gta_sim::world::storey::{StoreyTruth, generate_two_storey_house, parse_scene_id};
+use gta_sim::world::{generate_house, mjcf};
+
+#[test]
+fn most_seeds_get_a_stair_and_the_same_seed_the_same_house() {
+    let built: Vec<u64> = (1..=20)
+        .filter(|&s| generate_two_storey_house(s).is_some())
+        .collect();
+    println!("two-storey houses for seeds {built:?}");
+    assert!(
+        built.len() >= 12,
+        "only seeds {built:?} have room for a stair"
+    );
+    let seed = built[0];
+    let a = generate_two_storey_house(seed).unwrap();
+    assert_eq!(Some(&a), generate_two_storey_house(seed).as_ref());
+    assert_eq!(
+        mjcf::write_mjcf(&a.scene),
+        mjcf::write_mjcf(&a.scene.clone())
+    );
+    assert_eq!(parse_scene_id(&a.scene.scene_id), Some(seed));
+    // The single-storey house of the seed is what it was: the upper floor only adds.
+    let ground = generate_house(seed);
+    assert_eq!(a.scene.rooms[..ground.rooms.len()], ground.rooms[..]);
+    assert_eq!(a.scene.walls[..ground.walls.len()], ground.walls[..]);
+    // Furniture where the stair goes is left out; the rest stays.
+    let kept = a.scene.objects.len() - 2;
+    assert!(
+        kept + 3 >= ground.objects.len(),
+        "{kept} of {}",
+        ground.objects.len()
+    );
+    assert!(
+        a.scene.objects[..kept]
+            .iter()
+            .all(|o| ground.objects.contains(o))
+    );
+    assert_eq!(a.scene.rooms.len(), 2 * ground.rooms.len());
+    assert!(
+        a.scene
+            .rooms
+            .iter()
+            .skip(ground.rooms.len())
+            .all(|r| r.level == 1)
+    );
+}
+
+#[test]
+fn the_rover_stays_downstairs_and_the_drone_flies_up_the_stairwell() {
+    let seed = (1..=20)
+        .find(|&s| generate_two_storey_house(s).is_some())
+        .unwrap();
+    let house = generate_two_storey_house(seed).unwrap();
+    let xml = mjcf::write_mjcf(&house.scene);
+    let physics = Physics::from_mjcf(&xml).unwrap();
+    assert!(xml.contains("name=\"obj:stairs:0:step_11\""));
+    assert!(physics.geom_count() > mjcf::geom_count(&generate_house(seed)));
+
+    let truth = StoreyTruth::new(&house);
+    let stair = truth.stair();
+    let h = stair.storey_height_m;
+    assert!((stair.rise_m * stair.steps as f64 - h).abs() < 1e-9);
+    let mid = stair.footprint.centre();
+    for v in Vehicle::ALL {
+        // The steps are an obstacle on the ground floor, the opening a hole upstairs.
+        assert!(!truth.is_navigable(v, [mid[0], mid[1], 0.0]), "{v:?}");
+        assert!(!truth.is_navigable(v, [mid[0], mid[1], h]), "{v:?}");
+        assert!(
+            truth.is_navigable(v, [stair.entry[0], stair.entry[1], 0.0]),
+            "{v:?}"
+        );
+        assert!(
+            truth.is_navigable(v, [stair.exit[0], stair.exit[1], h]),
+            "{v:?}"
+        );
+    }
+    // Every upper room: the drone gets there from the ground floor, the rover does not.
+    let start = truth
+        .grid(Vehicle::Drone, 0)
+        .navigable_point_in(&house.scene.rooms[1].interior)
+        .unwrap();
+    let start = [start[0], start[1], 0.0];
+    for room in house.scene.rooms.iter().filter(|r| r.level == 1) {
+        let goal = truth
+            .grid(Vehicle::Drone, 1)
+            .navigable_point_in(&room.interior)
+            .unwrap();
+        let goal = [goal[0], goal[1], h];
+        let d = truth
+            .geodesic_distance(Vehicle::Drone, start, goal)
+            .unwrap_or_else(|| panic!("drone cannot reach {}", room.id));
+        let straight = ((goal[0] - start[0]).hypot(goal[1] - start[1])).hypot(h);
+        assert!(
+            d >= straight - 1e-9 && d >= stair.climb_m(),
+            "{d} {straight}"
+        );
+        assert_eq!(
+            truth.geodesic_distance(Vehicle::Drone, goal, start),
+            Some(d)
+        );
+        assert_eq!(truth.geodesic_distance(Vehicle::Rover, start, goal), None);
+    }
+    // Same floor: the floor's own geodesic.
+    let upstairs = [stair.exit[0], stair.exit[1], h];
+    assert_eq!(
+        truth.geodesic_distance(Vehicle::Rover, upstairs, upstairs),
+        Some(0.0)
+    );
+}
