@@ -166,6 +166,10 @@ pub struct BrainSection {
     pub openai: Option<toml::Value>,
     /// `[brain.replay]`.
     pub replay: Option<ReplaySection>,
+    /// Record every model request and answer to this MCAP file (`openai` only; relative: to
+    /// this file; replaced at start).
+    #[serde(default)]
+    pub record: Option<PathBuf>,
 }
 
 /// `[brain.oracle]`.
@@ -289,6 +293,11 @@ impl Config {
             && r.file.is_relative()
         {
             r.file = base_dir.join(&r.file);
+        }
+        if let Some(r) = &mut c.brain.record
+            && r.is_relative()
+        {
+            *r = base_dir.join(&*r);
         }
         c.validate()?;
         Ok(c)

@@ -17,6 +17,9 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
+use gta_offboard::brain::openai::{OpenAiClient, OpenAiConfig};
+use gta_offboard::brain::record::RecordingBrain;
+use gta_offboard::brain::replay::ReplayBrain;
 use gta_offboard::config::{self, BrainKind, Config};
 use gta_offboard::episode::{BrainSource, EpisodeManager, EpisodeSettings};
 use gta_offboard::link::{self, Event, ServerConfig, ServerCredentials, SystemClock};
@@ -188,14 +191,44 @@ async fn serve(path: &Path) -> Result<()> {
         );
     }
     let op_token = config.operator.token()?;
+    let clock = Arc::new(SystemClock::new());
+    let mut recording: Option<Arc<RecordingBrain<OpenAiClient>>> = None;
     let brain = match config.brain.kind {
         BrainKind::Oracle => BrainSource::Oracle(config.brain.oracle),
-        BrainKind::Openai | BrainKind::Replay => bail!(
-            "brain.kind = {:?} is not available in this build yet; use \"oracle\"",
-            config.brain.kind
-        ),
+        BrainKind::Openai => {
+            let table = config
+                .brain
+                .openai
+                .clone()
+                .context("kind = \"openai\" needs [brain.openai]")?;
+            let mut openai: OpenAiConfig = table
+                .try_into()
+                .map_err(|e| anyhow::anyhow!("[brain.openai]: {e}"))?;
+            openai.apply_env_overrides(&|name| std::env::var(name).ok());
+            let client = OpenAiClient::new(openai, clock.clone())?;
+            if let Some(path) = &config.brain.record {
+                let r = Arc::new(
+                    RecordingBrain::create(client, path, clock.clone())
+                        .with_context(|| format!("brain.record = {}", path.display()))?,
+                );
+                recording = Some(r.clone());
+                BrainSource::Shared(r)
+            } else {
+                BrainSource::Shared(Arc::new(client))
+            }
+        }
+        BrainKind::Replay => {
+            let file = &config
+                .brain
+                .replay
+                .as_ref()
+                .context("kind = \"replay\" needs [brain.replay]")?
+                .file;
+            let replay = ReplayBrain::open(file)
+                .with_context(|| format!("brain.replay.file = {}", file.display()))?;
+            BrainSource::Shared(Arc::new(replay))
+        }
     };
-    let clock = Arc::new(SystemClock::new());
     let mut server_config = ServerConfig::new(tokens);
     server_config.uplink_budget_bytes_per_s = config.link.uplink_budget_bytes_per_s;
     server_config.clock = clock.clone();
@@ -253,6 +286,9 @@ async fn serve(path: &Path) -> Result<()> {
     eprintln!("gta-offboard: shutting down");
     op.shutdown().await.context("operator API")?;
     server.shutdown().await.context("link server")?;
+    if let Some(r) = recording {
+        r.finish().context("finishing the model recording")?;
+    }
     Ok(())
 }
 

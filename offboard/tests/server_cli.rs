@@ -192,6 +192,39 @@ fn init_robots_and_serve_as_a_process() {
     assert!(!ok);
     assert!(stderr.contains("GTA_TEST_OPERATOR_TOKEN_CLI"), "{stderr}");
 
+    // The openai brain needs its key from the environment; replay needs its file.
+    let openai = std::fs::read_to_string(&config)
+        .expect("config")
+        .replace(
+            "kind = \"oracle\"",
+            "kind = \"openai\"\n[brain.openai]\npreset = \"openai\"\nmodel = \"gpt-4o\"\napi_key_env = \"GTA_TEST_KEY_THAT_IS_NOT_SET_CLI\"",
+        );
+    let openai_config = dir.join("openai.toml");
+    std::fs::write(&openai_config, openai).expect("write config");
+    let out = Command::new(BIN)
+        .args(["serve", "--config", openai_config.to_str().expect("path")])
+        .env("GTA_TEST_OPERATOR_TOKEN_CLI", "t")
+        .env_remove("GTA_MLLM_MODEL")
+        .output()
+        .expect("serve openai");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("GTA_TEST_KEY_THAT_IS_NOT_SET_CLI"), "{err}");
+    let replay = std::fs::read_to_string(&config).expect("config").replace(
+        "kind = \"oracle\"",
+        "kind = \"replay\"\n[brain.replay]\nfile = \"missing.mcap\"",
+    );
+    let replay_config = dir.join("replay.toml");
+    std::fs::write(&replay_config, replay).expect("write config");
+    let out = Command::new(BIN)
+        .args(["serve", "--config", replay_config.to_str().expect("path")])
+        .env("GTA_TEST_OPERATOR_TOKEN_CLI", "t")
+        .output()
+        .expect("serve replay");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("missing.mcap"), "{err}");
+
     let mut child = Command::new(BIN)
         .args(["serve", "--config", config.to_str().expect("path")])
         .env("GTA_TEST_OPERATOR_TOKEN_CLI", "cli-operator-token")
