@@ -365,6 +365,11 @@ impl Recorder {
         }
     }
 
+    /// Bytes waiting for the writer (a converter that must not drop waits for this to fall).
+    pub fn queued_bytes(&self) -> usize {
+        self.shared.queued_bytes.load(Ordering::Relaxed)
+    }
+
     /// Why recording stopped (disk full, quota), if it did: alert-worthy, not fatal.
     pub fn error(&self) -> Option<String> {
         self.shared.error()
