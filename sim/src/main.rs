@@ -120,8 +120,9 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
-    /// The scene: a seed (3, gta:seed:3), "empty" (a bare floor) or an MJCF file (.xml).
-    /// Required unless --episode gives it.
+    /// The scene: a seed (3, gta:seed:3), a seed's house with a second storey (3:2f,
+    /// gta:seed:3:2f; the drone only), "empty" (a bare floor) or an MJCF file (.xml). Required
+    /// unless --episode gives it.
     #[arg(long, required_unless_present = "episode")]
     scene: Option<String>,
     /// Start the vehicle here instead of the scene's start pose: world X,Y on the floor and a

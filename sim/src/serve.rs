@@ -48,7 +48,9 @@ use crate::world::{self, generate_house, mjcf};
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// The scene name is not one this simulator knows.
-    #[error("unknown scene {0:?}: use a seed (3, gta:seed:3), \"empty\" or an MJCF file.xml")]
+    #[error(
+        "unknown scene {0:?}: use a seed (3, gta:seed:3), a two-storey house (3:2f, gta:seed:3:2f), \"empty\" or an MJCF file.xml"
+    )]
     UnknownScene(String),
     /// The scene file could not be read.
     #[error("reading the scene file {0}: {1}")]
@@ -77,6 +79,10 @@ pub enum SceneSpec {
     Empty,
     /// The procedural house of a seed; the drone starts in the first room (the hallway).
     Seed(u64),
+    /// The seed's house with a second storey (`gta:seed:N:2f`, see [`world::storey`]); the
+    /// drone starts on the ground floor in the first room. `None` from the generator (no room
+    /// for a stair) is [`Error::NoStart`].
+    TwoStorey(u64),
     /// An MJCF file (any `MuJoCo` world with a `<worldbody>`); the drone starts at the origin.
     File(std::path::PathBuf),
 }
@@ -95,6 +101,12 @@ impl std::str::FromStr for SceneSpec {
             return Ok(Self::File(s.into()));
         }
         let digits = s.strip_prefix(world::SEED_SCENE_PREFIX).unwrap_or(s);
+        if let Some(seed) = digits.strip_suffix(":2f") {
+            return seed
+                .parse()
+                .map(Self::TwoStorey)
+                .map_err(|_| Error::UnknownScene(s.to_owned()));
+        }
         digits
             .parse()
             .map(Self::Seed)
@@ -108,6 +120,7 @@ impl SceneSpec {
         match self {
             Self::Empty => "empty".into(),
             Self::Seed(n) => format!("{}{n}", world::SEED_SCENE_PREFIX),
+            Self::TwoStorey(n) => world::storey::scene_id(*n),
             Self::File(path) => format!("file:{}", path.display()),
         }
     }
@@ -129,6 +142,23 @@ impl SceneSpec {
                     .ok_or_else(|| Error::NoStart(scene.scene_id.clone()))?;
                 Ok((
                     mjcf::write_mjcf(&scene),
+                    StartPose::on_ground(start[0], start[1], 0.0, 0.0),
+                ))
+            }
+            Self::TwoStorey(seed) => {
+                let house = world::storey::generate_two_storey_house(*seed)
+                    .ok_or_else(|| Error::NoStart(world::storey::scene_id(*seed)))?;
+                let truth = world::storey::StoreyTruth::new(&house);
+                let grid = truth.grid(Vehicle::Drone, 0);
+                let start = house
+                    .scene
+                    .rooms
+                    .iter()
+                    .filter(|r| r.level == 0)
+                    .find_map(|room| grid.navigable_point_in(&room.interior))
+                    .ok_or_else(|| Error::NoStart(house.scene.scene_id.clone()))?;
+                Ok((
+                    mjcf::write_mjcf(&house.scene),
                     StartPose::on_ground(start[0], start[1], 0.0, 0.0),
                 ))
             }
@@ -997,6 +1027,12 @@ mod tests {
             SceneSpec::Seed(12)
         );
         assert!("kitchen.obj".parse::<SceneSpec>().is_err());
+        assert_eq!(
+            "gta:seed:4:2f".parse::<SceneSpec>().unwrap(),
+            SceneSpec::TwoStorey(4)
+        );
+        assert_eq!(SceneSpec::TwoStorey(4).id(), "gta:seed:4:2f");
+        assert!("4:3f".parse::<SceneSpec>().is_err());
         assert_eq!(
             "scan.xml".parse::<SceneSpec>().unwrap(),
             SceneSpec::File("scan.xml".into())

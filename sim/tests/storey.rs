@@ -118,3 +118,115 @@ fn the_rover_stays_downstairs_and_the_drone_flies_up_the_stairwell() {
         Some(0.0)
     );
 }
+
+/// The first seed with a two-storey house.
+fn first_seed() -> u64 {
+    (1..=20)
+        .find(|&s| generate_two_storey_house(s).is_some())
+        .unwrap()
+}
+
+#[test]
+fn in_mujoco_the_drone_flies_up_the_stairwell_and_lands_upstairs() {
+    use gta_sim::serve::{DroneSim, SceneSpec};
+    use gta_sim::vehicle::drone::{STANDING_HEIGHT_M, StartPose};
+    use gta_sim::vehicle::fc::{Autopilot, Mode, Setpoint};
+
+    let seed = first_seed();
+    let house = generate_two_storey_house(seed).unwrap();
+    let stair = house.stair.clone();
+    let h = stair.storey_height_m;
+    let yaw = stair.direction[1].atan2(stair.direction[0]);
+    let mut sim = DroneSim::with_start(
+        &SceneSpec::TwoStorey(seed),
+        Autopilot::ArduPilot,
+        Some(StartPose::on_ground(
+            stair.entry[0],
+            stair.entry[1],
+            0.0,
+            yaw,
+        )),
+    )
+    .unwrap();
+    let run = |sim: &mut DroneSim, seconds: f64, target: Option<[f64; 3]>| {
+        for _ in 0..(seconds / 0.002).round() as u64 {
+            if let Some(p) = target {
+                let (fc, s) = sim.fc_and_state();
+                fc.position_target(
+                    Setpoint {
+                        position: p.map(Some),
+                        yaw_rad: Some(yaw),
+                        ..Setpoint::default()
+                    },
+                    &s,
+                );
+            }
+            sim.step();
+        }
+    };
+    run(&mut sim, 1.0, None);
+    let (fc, s) = sim.fc_and_state();
+    fc.set_mode(Mode::Guided, &s).unwrap();
+    fc.arm().unwrap();
+    fc.takeoff(Some(1.2), &s).unwrap();
+    run(&mut sim, 5.0, None);
+    // Up the diagonal over the steps, in 40 waypoints, to 1.2 m over the upper floor.
+    for k in 1..=40 {
+        let f = f64::from(k) / 40.0;
+        let p = [
+            stair.entry[0] + f * (stair.exit[0] - stair.entry[0]),
+            stair.entry[1] + f * (stair.exit[1] - stair.entry[1]),
+            1.2 + f * h,
+        ];
+        run(&mut sim, 0.4, Some(p));
+    }
+    run(&mut sim, 4.0, Some([stair.exit[0], stair.exit[1], h + 1.2]));
+    let s = sim.state();
+    assert!(
+        (s.position.x - stair.exit[0]).hypot(s.position.y - stair.exit[1]) < 0.2
+            && (s.position.z - h - 1.2).abs() < 0.15,
+        "{s:?} vs {stair:?}"
+    );
+    let (fc, s) = sim.fc_and_state();
+    fc.land(&s).unwrap();
+    run(&mut sim, 10.0, None);
+    let s = sim.state();
+    assert!(!sim.fc().armed(), "still armed at {s:?}");
+    assert!(
+        (s.position.z - h - STANDING_HEIGHT_M).abs() < 0.05,
+        "standing upstairs: {s:?}"
+    );
+    assert_eq!(sim.fc().collisions(), 0);
+}
+
+#[test]
+fn in_mujoco_the_rover_cannot_climb_the_first_step() {
+    use gta_sim::vehicle::rover::{RoverSim, Twist, start_on_ground};
+
+    let house = generate_two_storey_house(first_seed()).unwrap();
+    let stair = house.stair.clone();
+    let yaw = stair.direction[1].atan2(stair.direction[0]);
+    let mut sim = RoverSim::from_mjcf(
+        &mjcf::write_mjcf(&house.scene),
+        start_on_ground(stair.entry[0], stair.entry[1], 0.0, yaw),
+    )
+    .unwrap();
+    sim.command(Twist {
+        linear_mps: 0.3,
+        angular_radps: 0.0,
+    });
+    // 8 s at 0.3 m/s would carry it 2.4 m, most of the way up.
+    for _ in 0..4000 {
+        sim.step();
+    }
+    let s = sim.state();
+    let [dx, dy] = stair.direction;
+    let along = |p: [f64; 2]| p[0] * dx + p[1] * dy;
+    let first_step = along(stair.entry) + 0.3;
+    assert!(
+        along([s.position.x, s.position.y]) < first_step + 0.05,
+        "the rover got onto the stair: {s:?}"
+    );
+    assert!(s.position.z < 0.2, "{s:?}");
+    assert!(sim.collisions() > 0);
+}
