@@ -17,8 +17,8 @@ use std::time::Duration;
 use gta_proto::clock::{Clock, SystemClock};
 use gta_proto::wire::Timestamp;
 use serde_json::{Value, json};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::{TcpListener, TcpStream};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::net::TcpListener;
 use tokio::task::JoinHandle;
 
 /// The largest request accepted (a step's PNGs are a few hundred kB).
@@ -111,6 +111,7 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 /// The running server; dropping it stops it.
 pub struct OpenAiServer {
     addr: SocketAddr,
+    tls: bool,
     state: Arc<State>,
     task: JoinHandle<()>,
 }
@@ -124,9 +125,45 @@ impl std::fmt::Debug for OpenAiServer {
 }
 
 impl OpenAiServer {
-    /// Starts a server on `127.0.0.1:0`; with `token`, a request without
+    /// Starts a plain-HTTP server on `127.0.0.1:0`; with `token`, a request without
     /// `Authorization: Bearer {token}` gets 401.
     pub async fn start(token: Option<&str>) -> io::Result<Self> {
+        Self::start_inner(token, None).await
+    }
+
+    /// Like [`Self::start`] but over TLS (rustls with ring) with a fresh self-signed
+    /// certificate for `127.0.0.1` and `localhost`; returns the certificate's PEM, for the
+    /// client's `ca_file`.
+    pub async fn start_tls(token: Option<&str>) -> io::Result<(Self, String)> {
+        use rustls::pki_types::pem::PemObject as _;
+        use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+        let creds = gta_offboard::link::ServerCredentials::generate_localhost()
+            .map_err(io::Error::other)?;
+        let cert =
+            CertificateDer::from_pem_slice(creds.cert_pem.as_bytes()).map_err(io::Error::other)?;
+        let key =
+            PrivateKeyDer::from_pem_slice(creds.key_pem.as_bytes()).map_err(io::Error::other)?;
+        #[allow(
+            deprecated,
+            reason = "ring is the provider of gta (never aws-lc-rs); a loopback test server"
+        )]
+        let provider = Arc::new(rustls::crypto::ring::default_provider());
+        let mut config = rustls::ServerConfig::builder_with_provider(provider)
+            .with_safe_default_protocol_versions()
+            .map_err(io::Error::other)?
+            .with_no_client_auth()
+            .with_single_cert(vec![cert], key)
+            .map_err(io::Error::other)?;
+        config.alpn_protocols = vec![b"http/1.1".to_vec()];
+        let acceptor = tokio_rustls::TlsAcceptor::from(Arc::new(config));
+        let server = Self::start_inner(token, Some(acceptor)).await?;
+        Ok((server, creds.cert_pem))
+    }
+
+    async fn start_inner(
+        token: Option<&str>,
+        tls: Option<tokio_rustls::TlsAcceptor>,
+    ) -> io::Result<Self> {
         let listener = TcpListener::bind("127.0.0.1:0").await?;
         let addr = listener.local_addr()?;
         let state = Arc::new(State {
@@ -140,16 +177,33 @@ impl OpenAiServer {
             served: AtomicUsize::new(0),
         });
         let st = Arc::clone(&state);
+        let is_tls = tls.is_some();
         let task = tokio::spawn(async move {
             while let Ok((stream, _)) = listener.accept().await {
                 let st = Arc::clone(&st);
+                let tls = tls.clone();
                 tokio::spawn(async move {
-                    // A client hanging up mid-request is normal here (timeouts).
-                    let _ = serve_connection(stream, &st).await;
+                    // A client hanging up mid-request, or refusing the certificate, is normal
+                    // here.
+                    match tls {
+                        None => {
+                            let _ = serve_connection(stream, &st).await;
+                        }
+                        Some(acceptor) => {
+                            if let Ok(s) = acceptor.accept(stream).await {
+                                let _ = serve_connection(s, &st).await;
+                            }
+                        }
+                    }
                 });
             }
         });
-        Ok(Self { addr, state, task })
+        Ok(Self {
+            addr,
+            tls: is_tls,
+            state,
+            task,
+        })
     }
 
     /// The address it listens on.
@@ -157,9 +211,10 @@ impl OpenAiServer {
         self.addr
     }
 
-    /// The base URL for a client config (`http://127.0.0.1:PORT/v1`).
+    /// The base URL for a client config (`http://127.0.0.1:PORT/v1`, or `https://…`).
     pub fn base_url(&self) -> String {
-        format!("http://{}/v1", self.addr)
+        let scheme = if self.tls { "https" } else { "http" };
+        format!("{scheme}://{}/v1", self.addr)
     }
 
     /// Appends replies to the script.
@@ -223,7 +278,10 @@ struct Request {
 }
 
 /// Reads one request; `None` at a clean end of the connection.
-async fn read_request(stream: &mut TcpStream, buf: &mut Vec<u8>) -> io::Result<Option<Request>> {
+async fn read_request<S: AsyncRead + Unpin>(
+    stream: &mut S,
+    buf: &mut Vec<u8>,
+) -> io::Result<Option<Request>> {
     let head_end = loop {
         if let Some(i) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
             break i;
@@ -302,8 +360,8 @@ fn reason(status: u16) -> &'static str {
     }
 }
 
-async fn write_response(
-    stream: &mut TcpStream,
+async fn write_response<S: AsyncWrite + Unpin>(
+    stream: &mut S,
     status: u16,
     extra_headers: &str,
     body: &[u8],
@@ -341,7 +399,10 @@ impl Drop for InFlight<'_> {
     }
 }
 
-async fn serve_connection(mut stream: TcpStream, st: &State) -> io::Result<()> {
+async fn serve_connection<S: AsyncRead + AsyncWrite + Unpin>(
+    mut stream: S,
+    st: &State,
+) -> io::Result<()> {
     let mut buf = Vec::new();
     while let Some(req) = read_request(&mut stream, &mut buf).await? {
         let _guard = InFlight::enter(st);

@@ -551,3 +551,49 @@ async fn record_then_replay_gives_the_same_replies() {
     assert_eq!(s.received().len(), 4, "the replay never touched the server");
     std::fs::remove_dir_all(&dir).expect("cleanup");
 }
+
+#[tokio::test]
+async fn https_with_a_private_ca() {
+    let (s, ca_pem) = OpenAiServer::start_tls(Some(TOKEN))
+        .await
+        .expect("tls server");
+    assert!(s.base_url().starts_with("https://127.0.0.1:"));
+    s.push([Reply::Status(503, None), Reply::Text(GOOD.into())]);
+    let dir = std::env::temp_dir().join(format!("gta-mllm-tls-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let ca = dir.join("ca.pem");
+    std::fs::write(&ca, &ca_pem).expect("write ca");
+
+    // Without the CA the certificate is refused at once: retrying cannot fix it.
+    let c = client(config(&s, Preset::Vllm));
+    let err = c
+        .complete(&step_request())
+        .await
+        .expect_err("unknown issuer");
+    let BrainError::Refused(msg) = &err else {
+        panic!("expected Refused, got {err:?}");
+    };
+    assert!(msg.contains("TLS") && msg.contains("certificate"), "{err}");
+    assert!(s.received().is_empty());
+
+    let mut cfg = config(&s, Preset::Vllm);
+    cfg.ca_file = Some(ca.clone());
+    let c = client(cfg);
+    let reply = c.complete(&step_request()).await.expect("answer over TLS");
+    assert_eq!(reply.attempts, 2);
+    assert_good(&reply.text);
+    let got = s.received();
+    assert_eq!(got.len(), 2);
+    assert_eq!(got[1].image_urls().len(), 2);
+    assert_eq!(
+        got[1].authorization.as_deref(),
+        Some(&*format!("Bearer {TOKEN}"))
+    );
+
+    let mut cfg = config(&s, Preset::Vllm);
+    cfg.ca_file = Some(dir.join("missing.pem"));
+    let e = OpenAiClient::with_env(cfg, Arc::new(SystemClock::new()), &|_| None)
+        .expect_err("no such file");
+    assert!(e.to_string().contains("missing.pem"), "{e}");
+    std::fs::remove_dir_all(&dir).expect("cleanup");
+}

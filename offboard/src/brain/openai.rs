@@ -16,6 +16,7 @@
 //! `Debug`-printed.
 
 use std::fmt;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
@@ -229,6 +230,10 @@ pub struct OpenAiConfig {
     /// The model's price, for cost accounting (cost stays 0 without it).
     #[serde(default)]
     pub price: Option<Price>,
+    /// Extra trusted root certificates (PEM) for an `https` endpoint signed by a private CA
+    /// (a self-hosted server); the platform's roots stay trusted.
+    #[serde(default)]
+    pub ca_file: Option<PathBuf>,
 }
 
 fn default_timeout_s() -> f64 {
@@ -281,6 +286,7 @@ impl OpenAiConfig {
             max_tokens: None,
             response_format: None,
             price: None,
+            ca_file: None,
         }
     }
 
@@ -516,7 +522,7 @@ impl OpenAiClient {
         }
         let timeout = config.timeout();
         let http = reqwest::Client::builder()
-            .tls_backend_preconfigured(tls_config()?)
+            .tls_backend_preconfigured(tls_config(config.ca_file.as_deref())?)
             .timeout(timeout)
             .connect_timeout(timeout.min(Duration::from_secs(15)))
             .user_agent(concat!("gta-offboard/", env!("CARGO_PKG_VERSION")))
@@ -625,6 +631,9 @@ impl OpenAiClient {
                     after: None,
                     timed_out: true,
                 };
+            }
+            Ok(Err(e)) if is_certificate_error(&e) => {
+                return Attempt::Fatal(format!("TLS: {}", error_chain(&e)));
             }
             Ok(Err(e)) => {
                 return Attempt::Retry {
@@ -753,26 +762,49 @@ impl Brain for OpenAiClient {
     }
 }
 
-/// rustls with the ring provider and the platform's roots (an empty root store where the
-/// platform has none, so plain-HTTP endpoints still work).
-fn tls_config() -> Result<rustls::ClientConfig, ConfigError> {
-    use rustls_platform_verifier::BuilderVerifierExt as _;
+/// rustls with the ring provider and the platform's roots plus those of `ca_file` (only
+/// `ca_file`'s, or none, where the platform has none: plain-HTTP endpoints still work).
+fn tls_config(ca_file: Option<&Path>) -> Result<rustls::ClientConfig, ConfigError> {
+    use rustls::pki_types::CertificateDer;
+    use rustls::pki_types::pem::PemObject as _;
     #[allow(
         deprecated,
         reason = "ring is our provider (never aws-lc-rs); its lack of post-quantum key exchange \
                   is accepted"
     )]
     let provider = Arc::new(rustls::crypto::ring::default_provider());
-    let builder = || {
-        rustls::ClientConfig::builder_with_provider(Arc::clone(&provider))
-            .with_safe_default_protocol_versions()
-            .map_err(|e| ConfigError::Http(format!("TLS versions: {e}")))
+    let extra: Vec<CertificateDer<'static>> = match ca_file {
+        None => Vec::new(),
+        Some(path) => {
+            let bad = |e: &dyn fmt::Display| {
+                ConfigError::Invalid(format!("ca_file {}: {e}", path.display()))
+            };
+            let certs = CertificateDer::pem_file_iter(path)
+                .map_err(|e| bad(&e))?
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| bad(&e))?;
+            if certs.is_empty() {
+                return Err(bad(&"no PEM certificate in it"));
+            }
+            certs
+        }
     };
-    let mut config = match builder()?.with_platform_verifier() {
-        Ok(b) => b.with_no_client_auth(),
-        Err(_) => builder()?
-            .with_root_certificates(rustls::RootCertStore::empty())
-            .with_no_client_auth(),
+    let builder = rustls::ClientConfig::builder_with_provider(Arc::clone(&provider))
+        .with_safe_default_protocol_versions()
+        .map_err(|e| ConfigError::Http(format!("TLS versions: {e}")))?;
+    let verifier = rustls_platform_verifier::Verifier::new_with_extra_roots(
+        extra.iter().cloned(),
+        Arc::clone(&provider),
+    );
+    let mut config = if let Ok(v) = verifier {
+        builder
+            .dangerous()
+            .with_custom_certificate_verifier(Arc::new(v))
+            .with_no_client_auth()
+    } else {
+        let mut roots = rustls::RootCertStore::empty();
+        roots.add_parsable_certificates(extra);
+        builder.with_root_certificates(roots).with_no_client_auth()
     };
     config.alpn_protocols = vec![b"http/1.1".to_vec()];
     Ok(config)
@@ -923,6 +955,38 @@ fn excerpt(s: &str) -> String {
 fn parse_retry_after(v: &str) -> Option<Duration> {
     let s: f64 = v.trim().parse().ok()?;
     (s.is_finite() && s >= 0.0).then(|| Duration::from_secs_f64(s.min(86_400.0)))
+}
+
+/// Whether a request failed on the server's certificate (retrying cannot fix that).
+fn is_certificate_error(e: &reqwest::Error) -> bool {
+    fn certificate(r: &rustls::Error) -> bool {
+        matches!(
+            r,
+            rustls::Error::InvalidCertificate(_) | rustls::Error::NoCertificatesPresented
+        )
+    }
+    let mut src: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(inner) = src {
+        if inner
+            .downcast_ref::<rustls::Error>()
+            .is_some_and(certificate)
+        {
+            return true;
+        }
+        // `io::Error::source` skips the error it wraps.
+        if let Some(io) = inner.downcast_ref::<std::io::Error>()
+            && io
+                .get_ref()
+                .and_then(|r| r.downcast_ref::<rustls::Error>())
+                .is_some_and(certificate)
+        {
+            return true;
+        }
+        src = inner.source();
+    }
+    // Connectors may box the error where no downcast reaches it; rustls's own wording then.
+    let chain = error_chain(e);
+    chain.contains("invalid peer certificate") || chain.contains("no certificates presented")
 }
 
 /// An error with its sources, `a: b: c`.
