@@ -12,9 +12,9 @@ use std::time::Duration;
 
 use common::{Log, hello, robot_stand_in, server, wait_connected};
 use gta_offboard::brain::{Brain, BrainFuture, ChatReply, ChatRequest, Part, Purpose, Usage};
-use gta_offboard::config::{EpisodeSection, OracleSection, StepSection};
+use gta_offboard::config::{Counterfactual, EpisodeSection, OracleSection, StepSection};
 use gta_offboard::episode::{
-    BrainSource, EpisodeManager, EpisodeSettings, EpisodeSpec, EpisodeStatus, OracleSpec,
+    BrainSource, Control, EpisodeManager, EpisodeSettings, EpisodeSpec, EpisodeStatus, OracleSpec,
 };
 use gta_offboard::link::SystemClock;
 use gta_offboard::synth::{Room, closet, default_params};
@@ -239,6 +239,149 @@ async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held(
             .any(|c| matches!(c, downlink::Body::GoTo(_))),
         "{commands:?}"
     );
+    s.link.shutdown().await.expect("shutdown");
+    let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
+}
+
+fn oracle_spec(goal: [f64; 3]) -> EpisodeSpec {
+    EpisodeSpec {
+        instruction: "Walk past the table and stop in the far corner.".into(),
+        oracle: Some(OracleSpec {
+            reference_path: vec![[1.0, 1.0, 0.0], [3.0, 1.0, 0.0], [3.0, 3.2, 0.0], goal],
+            goal,
+        }),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_counterfactual_oracle_episode_proposes_rolls_out_and_reaches_the_goal() {
+    let s = server().await;
+    let map = Room::with_table().build(default_params()).expect("room");
+    let log = Arc::new(Mutex::new(Log::default()));
+    let robot = tokio::spawn(robot_stand_in(
+        s.link.addr,
+        s.creds.cert_pem.clone(),
+        hello("r1", &s.token),
+        map,
+        [1.0, 1.0, 0.0],
+        log.clone(),
+    ));
+    let hub = s.link.hub.clone();
+    wait_connected(&hub).await;
+    let mut settings = settings(2);
+    settings.step.counterfactual = Counterfactual::TextImages;
+    settings.step.k = 3;
+    let manager = EpisodeManager::new(
+        hub.clone(),
+        Arc::new(SystemClock::new()),
+        settings,
+        BrainSource::Oracle(OracleSection::default()),
+    );
+    manager
+        .start("r1", &oracle_spec([4.8, 3.2, 0.0]))
+        .expect("started");
+    let report = manager
+        .wait_finished("r1", Duration::from_mins(1))
+        .await
+        .expect("the episode ends");
+    assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
+    let moves = &report.steps[..report.steps.len() - 1];
+    assert!(!moves.is_empty());
+    for st in moves {
+        assert_eq!(st.outcome, "reached", "{st:?}");
+        let purposes: Vec<Purpose> = st.exchanges.iter().map(|x| x.purpose).collect();
+        assert_eq!(
+            purposes,
+            [Purpose::Propose, Purpose::Rollouts],
+            "step {}",
+            st.step
+        );
+        // The second turn reports the rollout and shows the imagined view at its end.
+        let second = &st.exchanges[1];
+        assert!(second.prompt.contains("Candidate 1"), "{}", second.prompt);
+        assert_eq!(second.images, ["imagined 1"]);
+    }
+    s.link.shutdown().await.expect("shutdown");
+    let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pause_holds_resume_continues_and_stop_aborts() {
+    let s = server().await;
+    let map = Room::with_table().build(default_params()).expect("room");
+    let log = Arc::new(Mutex::new(Log::default()));
+    let robot = tokio::spawn(robot_stand_in(
+        s.link.addr,
+        s.creds.cert_pem.clone(),
+        hello("r1", &s.token),
+        map,
+        [1.0, 1.0, 0.0],
+        log.clone(),
+    ));
+    let hub = s.link.hub.clone();
+    wait_connected(&hub).await;
+    let manager = EpisodeManager::new(
+        hub.clone(),
+        Arc::new(SystemClock::new()),
+        settings(2),
+        BrainSource::Oracle(OracleSection::default()),
+    );
+    let count = |pred: fn(&downlink::Body) -> bool| {
+        log.lock()
+            .expect("log")
+            .commands
+            .iter()
+            .filter(|c| pred(c))
+            .count()
+    };
+    manager
+        .start("r1", &oracle_spec([4.8, 3.2, 0.0]))
+        .expect("started");
+    manager.control("r1", Control::Pause).expect("pause");
+    tokio::time::timeout(Duration::from_secs(10), async {
+        while manager.report("r1").expect("report").status != EpisodeStatus::Paused {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await
+    .expect("paused");
+    let steps = manager.report("r1").expect("report").step;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let paused = manager.report("r1").expect("report");
+    assert_eq!(paused.status, EpisodeStatus::Paused);
+    assert_eq!(paused.step, steps, "no step while paused");
+    assert!(count(|c| matches!(c, downlink::Body::Hold(_))) >= 1);
+    manager.control("r1", Control::Run).expect("resume");
+    let report = manager
+        .wait_finished("r1", Duration::from_mins(1))
+        .await
+        .expect("the episode ends");
+    assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
+    assert_eq!(count(|c| matches!(c, downlink::Body::Resume(_))), 1);
+    assert!(
+        manager.control("r1", Control::Pause).is_err(),
+        "it has ended"
+    );
+
+    // A new episode (the robot is at the goal; aim elsewhere), stopped at once.
+    let holds = count(|c| matches!(c, downlink::Body::Hold(_)));
+    manager
+        .start("r1", &oracle_spec([1.0, 1.0, 0.0]))
+        .expect("a second episode");
+    manager.control("r1", Control::Stop).expect("stop");
+    let report = manager
+        .wait_finished("r1", Duration::from_secs(10))
+        .await
+        .expect("the episode ends");
+    assert_eq!(report.status, EpisodeStatus::Aborted, "{:?}", report.reason);
+    assert_eq!(report.episode_id, 2);
+    tokio::time::timeout(Duration::from_secs(5), async {
+        while count(|c| matches!(c, downlink::Body::Hold(_))) <= holds {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await
+    .expect("the stop held the robot");
     s.link.shutdown().await.expect("shutdown");
     let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
 }
