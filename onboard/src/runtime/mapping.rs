@@ -137,6 +137,7 @@ fn mapping_loop(
     let encode_params = EncodeParams::default();
     let mut recent: VecDeque<Timestamp> = VecDeque::new();
     let mut last_error_logged: Option<String> = None;
+    let mut last_marked: Option<(u64, u32)> = None;
     while !stop.load(Ordering::SeqCst) {
         let frame = match setup.first.take() {
             Some(f) => f,
@@ -145,7 +146,16 @@ fn mapping_loop(
                 None => continue,
             },
         };
-        let body = match (setup.pose)(frame.stamp) {
+        // A frame can come a little before the pose of its time: wait for it briefly.
+        let mut looked = (setup.pose)(frame.stamp);
+        for _ in 0..5 {
+            if looked.is_ok() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+            looked = (setup.pose)(frame.stamp);
+        }
+        let body = match looked {
             Ok(p) => p,
             Err(e) => {
                 setup.recorder.with(|s| s.frame(&frame, None));
@@ -194,7 +204,7 @@ fn mapping_loop(
         let scan_index = {
             let s = setup.scan.lock().unwrap_or_else(PoisonError::into_inner);
             s.want.filter(|w| {
-                frame.stamp.ns >= w.since.ns && s.taken != Some((w.command_id, w.index))
+                frame.stamp.ns >= w.since.ns && last_marked != Some((w.command_id, w.index))
             })
         };
         let mut sent = false;
@@ -205,11 +215,13 @@ fn mapping_loop(
                     setup.uplink.push_keyframe(kf);
                     sent = true;
                     if let Some(w) = scan_index {
+                        // Each view once: the control loop may not have moved on yet.
+                        last_marked = Some((w.command_id, w.index));
                         setup
                             .scan
                             .lock()
                             .unwrap_or_else(PoisonError::into_inner)
-                            .taken = Some((w.command_id, w.index));
+                            .taken = last_marked;
                     }
                 }
                 Err(e) => log(
