@@ -230,3 +230,41 @@ fn in_mujoco_the_rover_cannot_climb_the_first_step() {
     assert!(s.position.z < 0.2, "{s:?}");
     assert!(sim.collisions() > 0);
 }
+
+#[test]
+fn stair_episodes_send_the_drone_upstairs_along_its_geodesic() {
+    use gta_sim::episode::generate::{DRONE_HEIGHT_M, to_file};
+    use gta_sim::episode::stairs::stair_episodes;
+
+    let house = generate_two_storey_house(first_seed()).unwrap();
+    let episodes = stair_episodes(&house, 3, 500);
+    assert!(!episodes.is_empty());
+    assert_eq!(episodes, stair_episodes(&house, 3, 500));
+    let truth = StoreyTruth::new(&house);
+    let h = house.stair.storey_height_m;
+    for e in &episodes {
+        println!("{}: {}", e.episode_id, e.instruction);
+        assert!(e.instruction.contains("stairs") && e.instruction.contains("up"));
+        assert!((e.start[2] - DRONE_HEIGHT_M).abs() < 1e-9);
+        assert!((e.goal[2] - h - DRONE_HEIGHT_M).abs() < 1e-3);
+        assert_eq!(e.reference_path.first(), Some(&e.start));
+        assert_eq!(e.reference_path.last(), Some(&e.goal));
+        let d = truth
+            .geodesic_distance(Vehicle::Drone, e.start, e.goal)
+            .unwrap();
+        let g = e.geodesic_distance_m.unwrap();
+        assert!((g - d).abs() < 0.05 * d, "path {g} vs geodesic {d}");
+        let room = house
+            .scene
+            .rooms
+            .iter()
+            .find(|r| r.level == 1 && r.interior.contains([e.goal[0], e.goal[1]]))
+            .unwrap();
+        assert!(e.instruction.contains(&room.name), "{}", e.instruction);
+    }
+    // The R2R-CE layout keeps the floors apart (Habitat y up).
+    let file = to_file(&episodes);
+    let (p, _) = file.episodes[0].start_world();
+    assert!((p[2] - DRONE_HEIGHT_M).abs() < 1e-3);
+    assert_eq!(file.episodes[0].scene_id, house.scene.scene_id);
+}
