@@ -24,7 +24,10 @@
 //! - [`vehicle::rover`], [`ros2`]: the differential-drive rover behind an emulated Nav2 over
 //!   ROS 2 (ros2-client, loopback-only DDS), its topics and camera, behind `gta-sim serve`.
 //!
-//! Still to come: a second storey.
+//! - [`world::storey`], [`episode::stairs`]: an optional second storey reached by stairs (the
+//!   drone flies up, the rover cannot), its per-floor ground truth and stair episodes.
+//!
+//! Still to come: mesh (OBJ) scenes.
 
 pub mod camera;
 pub mod clock;
