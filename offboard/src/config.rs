@@ -235,6 +235,9 @@ pub struct StepSection {
     pub goto_timeout_s: f64,
     /// How long the first `Scan` may take, seconds.
     pub scan_timeout_s: f64,
+    /// How long an episode waits for a robot whose link dropped to reconnect and resync,
+    /// seconds (then it fails).
+    pub reconnect_timeout_s: f64,
 }
 
 impl Default for StepSection {
@@ -249,6 +252,7 @@ impl Default for StepSection {
             ack_timeout_s: 5.0,
             goto_timeout_s: 120.0,
             scan_timeout_s: 60.0,
+            reconnect_timeout_s: 30.0,
         }
     }
 }
@@ -348,6 +352,7 @@ impl Config {
             ("step.ack_timeout_s", s.ack_timeout_s),
             ("step.goto_timeout_s", s.goto_timeout_s),
             ("step.scan_timeout_s", s.scan_timeout_s),
+            ("step.reconnect_timeout_s", s.reconnect_timeout_s),
             ("episode.max_time_s", self.episode.max_time_s),
             (
                 "brain.oracle.stop_radius_m",

@@ -677,7 +677,9 @@ impl Runner {
             sh.report.reason = None;
         });
         loop {
-            self.drain_events().map_err(fail)?;
+            if let Err(why) = self.drain_events() {
+                self.wait_reconnect(&why).await?;
+            }
             self.check_control().await?;
             let step_no = lock(&self.shared).report.step + 1;
             if step_no > self.settings.limits.max_steps {
@@ -708,14 +710,9 @@ impl Runner {
     async fn wait_ready(&mut self, timeout: Duration) -> Result<(), (EpisodeStatus, String)> {
         let deadline = add_duration(self.clock().now(), timeout);
         loop {
-            self.drain_events()
-                .map_err(|r| (EpisodeStatus::Failed, r))?;
-            let ready = self
-                .hub()
-                .with_mirror(&self.robot_id, |m| {
-                    !m.awaiting_snapshot() && m.state().and_then(pose_of).is_some()
-                })
-                .unwrap_or(false);
+            // A drop here is waited out like the rest: the mirror awaits the new snapshot.
+            let _ = self.drain_events();
+            let ready = self.connected_and_synced();
             if ready {
                 return Ok(());
             }
@@ -732,6 +729,52 @@ impl Runner {
                 ));
             }
             tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// The robot is connected, its mirror has the current snapshot, and it sent a pose.
+    fn connected_and_synced(&self) -> bool {
+        let connected = self
+            .hub()
+            .robots()
+            .iter()
+            .any(|r| r.robot_id == self.robot_id && r.connected);
+        connected
+            && self
+                .hub()
+                .with_mirror(&self.robot_id, |m| {
+                    !m.awaiting_snapshot() && m.state().and_then(pose_of).is_some()
+                })
+                .unwrap_or(false)
+    }
+
+    /// After the robot's link dropped (`why`): waits for it to reconnect and resync (the
+    /// robot holds meanwhile, DESIGN §2), or fails the episode after `reconnect_timeout_s`.
+    async fn wait_reconnect(&mut self, why: &str) -> Result<(), (EpisodeStatus, String)> {
+        let timeout = Duration::from_secs_f64(self.settings.step.reconnect_timeout_s);
+        let note = format!("link lost ({why}); waiting for the robot to reconnect");
+        self.update(|sh| sh.report.reason = Some(note));
+        let deadline = add_duration(self.clock().now(), timeout);
+        loop {
+            let _ = self.drain_events();
+            if self.connected_and_synced() {
+                self.update(|sh| sh.report.reason = None);
+                return Ok(());
+            }
+            if *self.control.borrow() == Control::Stop {
+                return Err((EpisodeStatus::Aborted, "stopped by the operator".into()));
+            }
+            if self.clock().now().ns >= deadline.ns {
+                return Err((
+                    EpisodeStatus::Failed,
+                    format!(
+                        "the robot's link dropped ({why}) and it did not reconnect and resync \
+                         within {:.0} s",
+                        timeout.as_secs_f64()
+                    ),
+                ));
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
 
@@ -798,7 +841,17 @@ impl Runner {
             match event {
                 Ok(Ok(e)) => {
                     if let Err(why) = self.on_event(&e) {
-                        return ActionEnd::Failed(why);
+                        // The robot holds when its link drops; after it is back the action
+                        // counts only if the robot reports it done.
+                        if self.wait_reconnect(&why).await.is_err() {
+                            return ActionEnd::Failed(format!("the link was lost ({why})"));
+                        }
+                        if self.action_status(id) == Some(ActionStatus::Succeeded) {
+                            return ActionEnd::Done;
+                        }
+                        return ActionEnd::Failed(format!(
+                            "the link was lost during it ({why}); the robot held"
+                        ));
                     }
                     if let Event::CommandAck { robot_id, ack } = &e
                         && *robot_id == self.robot_id
@@ -820,15 +873,7 @@ impl Runner {
                     return ActionEnd::Failed("the server is shutting down".into());
                 }
             }
-            let status = self
-                .hub()
-                .with_mirror(&self.robot_id, |m| {
-                    m.state()
-                        .filter(|s| s.action_command_id == Some(id))
-                        .map(wire::State::action_status)
-                })
-                .flatten();
-            match status {
+            match self.action_status(id) {
                 Some(ActionStatus::Succeeded) => return ActionEnd::Done,
                 Some(ActionStatus::Failed) => {
                     let why = self
@@ -863,6 +908,17 @@ impl Runner {
                 ));
             }
         }
+    }
+
+    /// The robot's reported status of command `id`, if its latest state is about it.
+    fn action_status(&self, id: u64) -> Option<ActionStatus> {
+        self.hub()
+            .with_mirror(&self.robot_id, |m| {
+                m.state()
+                    .filter(|s| s.action_command_id == Some(id))
+                    .map(wire::State::action_status)
+            })
+            .flatten()
     }
 
     /// Pause in the middle of an action: hold, wait for resume (or stop), resume the robot.
@@ -1133,9 +1189,20 @@ impl Runner {
         record.command_id = Some(id);
         record.outcome = "running".into();
         self.push_record(&record);
-        // Events from before this command are of no interest; keep their alerts.
-        self.drain_events().map_err(fail)?;
-        self.send(downlink::Body::GoTo(goto)).map_err(fail)?;
+        // Events from before this command are of no interest; keep their alerts. A link that
+        // dropped since the step began: the move is not sent, the next step starts afresh.
+        let sent = match self.drain_events() {
+            Ok(()) => self.send(downlink::Body::GoTo(goto)),
+            Err(why) => Err(why),
+        };
+        if let Err(why) = sent {
+            record.outcome = format!("not sent: {why}");
+            record.command_id = None;
+            self.push_record(&record);
+            self.push_history(&record);
+            self.failed_alert = Some(format!("the move was not sent ({why})"));
+            return self.wait_reconnect(&why).await;
+        }
         self.waypoints
             .push([waypoint.target_m[0], waypoint.target_m[1]]);
         let end = self

@@ -385,3 +385,55 @@ async fn pause_holds_resume_continues_and_stop_aborts() {
     s.link.shutdown().await.expect("shutdown");
     let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_link_cut_mid_move_is_waited_out_and_the_episode_still_succeeds() {
+    let s = server().await;
+    let map = Room::with_table().build(default_params()).expect("room");
+    let log = Arc::new(Mutex::new(Log::default()));
+    let robot = tokio::spawn(common::robot_stand_in_cut(
+        s.link.addr,
+        s.creds.cert_pem.clone(),
+        hello("r1", &s.token),
+        map,
+        [1.0, 1.0, 0.0],
+        log.clone(),
+        Some(2),
+    ));
+    let hub = s.link.hub.clone();
+    wait_connected(&hub).await;
+    let manager = EpisodeManager::new(
+        hub.clone(),
+        Arc::new(SystemClock::new()),
+        settings(2),
+        BrainSource::Oracle(OracleSection::default()),
+    );
+    manager
+        .start("r1", &oracle_spec([4.8, 3.2, 0.0]))
+        .expect("started");
+    let report = manager
+        .wait_finished("r1", Duration::from_mins(1))
+        .await
+        .expect("the episode ends");
+    assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
+    // The second move was cut: recorded as failed, and the next step told the model so.
+    let cut = &report.steps[1];
+    assert!(
+        cut.outcome.starts_with("failed: the link was lost"),
+        "{cut:?}"
+    );
+    let next = &report.steps[2];
+    assert!(
+        next.exchanges[0].prompt.contains("previous action failed"),
+        "{}",
+        next.exchanges[0].prompt
+    );
+    assert_eq!(next.outcome, "reached");
+    let m = hub.mirror_snapshot("r1").expect("mirror");
+    assert!(
+        m.hash_matches() && m.resyncs() == 0,
+        "resynced by the new session's snapshot"
+    );
+    s.link.shutdown().await.expect("shutdown");
+    let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
+}

@@ -68,45 +68,26 @@ pub async fn robot_stand_in(
     start: [f64; 3],
     log: Arc<Mutex<Log>>,
 ) {
-    let tls = ClientTlsConfig::new()
-        .ca_certificate(Certificate::from_pem(&cert_pem))
-        .domain_name("localhost");
-    let channel = Endpoint::from_shared(format!("https://{addr}"))
-        .expect("uri")
-        .tls_config(tls)
-        .expect("tls")
-        .connect()
-        .await
-        .expect("TLS connect");
-    let mut client = LinkClient::new(channel);
-    let (tx, rx) = mpsc::channel::<Uplink>(64);
-    let mut seq = 0u64;
-    let mut send = {
-        let tx = tx.clone();
-        move |body: uplink::Body| {
-            seq += 1;
-            let tx = tx.clone();
-            async move {
-                let _ = tx
-                    .send(Uplink {
-                        msg_seq: seq,
-                        stamp: None,
-                        body: Some(body),
-                    })
-                    .await;
-            }
-        }
-    };
-    send(uplink::Body::Hello(hello)).await;
-    let mut down = client
-        .session(ReceiverStream::new(rx))
-        .await
-        .expect("session accepted")
-        .into_inner();
+    robot_stand_in_cut(addr, cert_pem, hello, map, start, log, None).await;
+}
+
+/// [`robot_stand_in`] whose link drops on its `cut_at_goto`-th `GoTo` (1-based): it acks the
+/// command, closes the session without executing it (a robot holds when its link drops),
+/// waits 300 ms and dials in again with a new session, reporting the action `HELD`.
+pub async fn robot_stand_in_cut(
+    addr: std::net::SocketAddr,
+    cert_pem: String,
+    hello: Hello,
+    map: VoxelMap,
+    start: [f64; 3],
+    log: Arc<Mutex<Log>>,
+    cut_at_goto: Option<usize>,
+) {
     let mut pose = start;
     let mut yaw = 0.0f64;
     let mut action: Option<(u64, ActionStatus)> = None;
     let mut keyframe_id = 0u64;
+    let mut gotos = 0usize;
     let state = |pose: [f64; 3], yaw: f64, action: Option<(u64, ActionStatus)>| {
         let iso = Isometry3::from_parts(
             Translation3::new(pose[0], pose[1], pose[2]),
@@ -119,82 +100,129 @@ pub async fn robot_stand_in(
             ..Default::default()
         })
     };
-    while let Ok(Some(msg)) = down.message().await {
-        let Some(body) = msg.body else { continue };
-        match &body {
-            downlink::Body::Resync(_) => {
-                let d = map.snapshot().expect("snapshot");
-                send(uplink::Body::MapDelta(MapDelta {
-                    delta_seq: 1,
-                    base_version: d.base_version,
-                    version: d.version,
-                    block_count: d.block_count,
-                    payload: d.bytes.clone(),
-                    content_hash: d.content_hash.to_vec(),
-                    full: d.full,
-                }))
-                .await;
-                send(state(pose, yaw, action)).await;
+    'sessions: loop {
+        let tls = ClientTlsConfig::new()
+            .ca_certificate(Certificate::from_pem(&cert_pem))
+            .domain_name("localhost");
+        let channel = Endpoint::from_shared(format!("https://{addr}"))
+            .expect("uri")
+            .tls_config(tls)
+            .expect("tls")
+            .connect()
+            .await
+            .expect("TLS connect");
+        let mut client = LinkClient::new(channel);
+        let (tx, rx) = mpsc::channel::<Uplink>(64);
+        let mut seq = 0u64;
+        let mut send = {
+            let tx = tx.clone();
+            move |body: uplink::Body| {
+                seq += 1;
+                let tx = tx.clone();
+                async move {
+                    let _ = tx
+                        .send(Uplink {
+                            msg_seq: seq,
+                            stamp: None,
+                            body: Some(body),
+                        })
+                        .await;
+                }
             }
-            downlink::Body::Scan(s) => {
-                send(uplink::Body::CommandAck(CommandAck {
-                    command_id: s.command_id,
-                    accepted: true,
-                    ..Default::default()
-                }))
-                .await;
-                for k in 0..4u32 {
-                    keyframe_id += 1;
-                    let heading = yaw + f64::from(k) * std::f64::consts::FRAC_PI_2;
-                    let cam =
-                        camera_looking_along(Point3::new(pose[0], pose[1], 0.5), heading, 0.3);
-                    send(uplink::Body::Keyframe(Keyframe {
-                        keyframe_id,
-                        world_from_camera: Some(Pose::from_isometry(&cam)),
-                        intrinsics: Some(intrinsics()),
-                        color_jpeg: JPEG.to_vec(),
-                        scan_angle_index: Some(k),
+        };
+        send(uplink::Body::Hello(hello.clone())).await;
+        let mut down = client
+            .session(ReceiverStream::new(rx))
+            .await
+            .expect("session accepted")
+            .into_inner();
+        while let Ok(Some(msg)) = down.message().await {
+            let Some(body) = msg.body else { continue };
+            if !matches!(
+                body,
+                downlink::Body::MapAck(_) | downlink::Body::Welcome(_) | downlink::Body::Resync(_)
+            ) {
+                log.lock().expect("log").commands.push(body.clone());
+            }
+            match &body {
+                downlink::Body::Resync(_) => {
+                    let d = map.snapshot().expect("snapshot");
+                    send(uplink::Body::MapDelta(MapDelta {
+                        delta_seq: 1,
+                        base_version: d.base_version,
+                        version: d.version,
+                        block_count: d.block_count,
+                        payload: d.bytes.clone(),
+                        content_hash: d.content_hash.to_vec(),
+                        full: d.full,
+                    }))
+                    .await;
+                    send(state(pose, yaw, action)).await;
+                }
+                downlink::Body::Scan(s) => {
+                    send(uplink::Body::CommandAck(CommandAck {
+                        command_id: s.command_id,
+                        accepted: true,
+                        ..Default::default()
+                    }))
+                    .await;
+                    for k in 0..4u32 {
+                        keyframe_id += 1;
+                        let heading = yaw + f64::from(k) * std::f64::consts::FRAC_PI_2;
+                        let cam =
+                            camera_looking_along(Point3::new(pose[0], pose[1], 0.5), heading, 0.3);
+                        send(uplink::Body::Keyframe(Keyframe {
+                            keyframe_id,
+                            world_from_camera: Some(Pose::from_isometry(&cam)),
+                            intrinsics: Some(intrinsics()),
+                            color_jpeg: JPEG.to_vec(),
+                            scan_angle_index: Some(k),
+                            ..Default::default()
+                        }))
+                        .await;
+                    }
+                    action = Some((s.command_id, ActionStatus::Succeeded));
+                    send(state(pose, yaw, action)).await;
+                }
+                downlink::Body::GoTo(g) => {
+                    send(uplink::Body::CommandAck(CommandAck {
+                        command_id: g.command_id,
+                        accepted: true,
+                        ..Default::default()
+                    }))
+                    .await;
+                    gotos += 1;
+                    if cut_at_goto == Some(gotos) {
+                        action = Some((g.command_id, ActionStatus::Held));
+                        drop(down);
+                        drop(send);
+                        drop(tx);
+                        tokio::time::sleep(Duration::from_millis(300)).await;
+                        continue 'sessions;
+                    }
+                    let t = g.target_m.expect("GoTo has a target");
+                    // "Executes" it: there at once, facing along the move.
+                    yaw = (t.y - pose[1]).atan2(t.x - pose[0]);
+                    pose = [t.x, t.y, t.z];
+                    action = Some((g.command_id, ActionStatus::Succeeded));
+                    send(state(pose, yaw, action)).await;
+                }
+                downlink::Body::Hold(wire::Hold { command_id })
+                | downlink::Body::Land(wire::Land { command_id })
+                | downlink::Body::Estop(wire::EStop { command_id })
+                | downlink::Body::Resume(wire::Resume { command_id })
+                | downlink::Body::Stop(wire::Stop { command_id }) => {
+                    send(uplink::Body::CommandAck(CommandAck {
+                        command_id: *command_id,
+                        accepted: true,
                         ..Default::default()
                     }))
                     .await;
                 }
-                action = Some((s.command_id, ActionStatus::Succeeded));
-                send(state(pose, yaw, action)).await;
+                _ => {}
             }
-            downlink::Body::GoTo(g) => {
-                send(uplink::Body::CommandAck(CommandAck {
-                    command_id: g.command_id,
-                    accepted: true,
-                    ..Default::default()
-                }))
-                .await;
-                let t = g.target_m.expect("GoTo has a target");
-                // "Executes" it: there at once, facing along the move.
-                yaw = (t.y - pose[1]).atan2(t.x - pose[0]);
-                pose = [t.x, t.y, t.z];
-                action = Some((g.command_id, ActionStatus::Succeeded));
-                send(state(pose, yaw, action)).await;
-            }
-            downlink::Body::Hold(wire::Hold { command_id })
-            | downlink::Body::Land(wire::Land { command_id })
-            | downlink::Body::Estop(wire::EStop { command_id })
-            | downlink::Body::Resume(wire::Resume { command_id })
-            | downlink::Body::Stop(wire::Stop { command_id }) => {
-                send(uplink::Body::CommandAck(CommandAck {
-                    command_id: *command_id,
-                    accepted: true,
-                    ..Default::default()
-                }))
-                .await;
-            }
-            _ => {}
         }
-        if !matches!(
-            body,
-            downlink::Body::MapAck(_) | downlink::Body::Welcome(_) | downlink::Body::Resync(_)
-        ) {
-            log.lock().expect("log").commands.push(body);
-        }
+        break 'sessions;
     }
 }
 
