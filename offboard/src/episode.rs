@@ -246,9 +246,33 @@ pub enum EpisodeError {
     BadRequest(String),
 }
 
+/// Images kept for the transcript, all steps together, bytes (the oldest go first).
+pub const MAX_IMAGE_BYTES: usize = 256 << 20;
+
 struct Shared {
     report: EpisodeReport,
     bev_png: Option<Arc<[u8]>>,
+    /// `(step, label, PNG)` of every image shown to the brain, oldest first.
+    images: std::collections::VecDeque<(u32, String, Arc<[u8]>)>,
+    image_bytes: usize,
+}
+
+impl Shared {
+    fn keep_image(&mut self, step: u32, label: &str, png: Arc<[u8]>) {
+        self.image_bytes += png.len();
+        self.images.push_back((step, label.to_owned(), png));
+        while self.image_bytes > MAX_IMAGE_BYTES {
+            let Some((_, _, old)) = self.images.pop_front() else {
+                break;
+            };
+            self.image_bytes -= old.len();
+        }
+    }
+}
+
+/// An image label as a file name: `view 0` → `view_0`.
+pub fn image_slug(label: &str) -> String {
+    label.replace(' ', "_")
 }
 
 struct Handle {
@@ -400,6 +424,8 @@ impl EpisodeManager {
         let shared = Arc::new(Mutex::new(Shared {
             report: report.clone(),
             bev_png: None,
+            images: std::collections::VecDeque::new(),
+            image_bytes: 0,
         }));
         let (control_tx, control_rx) = watch::channel(Control::Run);
         let runner = Runner {
@@ -450,6 +476,19 @@ impl EpisodeManager {
         let episodes = lock(&self.inner.episodes);
         let h = episodes.get(robot_id)?;
         Some(lock(&h.shared).report.clone())
+    }
+
+    /// An image step `step` of `robot_id`'s latest episode showed the brain, by its label's
+    /// slug ([`image_slug`]: `bev`, `view_0`..`view_3`, `imagined_1`..); `None` when there is
+    /// none (or it was dropped to stay within [`MAX_IMAGE_BYTES`]).
+    pub fn step_image(&self, robot_id: &str, step: u32, slug: &str) -> Option<Arc<[u8]>> {
+        let episodes = lock(&self.inner.episodes);
+        let h = episodes.get(robot_id)?;
+        let sh = lock(&h.shared);
+        sh.images
+            .iter()
+            .find(|(s, l, _)| *s == step && image_slug(l) == slug)
+            .map(|(_, _, png)| png.clone())
     }
 
     /// The last BEV the model saw in `robot_id`'s latest episode (PNG).
@@ -1131,7 +1170,17 @@ impl Runner {
         self.cache = cache;
         let prepared = prepared.map_err(|e| fail(format!("preparing step {step_no}: {e}")))?;
         let bev_png: Arc<[u8]> = Arc::from(prepared.bev_png.as_slice());
-        self.update(|sh| sh.bev_png = Some(bev_png.clone()));
+        self.update(|sh| {
+            sh.bev_png = Some(bev_png.clone());
+            sh.keep_image(step_no, "bev", bev_png.clone());
+            for (png, cam) in prepared.ego_pngs.iter().zip(&prepared.ego_cameras) {
+                sh.keep_image(
+                    step_no,
+                    &format!("view {}", cam.view_id),
+                    Arc::from(png.as_slice()),
+                );
+            }
+        });
         let context = StepContext {
             position,
             yaw_rad: yaw,
@@ -1352,10 +1401,11 @@ impl Runner {
                         continue;
                     };
                     imagined.push((first + n, cand + 1));
-                    imagined_parts.push(Part::Png {
-                        label: format!("imagined {}", cand + 1),
-                        bytes: Arc::from(png.as_slice()),
-                    });
+                    let label = format!("imagined {}", cand + 1);
+                    let bytes: Arc<[u8]> = Arc::from(png.as_slice());
+                    let (step, b) = (record.step, bytes.clone());
+                    self.update(|sh| sh.keep_image(step, &label, b));
+                    imagined_parts.push(Part::Png { label, bytes });
                 }
             }
             let text = prompt::rollouts_prompt(&outcomes, &imagined, self.config.decode.d_max_m)

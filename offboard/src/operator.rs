@@ -14,6 +14,7 @@
 //! | `POST /api/robots/{id}/hold`, `/land`, `/estop` | sent as downlink commands: `200 {"command_id", "ack": {"accepted", "reason", "reason_text"}}`, `504 {"error", "command_id"}` when no `CommandAck` came in time, `409` not connected. `hold` also pauses the episode, `land` and `estop` stop it |
 //! | `GET /api/robots/{id}/episode` | the episode: `{"episode_id", "robot_id", "instruction", "brain", "status", "reason", "step", "checklist", "checklist_exchanges", "steps": [{"step", "position_m", "yaw_rad", "exchanges": [{"purpose", "prompt", "images", "reply", "model", "latency_ms", "error"}], "thought", "checklist", "action", "view", "waypoint_m", "command_id", "outcome"}], "trajectory_m": [[x,y,z]...], "usage": {"prompt_tokens", "completion_tokens"}, "started_ns", "ended_ns"}`; `status` is `starting`, `running`, `paused`, `stopped` (the brain said stop), `failed`, `aborted` or `limit_reached` |
 //! | `GET /api/robots/{id}/bev.png` | the last BEV the model saw (`image/png`) |
+//! | `GET /api/robots/{id}/episode/steps/{n}/{image}.png` | an image step `n` showed the model, by its label with `_` for spaces (the `images` of its exchanges): `bev`, `view_0`..`view_3`, `imagined_1`..; all steps' images are kept up to 256 MiB per episode, the oldest dropped first (then 404) |
 //!
 //! The live state:
 //! ```json
@@ -131,6 +132,10 @@ pub fn router(manager: EpisodeManager, token: &str, ack_timeout: Duration) -> Ro
         )
         .route("/api/robots/{id}/episode/{control}", post(control_episode))
         .route("/api/robots/{id}/bev.png", get(bev_png))
+        .route(
+            "/api/robots/{id}/episode/steps/{step}/{image}",
+            get(step_image),
+        )
         .route("/api/robots/{id}/{command}", post(command))
         .with_state(state)
 }
@@ -399,6 +404,22 @@ async fn bev_png(
         ApiError::new(
             StatusCode::NOT_FOUND,
             format!("robot {id:?} has no BEV yet (no episode step)"),
+        )
+    })?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png.to_vec()).into_response())
+}
+
+async fn step_image(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path((id, step, image)): Path<(String, u32, String)>,
+) -> Result<Response, ApiError> {
+    known(&state, &id)?;
+    let slug = image.strip_suffix(".png").unwrap_or(&image);
+    let png = state.manager.step_image(&id, step, slug).ok_or_else(|| {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("robot {id:?}'s episode has no image {image:?} at step {step}"),
         )
     })?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png.to_vec()).into_response())

@@ -277,6 +277,36 @@ async fn the_operator_api_guards_reports_and_drives_an_episode() {
     assert_eq!(ctype, "image/png");
     assert!(png.starts_with(b"\x89PNG"));
 
+    // Every step's images stay available for the transcript, by their labels.
+    let labels: Vec<String> = steps[0]["exchanges"][0]["images"]
+        .as_array()
+        .expect("labels")
+        .iter()
+        .map(|l| l.as_str().expect("label").replace(' ', "_"))
+        .collect();
+    assert_eq!(labels, ["bev", "view_0", "view_1", "view_2", "view_3"]);
+    for l in &labels {
+        let (st, ctype, png) = http(
+            a,
+            "GET",
+            &format!("/api/robots/r1/episode/steps/1/{l}.png"),
+            Some(TOKEN),
+            None,
+        )
+        .await;
+        assert_eq!((st, ctype.as_str()), (200, "image/png"), "{l}");
+        assert!(png.starts_with(b"\x89PNG"));
+    }
+    let (st, _) = json_of(
+        a,
+        "GET",
+        "/api/robots/r1/episode/steps/99/bev.png",
+        Some(TOKEN),
+        None,
+    )
+    .await;
+    assert_eq!(st, 404);
+
     // Hold and e-stop go down as commands and come back with the robot's ack.
     let (st, v) = json_of(a, "POST", "/api/robots/r1/hold", Some(TOKEN), None).await;
     assert_eq!(st, 200, "{v}");
