@@ -36,6 +36,7 @@ pub mod episode;
 pub mod eval;
 pub mod mavlink_fc;
 pub mod metrics;
+pub mod mission;
 pub mod physics;
 pub mod rng;
 pub mod ros2;

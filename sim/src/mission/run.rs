@@ -1,0 +1,730 @@
+//! The mission runner (see the module docs of [`crate::mission`]).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::io::Read as _;
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::thread;
+use std::time::Duration;
+
+use serde_json::{Value, json};
+
+use super::http::{Client, HttpError};
+use super::procs::{Proc, ProcError};
+use crate::episode::{
+    Episode, EpisodeFile, TrajectoryFile, benchmark, habitat_to_world, world_to_habitat,
+};
+use crate::eval::{self, DistanceMode};
+use crate::metrics::{EpisodeMetrics, Trajectory};
+use crate::truth::Vehicle;
+
+/// The robot id the runs use (the example configs' ids).
+fn robot_id(vehicle: Vehicle) -> &'static str {
+    match vehicle {
+        Vehicle::Drone => "sim-drone",
+        Vehicle::Rover => "sim-rover",
+    }
+}
+
+const DRONE_CONFIG: &str = include_str!("../../../onboard/config/sim-drone.toml");
+const ROVER_CONFIG: &str = include_str!("../../../onboard/config/sim-rover.toml");
+const SERVER_CONFIG: &str = include_str!("../../../offboard/config/sim.toml");
+
+/// How often the runner looks at the children and the episode.
+const POLL: Duration = Duration::from_millis(250);
+/// How long a child may take to come up (print its address, connect).
+const STARTUP: Duration = Duration::from_mins(1);
+/// How long each child gets to stop cleanly before it is killed.
+const GRACE: Duration = Duration::from_secs(10);
+
+/// Who answers the steps.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Brain {
+    /// The privileged oracle (simulation only): it follows the episode's reference path.
+    Oracle,
+    /// An OpenAI-compatible endpoint from `GTA_MLLM_BASE_URL`, `GTA_MLLM_MODEL`,
+    /// `GTA_MLLM_API_KEY`.
+    OpenAi,
+    /// The answers of a recorded run (the server's `model.mcap`).
+    Replay(PathBuf),
+}
+
+impl Brain {
+    fn kind(&self) -> &'static str {
+        match self {
+            Self::Oracle => "oracle",
+            Self::OpenAi => "openai",
+            Self::Replay(_) => "replay",
+        }
+    }
+}
+
+/// What to run.
+#[derive(Debug, Clone)]
+pub struct MissionConfig {
+    /// The benchmark episode (`seed · 100 + k`).
+    pub episode_id: u64,
+    /// The vehicle.
+    pub vehicle: Vehicle,
+    /// The drone's flight controller: `px4` or `ardupilot`.
+    pub autopilot: String,
+    /// Who answers.
+    pub brain: Brain,
+    /// Simulation speed (1: real time).
+    pub speed: f64,
+    /// The camera stream, `WxH@HZ`.
+    pub camera: String,
+    /// The ROS 2 domain of the run (private to it, so runs can go side by side).
+    pub ros_domain: u16,
+    /// The episode folder.
+    pub out_dir: PathBuf,
+    /// Where `gta-onboard` and `gta-offboard` are.
+    pub bin_dir: PathBuf,
+    /// The step budget.
+    pub max_steps: u32,
+    /// The time budget (wall clock), seconds.
+    pub max_time_s: f64,
+    /// Let the world run while the brain thinks (as on hardware).
+    pub realtime_reasoning: bool,
+}
+
+/// Why a mission could not run to an end.
+#[derive(Debug, thiserror::Error)]
+pub enum MissionError {
+    /// Bad options or a missing part.
+    #[error("{0}")]
+    Setup(String),
+    /// A file of the episode folder.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A child failed.
+    #[error(transparent)]
+    Child(#[from] ProcError),
+    /// The operator API.
+    #[error(transparent)]
+    Http(#[from] HttpError),
+    /// The server answered, but not as expected.
+    #[error("the operator API: {0}")]
+    Api(String),
+    /// Scoring.
+    #[error("scoring the episode: {0}")]
+    Score(#[from] eval::Error),
+    /// Interrupted (Ctrl-C).
+    #[error("interrupted")]
+    Interrupted,
+}
+
+/// One line of progress.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Progress {
+    /// Something the user should know (which brain, where the folder is, a child is up).
+    Note(String),
+    /// A step finished.
+    Step {
+        /// Its number (1-based).
+        step: u64,
+        /// The action, as the server describes it.
+        action: String,
+        /// Its outcome.
+        outcome: String,
+        /// The robot's distance to the goal (straight line), metres.
+        to_goal_m: Option<f64>,
+        /// Alerts raised since the last line.
+        alerts: Vec<String>,
+    },
+}
+
+/// How a mission ended.
+#[derive(Debug, Clone)]
+pub struct MissionResult {
+    /// The episode's final status (`stopped`: the brain said stop).
+    pub status: String,
+    /// Why it ended, when the server says.
+    pub reason: Option<String>,
+    /// Steps taken.
+    pub steps: usize,
+    /// The VLN-CE metrics.
+    pub metrics: EpisodeMetrics,
+    /// The episode folder.
+    pub out_dir: PathBuf,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> MissionError + '_ {
+    move |source| MissionError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+fn write(path: &Path, text: &str) -> Result<(), MissionError> {
+    std::fs::write(path, text).map_err(io_err(path))
+}
+
+/// A free UDP port on 127.0.0.1 (free when asked; the child binds it a moment later).
+fn free_udp_port() -> Result<u16, MissionError> {
+    let s = UdpSocket::bind("127.0.0.1:0").map_err(io_err(Path::new("udp:127.0.0.1:0")))?;
+    Ok(s.local_addr().map_err(io_err(Path::new("udp")))?.port())
+}
+
+/// A secret for the operator API of this run.
+fn random_token() -> Result<String, MissionError> {
+    let path = Path::new("/dev/urandom");
+    let mut bytes = [0u8; 24];
+    std::fs::File::open(path)
+        .and_then(|mut f| f.read_exact(&mut bytes))
+        .map_err(io_err(path))?;
+    Ok(bytes.iter().fold(String::new(), |mut s, b| {
+        let _ = write!(s, "{b:02x}");
+        s
+    }))
+}
+
+/// Waits until a line of `proc`'s log starts with `prefix` and returns the rest of it.
+fn wait_for_line(
+    proc: &mut Proc,
+    prefix: &str,
+    interrupted: &dyn Fn() -> bool,
+) -> Result<String, MissionError> {
+    let mut waited = Duration::ZERO;
+    loop {
+        let text = std::fs::read_to_string(proc.log()).unwrap_or_default();
+        if let Some(line) = text.lines().find_map(|l| l.strip_prefix(prefix)) {
+            return Ok(line.trim().to_owned());
+        }
+        proc.check()?;
+        if interrupted() {
+            return Err(MissionError::Interrupted);
+        }
+        if waited > STARTUP {
+            return Err(MissionError::Setup(format!(
+                "{} did not print {prefix:?} within {STARTUP:?}; its log: {}",
+                proc.name(),
+                proc.log().display()
+            )));
+        }
+        thread::sleep(Duration::from_millis(50));
+        waited += Duration::from_millis(50);
+    }
+}
+
+fn parse_table(text: &str, what: &str) -> Result<toml::Table, MissionError> {
+    text.parse::<toml::Table>()
+        .map_err(|e| MissionError::Setup(format!("the built-in {what} config: {e}")))
+}
+
+/// `table[a][b] = value`, creating `[a]` if needed.
+fn set(table: &mut toml::Table, a: &str, b: &str, value: impl Into<toml::Value>) {
+    let section = table
+        .entry(a.to_owned())
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if let toml::Value::Table(t) = section {
+        t.insert(b.to_owned(), value.into());
+    }
+}
+
+fn path_str(p: &Path) -> String {
+    p.to_string_lossy().into_owned()
+}
+
+/// The episode, from the shipped benchmark.
+fn load_episode(id: u64) -> Result<Episode, MissionError> {
+    benchmark::episode(id).ok_or_else(|| {
+        MissionError::Setup(format!(
+            "there is no benchmark episode {id} (ids are seed · 100 + k, seeds {}..={}, k < {})",
+            benchmark::SEEDS.start(),
+            benchmark::SEEDS.end(),
+            benchmark::EPISODES_PER_HOUSE
+        ))
+    })
+}
+
+/// Runs one mission. `progress` gets a line per step; `interrupted` is polled (Ctrl-C).
+pub fn run(
+    config: &MissionConfig,
+    progress: &mut dyn FnMut(Progress),
+    interrupted: &dyn Fn() -> bool,
+) -> Result<MissionResult, MissionError> {
+    let episode = load_episode(config.episode_id)?;
+    let instruction = episode.instruction.instruction_text.clone();
+    let goal_world = habitat_to_world(
+        episode
+            .goals
+            .first()
+            .ok_or_else(|| MissionError::Setup("the episode has no goal".into()))?
+            .position,
+    );
+    let reference_world: Vec<[f64; 3]> = episode
+        .reference_path
+        .iter()
+        .map(|&p| habitat_to_world(p))
+        .collect();
+    let out = &config.out_dir;
+    std::fs::create_dir_all(out).map_err(io_err(out))?;
+    let out = std::fs::canonicalize(out).map_err(io_err(out))?;
+    let robot = robot_id(config.vehicle);
+
+    let sim_bin = std::env::current_exe().map_err(io_err(Path::new("gta-sim")))?;
+    let onboard_bin = config.bin_dir.join("gta-onboard");
+    let offboard_bin = config.bin_dir.join("gta-offboard");
+    for b in [&onboard_bin, &offboard_bin] {
+        if !b.is_file() {
+            return Err(MissionError::Setup(format!(
+                "{} is missing; build the three binaries together: \
+                 cargo build --release -p gta-sim -p gta-onboard -p gta-offboard",
+                b.display()
+            )));
+        }
+    }
+
+    // Credentials for this run: the server's TLS identity and the robot's token.
+    let creds = out.join("credentials");
+    let _ = std::fs::remove_dir_all(&creds);
+    let init = Command::new(&offboard_bin)
+        .args(["init", "--dir"])
+        .arg(&creds)
+        .args(["--robot", robot])
+        .output()
+        .map_err(io_err(&offboard_bin))?;
+    if !init.status.success() {
+        return Err(MissionError::Setup(format!(
+            "gta-offboard init failed: {}",
+            String::from_utf8_lossy(&init.stderr)
+        )));
+    }
+    let token_path = creds.join("robots").join(format!("{robot}.token"));
+    let robot_token = std::fs::read_to_string(&token_path)
+        .map_err(io_err(&token_path))?
+        .trim()
+        .to_owned();
+    let operator_token = random_token()?;
+
+    // The server.
+    let mut server_cfg = parse_table(SERVER_CONFIG, "server")?;
+    set(&mut server_cfg, "link", "listen", "127.0.0.1:0");
+    set(&mut server_cfg, "link", "credentials_dir", path_str(&creds));
+    set(&mut server_cfg, "operator", "listen", "127.0.0.1:0");
+    set(&mut server_cfg, "brain", "kind", config.brain.kind());
+    match &config.brain {
+        Brain::Replay(file) => {
+            let file = std::fs::canonicalize(file).map_err(io_err(file))?;
+            let mut t = toml::Table::new();
+            t.insert("file".into(), path_str(&file).into());
+            set(&mut server_cfg, "brain", "replay", toml::Value::Table(t));
+        }
+        Brain::OpenAi => {
+            set(
+                &mut server_cfg,
+                "brain",
+                "record",
+                path_str(&out.join("model.mcap")),
+            );
+        }
+        Brain::Oracle => {}
+    }
+    set(
+        &mut server_cfg,
+        "episode",
+        "max_steps",
+        i64::from(config.max_steps),
+    );
+    set(&mut server_cfg, "episode", "max_time_s", config.max_time_s);
+    let server_cfg_path = out.join("offboard.toml");
+    write(
+        &server_cfg_path,
+        &toml::to_string(&server_cfg).unwrap_or_default(),
+    )?;
+    let mut offboard = {
+        let mut c = Command::new(&offboard_bin);
+        c.arg("serve")
+            .arg("--config")
+            .arg(&server_cfg_path)
+            .env("GTA_OPERATOR_TOKEN", &operator_token);
+        Proc::spawn("gta-offboard", c, &out.join("offboard.log"))?
+    };
+    let listening = wait_for_line(&mut offboard, "gta-offboard listening ", interrupted)?;
+    let field = |name: &str| {
+        listening
+            .split_whitespace()
+            .find_map(|w| w.strip_prefix(name))
+            .map(str::to_owned)
+            .ok_or_else(|| MissionError::Setup(format!("gta-offboard printed {listening:?}")))
+    };
+    let link_addr = field("link=")?;
+    let operator_addr: SocketAddr = field("operator=")?
+        .parse()
+        .map_err(|e| MissionError::Setup(format!("the operator address: {e}")))?;
+    let fingerprint = field("fingerprint=")?;
+    progress(Progress::Note(format!(
+        "gta-offboard up: link {link_addr}, operator http://{operator_addr}"
+    )));
+
+    // The simulator.
+    let mavlink_port = free_udp_port()?;
+    let mut sim = {
+        let mut c = Command::new(&sim_bin);
+        c.arg("serve")
+            .args(["--vehicle", config.vehicle.name()])
+            .args(["--episode", &config.episode_id.to_string()])
+            .args(["--control", "tcp:127.0.0.1:0"])
+            .args(["--speed", &config.speed.to_string()])
+            .args(["--camera", &config.camera])
+            .args(["--ros-domain", &config.ros_domain.to_string()])
+            .arg("--report")
+            .arg(out.join("sim-report.json"));
+        if config.vehicle == Vehicle::Drone {
+            c.args(["--autopilot", &config.autopilot])
+                .args(["--mavlink", &format!("udp:127.0.0.1:{mavlink_port}")])
+                .args(["--mavlink-listen", "udp:127.0.0.1:0"]);
+        }
+        Proc::spawn("gta-sim serve", c, &out.join("sim.log"))?
+    };
+    let control = wait_for_line(&mut sim, "control listening tcp:", interrupted)?;
+    let control_addr = control
+        .split_whitespace()
+        .next()
+        .unwrap_or_default()
+        .to_owned();
+    progress(Progress::Note(format!(
+        "gta-sim up: {} in {}, control tcp:{control_addr}",
+        config.vehicle.name(),
+        episode.scene_id
+    )));
+
+    // The robot.
+    let mut robot_cfg = parse_table(
+        match config.vehicle {
+            Vehicle::Drone => DRONE_CONFIG,
+            Vehicle::Rover => ROVER_CONFIG,
+        },
+        "robot",
+    )?;
+    set(&mut robot_cfg, "server", "address", link_addr.clone());
+    set(&mut robot_cfg, "server", "fingerprint", fingerprint);
+    set(&mut robot_cfg, "server", "token_env", "GTA_ROBOT_TOKEN");
+    set(
+        &mut robot_cfg,
+        "ros2",
+        "domain_id",
+        i64::from(config.ros_domain),
+    );
+    set(
+        &mut robot_cfg,
+        "recording",
+        "dir",
+        path_str(&out.join("recording")),
+    );
+    if config.vehicle == Vehicle::Drone {
+        set(
+            &mut robot_cfg,
+            "autopilot",
+            "flavor",
+            config.autopilot.clone(),
+        );
+        set(
+            &mut robot_cfg,
+            "autopilot",
+            "url",
+            format!("udpin:127.0.0.1:{mavlink_port}"),
+        );
+    }
+    let robot_cfg_path = out.join("onboard.toml");
+    write(
+        &robot_cfg_path,
+        &toml::to_string(&robot_cfg).unwrap_or_default(),
+    )?;
+    let mut onboard = {
+        let mut c = Command::new(&onboard_bin);
+        c.arg("run")
+            .arg("--config")
+            .arg(&robot_cfg_path)
+            // the simulator's /clock is the robot's clock (ROS's use_sim_time)
+            .arg("--sim-time")
+            .env("GTA_ROBOT_TOKEN", &robot_token);
+        Proc::spawn("gta-onboard", c, &out.join("onboard.log"))?
+    };
+
+    let api = Client::new(operator_addr, operator_token, Duration::from_secs(10));
+    let check_all = |procs: &mut [&mut Proc]| -> Result<(), MissionError> {
+        for p in procs.iter_mut() {
+            p.check()?;
+        }
+        Ok(())
+    };
+
+    // Wait for the robot to connect and its map to arrive.
+    let mut waited = Duration::ZERO;
+    loop {
+        check_all(&mut [&mut offboard, &mut sim, &mut onboard])?;
+        if interrupted() {
+            return Err(MissionError::Interrupted);
+        }
+        let r = api.get("/api/robots")?;
+        let connected = r.json().ok().is_some_and(|v| {
+            v["robots"].as_array().is_some_and(|rs| {
+                rs.iter().any(|x| {
+                    x["robot_id"] == robot
+                        && x["connected"] == true
+                        && x["map_version"].as_u64().unwrap_or(0) > 0
+                })
+            })
+        });
+        if connected {
+            break;
+        }
+        if waited > STARTUP {
+            return Err(MissionError::Setup(format!(
+                "{robot} did not connect with a map within {STARTUP:?}; see {}",
+                onboard.log().display()
+            )));
+        }
+        thread::sleep(POLL);
+        waited += POLL;
+    }
+    progress(Progress::Note(format!("{robot} connected; map mirrored")));
+
+    // The episode.
+    let mut body = json!({ "instruction": instruction });
+    if config.brain == Brain::Oracle {
+        body["oracle"] = json!({ "reference_path": reference_world, "goal": goal_world });
+    }
+    let r = api.post(&format!("/api/robots/{robot}/episode"), &body)?;
+    if r.status != 200 {
+        return Err(MissionError::Api(format!(
+            "starting the episode: {} {}",
+            r.status,
+            r.text()
+        )));
+    }
+    let started = r.json().unwrap_or(Value::Null);
+    progress(Progress::Note(format!(
+        "episode {} started with brain {}: {instruction:?}",
+        config.episode_id, started["brain"]
+    )));
+
+    let mut reported = 0usize;
+    let mut seen_alerts = 0usize;
+    let episode_json = loop {
+        check_all(&mut [&mut offboard, &mut sim, &mut onboard])?;
+        if interrupted() {
+            let _ = api.post(&format!("/api/robots/{robot}/episode/stop"), &json!({}));
+            return Err(MissionError::Interrupted);
+        }
+        let r = api.get(&format!("/api/robots/{robot}/episode"))?;
+        let ep = r
+            .json()
+            .map_err(|e| MissionError::Api(format!("GET episode: {e}: {}", r.text())))?;
+        let steps = ep["steps"].as_array().cloned().unwrap_or_default();
+        let state = api
+            .get(&format!("/api/robots/{robot}/state"))
+            .ok()
+            .and_then(|r| r.json().ok())
+            .unwrap_or(Value::Null);
+        while reported < steps.len() {
+            let s = &steps[reported];
+            if s["outcome"].is_null() && !is_terminal(&ep["status"]) {
+                break;
+            }
+            let to_goal_m = state["pose"]["x_m"]
+                .as_f64()
+                .zip(state["pose"]["y_m"].as_f64())
+                .map(|(x, y)| ((x - goal_world[0]).powi(2) + (y - goal_world[1]).powi(2)).sqrt());
+            let alerts: Vec<String> = state["alerts"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .skip(seen_alerts)
+                        .map(|x| format!("{}: {}", x["kind"], x["text"]))
+                        .collect()
+                })
+                .unwrap_or_default();
+            seen_alerts = state["alerts"].as_array().map_or(seen_alerts, Vec::len);
+            progress(Progress::Step {
+                step: reported as u64 + 1,
+                action: s["action"].as_str().unwrap_or("?").to_owned(),
+                outcome: s["outcome"].as_str().unwrap_or("-").to_owned(),
+                to_goal_m,
+                alerts,
+            });
+            reported += 1;
+        }
+        if is_terminal(&ep["status"]) {
+            break ep;
+        }
+        thread::sleep(POLL);
+    };
+    let ep_path = out.join("episode.json");
+    write(
+        &ep_path,
+        &serde_json::to_string_pretty(&episode_json).unwrap_or_default(),
+    )?;
+
+    // Stop the robot first (it lands or stops), then the world, then the server.
+    onboard.stop(GRACE);
+    sim.stop(GRACE);
+    offboard.stop(GRACE);
+
+    let status = episode_json["status"].as_str().unwrap_or("?").to_owned();
+    let metrics = score(config, &episode, &out, status == "stopped")?;
+    write(
+        &out.join("metrics.json"),
+        &serde_json::to_string_pretty(&json!({
+            "episode_id": config.episode_id,
+            "scene_id": episode.scene_id,
+            "vehicle": config.vehicle.name(),
+            "brain": episode_json["brain"],
+            "status": status,
+            "reason": episode_json["reason"],
+            "steps": episode_json["steps"].as_array().map_or(0, Vec::len),
+            "usage": episode_json["usage"],
+            "metrics": metrics,
+        }))
+        .unwrap_or_default(),
+    )?;
+    write(
+        &out.join("transcript.html"),
+        &transcript(&episode_json, &instruction),
+    )?;
+    Ok(MissionResult {
+        status,
+        reason: episode_json["reason"].as_str().map(str::to_owned),
+        steps: episode_json["steps"].as_array().map_or(0, Vec::len),
+        metrics,
+        out_dir: out,
+    })
+}
+
+fn is_terminal(status: &Value) -> bool {
+    matches!(
+        status.as_str(),
+        Some("stopped" | "failed" | "aborted" | "limit_reached")
+    )
+}
+
+/// Scores the true trajectory the simulator reported. The drone's positions are taken on the
+/// floor plane of its start (its take-off and landing are not path).
+fn score(
+    config: &MissionConfig,
+    episode: &Episode,
+    out: &Path,
+    stop_called: bool,
+) -> Result<EpisodeMetrics, MissionError> {
+    let path = out.join("sim-report.json");
+    let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
+    let report: Value = serde_json::from_str(&text)
+        .map_err(|e| MissionError::Setup(format!("{}: {e}", path.display())))?;
+    let (start, _) = episode.start_world();
+    let positions: Vec<[f64; 3]> = report["trajectory"]
+        .as_array()
+        .map(|t| {
+            t.iter()
+                .filter_map(|s| {
+                    let p = s["position"].as_array()?;
+                    let (x, y, z) = (
+                        p.first()?.as_f64()?,
+                        p.get(1)?.as_f64()?,
+                        p.get(2)?.as_f64()?,
+                    );
+                    let z = if config.vehicle == Vehicle::Drone {
+                        start[2]
+                    } else {
+                        z
+                    };
+                    Some(world_to_habitat([x, y, z]))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let id = episode.episode_id.to_string();
+    let mut trajectories = TrajectoryFile::new();
+    trajectories.insert(
+        id.clone(),
+        Trajectory {
+            positions,
+            stop_called,
+        },
+    );
+    let file = EpisodeFile {
+        episodes: vec![episode.clone()],
+        extra: BTreeMap::new(),
+    };
+    let report = eval::evaluate(
+        &file,
+        None,
+        &trajectories,
+        DistanceMode::Geodesic,
+        config.vehicle,
+    )?;
+    report
+        .episodes
+        .into_iter()
+        .next()
+        .map(|e| e.metrics)
+        .ok_or_else(|| MissionError::Setup(format!("episode {id} was not scored")))
+}
+
+fn escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+/// A readable page of every prompt and answer of the episode.
+fn transcript(ep: &Value, instruction: &str) -> String {
+    let mut h = String::from(
+        "<!doctype html><meta charset=utf-8><title>gta episode transcript</title>\
+         <style>body{font:14px sans-serif;max-width:60em;margin:2em auto}\
+         pre{white-space:pre-wrap;background:#f4f4f4;padding:.6em}\
+         .reply{background:#eef6ee}.err{color:#a00}</style>",
+    );
+    let _ = write!(
+        h,
+        "<h1>{}</h1><p>brain {} · status {} · {} steps</p>",
+        escape(instruction),
+        escape(&ep["brain"].to_string()),
+        escape(ep["status"].as_str().unwrap_or("?")),
+        ep["steps"].as_array().map_or(0, Vec::len)
+    );
+    let exchanges = |h: &mut String, xs: &Value| {
+        for x in xs.as_array().into_iter().flatten() {
+            let _ = write!(
+                h,
+                "<h3>{} · {} · {} ms</h3><p>images: {}</p><pre>{}</pre><pre class=reply>{}</pre>",
+                escape(x["purpose"].as_str().unwrap_or("")),
+                escape(x["model"].as_str().unwrap_or("")),
+                x["latency_ms"],
+                escape(&x["images"].to_string()),
+                escape(x["prompt"].as_str().unwrap_or("")),
+                escape(x["reply"].as_str().unwrap_or("")),
+            );
+            if let Some(e) = x["error"].as_str() {
+                let _ = write!(h, "<p class=err>{}</p>", escape(e));
+            }
+        }
+    };
+    h.push_str("<h2>Checklist</h2>");
+    exchanges(&mut h, &ep["checklist_exchanges"]);
+    for s in ep["steps"].as_array().into_iter().flatten() {
+        let _ = write!(
+            h,
+            "<h2>Step {} — {} → {}</h2><p>{}</p>",
+            s["step"],
+            escape(s["action"].as_str().unwrap_or("")),
+            escape(s["outcome"].as_str().unwrap_or("")),
+            escape(s["thought"].as_str().unwrap_or("")),
+        );
+        exchanges(&mut h, &s["exchanges"]);
+    }
+    h
+}
+
+/// The episode `gta-sim run` runs when none is named: the first of the first house.
+pub const DEFAULT_EPISODE: u64 = 101;
