@@ -336,6 +336,18 @@ async fn prose_around_json_still_parses() {
     assert_good(&reply.text);
 }
 
+#[tokio::test]
+async fn thinking_block_is_not_taken_for_the_answer() {
+    let s = server().await;
+    s.push([Reply::Text(format!(
+        "<think>Maybe {{\"u\": 2000}}? No, the stairs are ahead.</think>\n\n{GOOD}"
+    ))]);
+    let c = client(config(&s, Preset::Vllm));
+    let reply = c.complete(&step_request()).await.expect("answer");
+    assert!(!reply.text.contains("think"), "{}", reply.text);
+    assert_good(&reply.text);
+}
+
 fn decode_png_url(url: &str) -> Vec<u8> {
     let b64 = url
         .strip_prefix("data:image/png;base64,")

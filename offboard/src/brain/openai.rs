@@ -902,6 +902,7 @@ fn parse_completion(bytes: &[u8]) -> Attempt {
             ));
         }
     };
+    let text = strip_thinking(text);
     let usage = Usage {
         prompt_tokens: v["usage"]["prompt_tokens"].as_u64().unwrap_or(0),
         completion_tokens: v["usage"]["completion_tokens"].as_u64().unwrap_or(0),
@@ -910,6 +911,17 @@ fn parse_completion(bytes: &[u8]) -> Attempt {
         text,
         model: v["model"].as_str().map(str::to_owned),
         usage,
+    }
+}
+
+/// The answer after a reasoning model's `<think>…</think>` block (Qwen3 "thinking" models
+/// served without a reasoning parser put it in the content, and braces in it would be taken
+/// for the answer's JSON).
+fn strip_thinking(text: String) -> String {
+    const END: &str = "</think>";
+    match text.rfind(END) {
+        Some(i) => text[i + END.len()..].trim_start().to_owned(),
+        None => text,
     }
 }
 
