@@ -95,6 +95,14 @@ pub fn parse_scene_id(id: &str) -> Option<u64> {
         .ok()
 }
 
+/// The height of the floor under a point of an episode or a trajectory: the upper floor's
+/// ([`SLAB_M`] over the default walls) when `z` is at or above it, else the ground's (0). Episode
+/// positions are at the floor (rover) or at flight height above it (drone).
+pub fn floor_under(z: f64) -> f64 {
+    let upper = super::HouseParams::default().wall_height_m + SLAB_M;
+    if z >= upper - 1e-6 { upper } else { 0.0 }
+}
+
 /// The two-storey house of `seed`; `None` if no ground-floor room can take the stair.
 pub fn generate_two_storey_house(seed: u64) -> Option<TwoStoreyHouse> {
     let ground = super::generate_house(seed);
@@ -509,6 +517,15 @@ impl StoreyTruth {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn episode_heights_stand_on_their_floor() {
+        let upper = super::super::HouseParams::default().wall_height_m + SLAB_M;
+        assert_eq!(floor_under(0.0), 0.0);
+        assert_eq!(floor_under(1.3), 0.0);
+        assert_eq!(floor_under(upper), upper);
+        assert_eq!(floor_under(upper + 1.3), upper);
+    }
 
     #[test]
     fn scene_ids_round_trip() {
