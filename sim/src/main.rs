@@ -110,6 +110,10 @@ enum Command {
     /// Run the simulator by itself: a vehicle in a scene behind its real interfaces (the drone:
     /// an emulated flight controller speaking MAVLink 2 over UDP) until Ctrl-C.
     Serve(Box<ServeArgs>),
+    /// Run one mission end to end: gta-sim, gta-onboard and gta-offboard as separate processes
+    /// over the real transports on 127.0.0.1, a benchmark episode's instruction started through
+    /// the operator API, until the brain says stop or a budget ends. Writes an episode folder.
+    Run(Box<RunArgs>),
     /// Time the drone simulation (physics + flight controller, no camera, no UDP) hovering and
     /// flying as fast as possible; prints JSON.
     DroneBench {
@@ -120,6 +124,59 @@ enum Command {
         #[arg(long, default_value_t = 60.0)]
         sim_s: f64,
     },
+}
+
+#[derive(Debug, clap::Args)]
+struct RunArgs {
+    /// The benchmark episode (seed · 100 + k).
+    #[arg(long, default_value_t = gta_sim::mission::DEFAULT_EPISODE)]
+    episode: u64,
+    /// The vehicle.
+    #[arg(long, value_enum, default_value_t = VehicleArg::Drone)]
+    vehicle: VehicleArg,
+    /// The drone's flight controller.
+    #[arg(long, value_enum, default_value_t = AutopilotArg::Px4)]
+    autopilot: AutopilotArg,
+    /// Who answers: oracle (privileged, follows the reference path), openai (the endpoint in
+    /// `GTA_MLLM_BASE_URL`, `GTA_MLLM_MODEL`, `GTA_MLLM_API_KEY`) or replay (--replay FILE).
+    /// Default: openai when `GTA_MLLM_BASE_URL` is set, else oracle.
+    #[arg(long, value_enum)]
+    brain: Option<BrainArg>,
+    /// The recording a replay brain answers from (a run's model.mcap).
+    #[arg(long, required_if_eq("brain", "replay"))]
+    replay: Option<PathBuf>,
+    /// Simulation speed (1: real time).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// The camera stream, WIDTHxHEIGHT@HZ.
+    #[arg(long, default_value = "320x240@15")]
+    camera: String,
+    /// The ROS 2 domain of the run (DDS stays on 127.0.0.1).
+    #[arg(long, default_value_t = 77)]
+    ros_domain: u16,
+    /// The episode folder (default: runs/episode-ID-VEHICLE).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Where gta-onboard and gta-offboard are (default: next to this binary).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// The step budget.
+    #[arg(long, default_value_t = 40)]
+    max_steps: u32,
+    /// The time budget, wall-clock seconds.
+    #[arg(long, default_value_t = 900.0)]
+    max_time_s: f64,
+    /// Let the world run while the brain thinks (the robot holds in real time, as on
+    /// hardware). Default: the simulator is paused during each model request.
+    #[arg(long)]
+    realtime_reasoning: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum BrainArg {
+    Oracle,
+    Openai,
+    Replay,
 }
 
 #[derive(Debug, clap::Args)]
@@ -375,8 +432,105 @@ fn main() -> Result<()> {
         }
         Command::Benchmark { out, check } => benchmark(&out, check),
         Command::Serve(args) => serve(&args),
+        Command::Run(args) => mission(&args),
         Command::DroneBench { scene, sim_s } => drone_bench(&scene, sim_s),
     }
+}
+
+fn mission(args: &RunArgs) -> Result<()> {
+    use gta_sim::mission::{self, Brain, MissionConfig, Progress};
+    let model_env = std::env::var("GTA_MLLM_BASE_URL").is_ok_and(|v| !v.is_empty());
+    let brain = match args.brain {
+        None if model_env => Brain::OpenAi,
+        Some(BrainArg::Openai) => Brain::OpenAi,
+        Some(BrainArg::Replay) => Brain::Replay(args.replay.clone().context("--replay FILE")?),
+        Some(BrainArg::Oracle) | None => Brain::Oracle,
+    };
+    let vehicle = match args.vehicle {
+        VehicleArg::Drone => Vehicle::Drone,
+        VehicleArg::Rover => Vehicle::Rover,
+    };
+    write_stdout(&match &brain {
+        Brain::Oracle => "brain: oracle (privileged: it follows the episode's reference path; \
+             set GTA_MLLM_BASE_URL, GTA_MLLM_MODEL and GTA_MLLM_API_KEY to use a model)\n"
+            .to_owned(),
+        Brain::OpenAi => "brain: openai (the model at GTA_MLLM_BASE_URL)\n".to_owned(),
+        Brain::Replay(f) => format!("brain: replay of {}\n", f.display()),
+    })?;
+    let bin_dir = match &args.bin_dir {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()?
+            .parent()
+            .context("the directory of gta-sim")?
+            .to_owned(),
+    };
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from(format!("runs/episode-{}-{}", args.episode, vehicle.name()))
+    });
+    let config = MissionConfig {
+        episode_id: args.episode,
+        vehicle,
+        autopilot: match args.autopilot {
+            AutopilotArg::Px4 => "px4".into(),
+            AutopilotArg::Ardupilot => "ardupilot".into(),
+        },
+        brain,
+        speed: args.speed,
+        camera: args.camera.clone(),
+        ros_domain: args.ros_domain,
+        out_dir: out,
+        bin_dir,
+        max_steps: args.max_steps,
+        max_time_s: args.max_time_s,
+        realtime_reasoning: args.realtime_reasoning,
+    };
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let stop = std::sync::Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, std::sync::atomic::Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let mut print = |p: Progress| {
+        let line = match p {
+            Progress::Note(text) => format!("{text}\n"),
+            Progress::Step {
+                step,
+                action,
+                outcome,
+                to_goal_m,
+                alerts,
+            } => {
+                let d = to_goal_m.map_or_else(|| "?".to_owned(), |d| format!("{d:.1}"));
+                let mut line = format!("step {step:>2}: {action} -> {outcome}; {d} m to the goal");
+                for a in alerts {
+                    line.push_str("\n         alert ");
+                    line.push_str(&a);
+                }
+                line + "\n"
+            }
+        };
+        let _ = write_stdout(&line);
+    };
+    let result = mission::run(&config, &mut print, &|| {
+        stop.load(std::sync::atomic::Ordering::Relaxed)
+    })?;
+    let m = &result.metrics;
+    write_stdout(&format!(
+        "episode {}: {} after {} steps{}; NE {:.2} m, SR {}, OSR {}, SPL {:.2}, nDTW {:.2}, TL {:.1} m\n\
+         episode folder: {}\n",
+        args.episode,
+        result.status,
+        result.steps,
+        result.reason.map(|r| format!(" ({r})")).unwrap_or_default(),
+        m.distance_to_goal,
+        m.success,
+        m.oracle_success,
+        m.spl,
+        m.ndtw,
+        m.path_length,
+        result.out_dir.display()
+    ))?;
+    Ok(())
 }
 
 fn episodes(
