@@ -4,7 +4,13 @@
 //! sees, builds the prompts, calls the model and turns its answer into a validated waypoint.
 //! It depends on `gta-proto` only and never on `gta-onboard`.
 //!
-//! The reasoning interface, as a library (no server or model client yet):
+//! The server (`gta-offboard serve`, `src/main.rs`):
+//! - [`link`]: the robots' gRPC/TLS `Link` service, one [`link::Mirror`] per robot.
+//! - [`episode`]: the episode loop per robot (checklist, steps, retries, `GoTo`/`Hold`).
+//! - [`operator`]: the token-protected operator HTTP API on 127.0.0.1.
+//! - [`config`]: the server's TOML configuration and credentials folder.
+//!
+//! The reasoning interface, as a library:
 //! - [`brain`]: the chat-completion interface every model (and the oracle, and replay) answers
 //!   through.
 //! - [`answer`]: parsing the model's replies, with errors meant to be sent back to it.

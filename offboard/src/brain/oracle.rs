@@ -4,7 +4,7 @@
 //! exercises everything but the model, and its success rate is the ceiling the pipeline allows.
 //!
 //! - Step / Rollouts: the point `lookahead_m` ahead along the reference path from the point of
-//!   the path nearest to the robot ([`StepContext::position`]), as a BEV move
+//!   the path nearest to the robot ([`super::StepContext::position`]), as a BEV move
 //!   ([`crate::render::bev::BevTransform::world_to_uv`]); `stop` within `stop_radius_m` of the
 //!   goal.
 //! - Checklist: one item. Propose: that move as the only candidate.
