@@ -116,6 +116,7 @@ fn run(path: &std::path::Path, sim_time: bool) -> ExitCode {
         sim_time,
         stop,
         recorder: Recorder::default(),
+        record: true,
     };
     match runtime::run(&config, &options) {
         Ok(()) => ExitCode::SUCCESS,

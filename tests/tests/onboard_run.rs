@@ -102,6 +102,19 @@ impl Proc {
         }
     }
 
+    /// Waits (up to `limit`) for the exit status.
+    fn wait(&mut self, limit: Duration) -> std::process::ExitStatus {
+        let mut waited = Duration::ZERO;
+        loop {
+            if let Some(s) = self.child.try_wait().expect("wait") {
+                return s;
+            }
+            assert!(waited < limit, "{} did not exit", self.name);
+            std::thread::sleep(Duration::from_millis(20));
+            waited += Duration::from_millis(20);
+        }
+    }
+
     fn log_text(&self) -> String {
         self.log
             .as_ref()
@@ -305,6 +318,27 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
         assert_eq!(a.reason(), AckReason::OutsideGeofence, "{a:?}");
         assert!(a.reason_text.contains("geofence"), "{a:?}");
 
+        // Into space the map has not observed (the empty scene gives the TSDF only the floor's
+        // truncation band, nothing at the flight height): refused, saying so.
+        let blind = GoTo {
+            command_id: 2,
+            target_m: Some(Vec3 {
+                x: start[0] + 2.0,
+                y: start[1],
+                z: FLIGHT_HEIGHT_M,
+            }),
+            yaw_rad: None,
+            speed_mps: 0.0,
+        };
+        hub.send(ROBOT, downlink::Body::GoTo(blind)).unwrap();
+        let a = wait_for(hub, "the refusal", Duration::from_secs(10), |m| {
+            ack_of(m, 2)
+        })
+        .await;
+        assert!(!a.accepted, "{a:?}");
+        assert_eq!(a.reason(), AckReason::Unsafe, "{a:?}");
+        assert!(a.reason_text.contains("not observed"), "{a:?}");
+
         // The 4-view scan (on the ground: it takes off first): 4 marked keyframes 90° apart.
         hub.send(ROBOT, downlink::Body::Scan(Scan { command_id: 3 }))
             .unwrap();
@@ -375,11 +409,27 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
         server.shutdown().await.unwrap();
     });
 
-    // Ctrl-C on the ground: a clean exit.
-    let status = robot.interrupt(Duration::from_secs(30));
-    assert!(status.success(), "gta-onboard run exited with {status}");
+    // The simulator (flight controller, camera, clock) goes away: the robot ends with an error
+    // that says so.
     let status = sim.interrupt(Duration::from_secs(30));
     assert!(status.success(), "gta-sim exited with {status}");
+    let status = robot.wait(Duration::from_secs(30));
+    assert_eq!(
+        status.code(),
+        Some(1),
+        "gta-onboard run exited with {status}"
+    );
+    let log = robot.log_text();
+    assert!(log.contains("the simulator is gone"), "{log}");
+    // It recorded (the MCAP recorder's own tests read the file back).
+    assert!(log.contains("recording finished"), "{log}");
+    let mcaps: Vec<_> = std::fs::read_dir(dir.join("recordings"))
+        .unwrap()
+        .filter_map(Result::ok)
+        .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    assert_eq!(mcaps.len(), 1, "{mcaps:?}");
+    assert!(mcaps[0].metadata().unwrap().len() > 100_000, "{mcaps:?}");
     let text = std::fs::read_to_string(&report).unwrap();
     let report: serde_json::Value = serde_json::from_str(&text).unwrap();
     let traj = report["trajectory"].as_array().expect("a trajectory");

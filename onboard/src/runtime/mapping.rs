@@ -176,15 +176,15 @@ fn mapping_loop(
         let world_from_camera = extrinsics.world_from_camera(&body, 0.0);
         let result = {
             let mut m = setup.map.write().unwrap_or_else(PoisonError::into_inner);
-            let r = integrator.integrate(&mut m, &frame.depth_frame(world_from_camera));
-            if r.is_ok() {
-                setup.recorder.with(|s| s.delta(frame.stamp, &m));
-            }
-            r
+            integrator.integrate(&mut m, &frame.depth_frame(world_from_camera))
         };
-        setup
-            .recorder
-            .with(|s| s.frame(&frame, Some(&world_from_camera)));
+        // The frame first, then the map it changed (the order replay needs).
+        let integrated = result.is_ok().then_some(&world_from_camera);
+        setup.recorder.with(|s| s.frame(&frame, integrated));
+        if result.is_ok() && setup.recorder.is_recording() {
+            let m = setup.map.read().unwrap_or_else(PoisonError::into_inner);
+            setup.recorder.with(|s| s.delta(frame.stamp, &m));
+        }
         let version = match result {
             Ok(r) => r.map_version,
             Err(e) => {

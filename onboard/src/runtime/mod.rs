@@ -19,12 +19,15 @@
 //! Shutdown: on the stop flag (Ctrl-C) a flying drone lands first; when the flight controller
 //! stays silent for [`AUTOPILOT_DEAD_AFTER`] the supervisor has already stopped the setpoints
 //! (the flight controller's own failsafe lands it), a landing is tried, and [`run`] returns
-//! [`RunError::AutopilotLost`].
+//! [`RunError::AutopilotLost`]. With `--sim-time`, simulation time that stops for
+//! [`CLOCK_STOPPED_AFTER`] of wall time (the simulator is gone) ends it with
+//! [`RunError::ClockStopped`].
 //!
 //! Not built yet: the rover (Nav2) loop; `run` refuses a rover config with a clear error.
 
 pub mod core;
 pub mod mapping;
+pub mod mcap_sink;
 
 #[cfg(test)]
 mod tests;
@@ -54,6 +57,8 @@ pub const AUTOPILOT_DEAD_AFTER: Duration = Duration::from_secs(5);
 const CONTROL_PERIOD: Duration = Duration::from_millis(25);
 /// How long startup waits for each part (the clock, the flight controller, the first frame).
 const STARTUP_WAIT: Duration = Duration::from_mins(1);
+/// Simulation time standing still this long (wall time) ends the run.
+pub const CLOCK_STOPPED_AFTER: Duration = Duration::from_secs(5);
 /// How often the run logs a status line (clock time).
 const STATUS_PERIOD_NS: i64 = 5_000_000_000;
 
@@ -102,6 +107,19 @@ pub trait RecordSink: Send {
     /// A log line.
     fn log(&mut self, stamp: Timestamp, level: Level, text: &str) {
         let _ = (stamp, level, text);
+    }
+    /// The state (as sent to the server).
+    fn state(&mut self, stamp: Timestamp, state: &wire::State) {
+        let _ = (stamp, state);
+    }
+    /// The topological graph, when it changed.
+    fn graph(&mut self, stamp: Timestamp, graph: &wire::TopoGraph) {
+        let _ = (stamp, graph);
+    }
+    /// Ends the recording with the final map; what was written, or why it failed.
+    fn finish(&mut self, stamp: Timestamp, map: &VoxelMap) -> Result<String, String> {
+        let _ = (stamp, map);
+        Ok(String::new())
     }
 }
 
@@ -156,8 +174,10 @@ pub struct RunOptions {
     pub sim_time: bool,
     /// Set (by Ctrl-C) to land or hold and end the run.
     pub stop: Arc<AtomicBool>,
-    /// Where records go.
+    /// Where records go (a sink installed here is used as it is).
     pub recorder: Recorder,
+    /// Without a sink in `recorder`: record to MCAP in `recording.dir` (DESIGN §4).
+    pub record: bool,
 }
 
 /// Why the run ended with an error.
@@ -181,6 +201,14 @@ pub enum RunError {
         silent_s: f64,
         /// What happened to the landing request.
         landing: String,
+    },
+    /// The simulation clock stopped (with `--sim-time`).
+    #[error(
+        "the simulation clock has not moved for {wall_s:.1} s of wall time: the simulator is gone"
+    )]
+    ClockStopped {
+        /// How long, wall time.
+        wall_s: f64,
     },
 }
 
@@ -337,6 +365,46 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         ),
     );
 
+    // The recording.
+    let rec = &if options.record && !options.recorder.is_recording() {
+        match config
+            .to_toml()
+            .map_err(|e| e.to_string())
+            .and_then(|toml| {
+                crate::record::Recorder::create(
+                    &config.recording,
+                    &config.robot.id,
+                    &toml,
+                    clock.now(),
+                )
+                .map_err(|e| e.to_string())
+            }) {
+            Ok(r) => {
+                log(
+                    rec,
+                    clock.now(),
+                    Level::Info,
+                    &format!("recording to {}", r.path().display()),
+                );
+                Recorder::new(Box::new(mcap_sink::McapSink::new(
+                    r,
+                    config.extrinsics.extrinsics(),
+                )))
+            }
+            Err(e) => {
+                log(
+                    rec,
+                    clock.now(),
+                    Level::Warn,
+                    &format!("not recording: {e}"),
+                );
+                rec.clone()
+            }
+        }
+    } else {
+        rec.clone()
+    };
+
     // The camera.
     let mut node =
         ros2::node(&ctx, "gta_onboard").map_err(|e| start_err("the ROS 2 node")(e.to_string()))?;
@@ -415,6 +483,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     let mut rt = Runtime::new(config);
     let mut refusal_logged = false;
     let mut last_status = clock.now();
+    let (mut last_now, mut frozen) = (clock.now(), 0u32);
     let result = loop {
         let now = clock.now();
         let fc_pose = ap.pose();
@@ -527,6 +596,17 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
             log(rec, now, Level::Error, &err.to_string());
             break Err(err);
         }
+        // Simulation time that stops moving: the simulator is gone (its flight controller with
+        // it, and every wait on the clock would never end).
+        frozen = if now.ns == last_now.ns { frozen + 1 } else { 0 };
+        last_now = now;
+        if options.sim_time && CONTROL_PERIOD * frozen >= CLOCK_STOPPED_AFTER {
+            let err = RunError::ClockStopped {
+                wall_s: CLOCK_STOPPED_AFTER.as_secs_f64(),
+            };
+            log(rec, now, Level::Error, &err.to_string());
+            break Err(err);
+        }
         std::thread::sleep(CONTROL_PERIOD);
     };
     let alerts = rt.take_alerts();
@@ -537,6 +617,23 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     std::thread::sleep(Duration::from_millis(300));
     mapper.stop();
     drop(capture);
+    {
+        let m = map.read().unwrap_or_else(PoisonError::into_inner);
+        let mut finished = None;
+        rec.with(|r| finished = Some(r.finish(clock.now(), &m)));
+        match finished {
+            Some(Ok(text)) if !text.is_empty() => {
+                log(
+                    rec,
+                    clock.now(),
+                    Level::Info,
+                    &format!("recording finished: {text}"),
+                );
+            }
+            Some(Err(e)) => log(rec, clock.now(), Level::Error, &format!("recording: {e}")),
+            _ => {}
+        }
+    }
     rec.close();
     if let Ok(up) = Arc::try_unwrap(up) {
         let _ = up.stop();
@@ -578,9 +675,11 @@ fn publish(
         up.push_alert(a);
     }
     if let Some(s) = fx.state {
+        rec.with(|r| r.state(now, &s));
         up.set_state(s);
     }
     if let Some(g) = fx.topo {
+        rec.with(|r| r.graph(now, &g));
         up.set_topo(g);
     }
 }
