@@ -142,6 +142,11 @@ pub struct StepRecord {
     pub command_id: Option<u64>,
     /// How the step ended: `reached`, `failed: …`, `stop`, `no usable answer: …`.
     pub outcome: String,
+    /// The brain's own time in this step (its reported latencies), milliseconds.
+    pub brain_ms: f64,
+    /// Everything else from the step's start to its decision (mirror copy, renders, prompt,
+    /// parsing, decoding, rollouts), milliseconds: the decision overhead.
+    pub overhead_ms: f64,
 }
 
 /// An episode as the operator API and the transcript see it.
@@ -1129,6 +1134,7 @@ impl Runner {
         let waypoints = self.waypoints.clone();
         let config = self.config.clone();
         let cache = self.cache.take();
+        let step_start = self.clock().now();
         let joined = tokio::task::spawn_blocking(move || {
             let mut cache = cache;
             let prepared = {
@@ -1198,12 +1204,17 @@ impl Runner {
             waypoint_m: None,
             command_id: None,
             outcome: "thinking".into(),
+            brain_ms: 0.0,
+            overhead_ms: 0.0,
         };
         self.push_record(&record);
         let robot = Point3::new(position[0], position[1], position[2]);
         let decided = self
             .decide(&prepared, &mirror, robot, context, bev_png, &mut record)
             .await;
+        let total_ms = duration_between(step_start, self.clock().now()).as_secs_f64() * 1e3;
+        record.brain_ms = record.exchanges.iter().map(|x| x.latency_ms).sum();
+        record.overhead_ms = (total_ms - record.brain_ms).max(0.0);
         let decision = match decided {
             Err(e) => {
                 record.outcome = format!("failed: {}", e.1);

@@ -74,6 +74,8 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
         .expect("the episode ends");
     assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
     assert_eq!(report.brain, "oracle (privileged)");
+    let overhead: Vec<f64> = report.steps.iter().map(|s| s.overhead_ms).collect();
+    eprintln!("decision overhead per step (ms, debug-profile test build): {overhead:.1?}");
     assert_eq!(report.checklist_exchanges.len(), 1);
     let last = report.steps.last().expect("steps");
     assert_eq!(last.outcome, "stop");
@@ -84,6 +86,7 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
         assert!(st.waypoint_m.is_some() && st.command_id.is_some());
         assert!(st.exchanges[0].images.first().is_some_and(|l| l == "bev"));
         assert_eq!(st.exchanges[0].images.len(), 5, "bev + 4 ego views");
+        assert!(st.overhead_ms > 0.0 && st.brain_ms == 0.0, "{st:?}");
     }
     let end = report.trajectory_m.last().expect("trajectory");
     assert!(
