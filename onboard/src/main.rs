@@ -15,8 +15,9 @@
 //! with status 1 if any fails.
 //!
 //! `replay` re-runs mapping from a recording's frames and camera poses, with the config stored
-//! in it, prints the map's content hash and whether it equals the one recorded at the end; it
-//! exits with status 1 on a mismatch (or when the recording has no final hash).
+//! in it, prints the map's content hash and whether it equals the one recorded at the end (and
+//! the periodic checkpoints at their map versions); it exits with status 1 on a mismatch, or
+//! when nothing could be checked.
 
 // A command-line tool: its report is its stdout.
 #![allow(clippy::print_stdout)]
@@ -139,8 +140,8 @@ fn replay(path: &std::path::Path, rate: Option<f64>, threads: Option<usize>) -> 
     };
     println!("robot: {}", report.robot_id);
     println!(
-        "frames: {} read, {} integrated, {} poses without a frame",
-        report.frames, report.integrated, report.unmatched
+        "frames: {} read, {} integrated, {} refused by the integrator, {} poses without a frame",
+        report.frames, report.integrated, report.refused, report.unmatched
     );
     println!(
         "time: {:.3} s, integration {:.3} s",
@@ -151,25 +152,31 @@ fn replay(path: &std::path::Path, rate: Option<f64>, threads: Option<usize>) -> 
         "map: version {}, content hash {}",
         report.map_version, report.content_hash
     );
+    println!(
+        "checkpoints: {} equal, {} different{}, {} at a version the replay did not reach",
+        report.checkpoints_equal,
+        report.checkpoints_different,
+        report
+            .first_difference
+            .map(|v| format!(" (first at map version {v})"))
+            .unwrap_or_default(),
+        report.checkpoints_skipped
+    );
+    let dropped = report
+        .recorded
+        .as_ref()
+        .and_then(|m| m.get("dropped_integrated"))
+        .map_or("?", String::as_str);
     match (report.recorded_hash(), report.matches()) {
-        (Some(h), Some(true)) => {
-            println!("recorded hash {h}: equal");
-            ExitCode::SUCCESS
-        }
-        (Some(h), _) => {
-            let dropped = report
-                .recorded
-                .as_ref()
-                .and_then(|m| m.get("dropped_integrated"))
-                .map_or("?", String::as_str);
-            println!(
-                "recorded hash {h}: DIFFERENT (integrated frames the recorder dropped: {dropped})"
-            );
-            ExitCode::FAILURE
-        }
-        (None, _) => {
-            println!("recorded hash: none (the recording was not finished)");
-            ExitCode::FAILURE
-        }
+        (Some(h), Some(true)) => println!("recorded hash {h}: equal"),
+        (Some(h), _) => println!(
+            "recorded hash {h}: DIFFERENT (integrated frames the recorder dropped: {dropped})"
+        ),
+        (None, _) => println!("recorded hash: none (the recording was not finished)"),
+    }
+    if report.ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
     }
 }

@@ -58,6 +58,10 @@ pub use schemas::Channel;
 
 /// Name of the metadata record written when recording starts.
 pub const META_RECORDING: &str = "gta.recording";
+/// Name of the metadata records [`Recorder::record_map`] writes with each cloud: the map's
+/// content hash at a map version, which [`replay`] checks when it reaches that version (so even
+/// a recording that was never finished can be checked).
+pub const META_CHECKPOINT: &str = "gta.checkpoint";
 /// Name of the metadata record written by [`Recorder::finish`].
 pub const META_FINAL: &str = "gta.final";
 /// Extension of recording files.
@@ -239,9 +243,26 @@ enum Item {
         name: String,
         msg: String,
     },
-    Final {
+    /// A metadata record; `final_counts`: add the drop counters (the `gta.final` record).
+    Meta {
+        name: &'static str,
         metadata: std::collections::BTreeMap<String, String>,
+        final_counts: bool,
     },
+}
+
+impl std::fmt::Debug for Item {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let kind = match self {
+            Self::Frame { .. } => "Frame",
+            Self::Tf { .. } => "Tf",
+            Self::Points { .. } => "Points",
+            Self::Proto { .. } => "Proto",
+            Self::Log { .. } => "Log",
+            Self::Meta { .. } => "Meta",
+        };
+        write!(f, "{kind}({} bytes)", self.size())
+    }
 }
 
 impl Item {
@@ -257,7 +278,7 @@ impl Item {
             Self::Points { data, .. } => data.len(),
             Self::Proto { bytes, .. } => bytes.len(),
             Self::Log { msg, .. } => msg.len(),
-            Self::Tf { .. } | Self::Final { .. } => 64,
+            Self::Tf { .. } | Self::Meta { .. } => 64,
         }
     }
 }
@@ -449,9 +470,12 @@ impl Recorder {
         self.send(Item::Tf { stamp, transforms })
     }
 
-    /// The map's surface as a point cloud, if [`RecorderOptions::map_points_period`] has passed
-    /// since the last one (or there was none). Extracting the points reads the whole map on
-    /// the caller's thread (≈ 1 ms per 1000 blocks). Returns whether a cloud was queued.
+    /// The map's surface as a point cloud and a checkpoint of its content hash
+    /// ([`META_CHECKPOINT`]), if [`RecorderOptions::map_points_period`] has passed since the last
+    /// one (or there was none). Call it after integrating a frame (before or after recording
+    /// the frame: replay checks a checkpoint when its map reaches the checkpoint's version).
+    /// Extracting the points and hashing read the whole map on the caller's thread (a few ms
+    /// for a room at 5 cm). Returns whether a cloud was queued.
     pub fn record_map(&mut self, now: Timestamp, map: &VoxelMap) -> bool {
         let due = self.last_points.is_none_or(|last| {
             crate::hal::duration_between(last, now) >= self.options.map_points_period
@@ -460,7 +484,21 @@ impl Recorder {
             return false;
         }
         self.last_points = Some(now);
+        self.record_checkpoint(now, map);
         self.record_map_now(now, map)
+    }
+
+    /// A checkpoint of the map's content hash at its current version ([`META_CHECKPOINT`]).
+    pub fn record_checkpoint(&mut self, now: Timestamp, map: &VoxelMap) -> bool {
+        let mut metadata = std::collections::BTreeMap::new();
+        metadata.insert("content_hash".to_owned(), hex(&map.content_hash()));
+        metadata.insert("map_version".to_owned(), map.version().to_string());
+        metadata.insert("stamp_ns".to_owned(), i64::from(now).to_string());
+        self.send(Item::Meta {
+            name: META_CHECKPOINT,
+            metadata,
+            final_counts: false,
+        })
     }
 
     /// The map's surface as a point cloud, now.
@@ -532,7 +570,11 @@ impl Recorder {
         metadata.insert("frames".to_owned(), self.frames.to_string());
         metadata.insert("integrated_frames".to_owned(), self.integrated.to_string());
         metadata.insert("end_ns".to_owned(), i64::from(now).to_string());
-        let item = Item::Final { metadata };
+        let item = Item::Meta {
+            name: META_FINAL,
+            metadata,
+            final_counts: true,
+        };
         // The final record waits for room: it must not be dropped.
         let sent = self.tx.as_ref().is_some_and(|tx| tx.send(item).is_ok());
         self.close();

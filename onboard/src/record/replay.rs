@@ -20,7 +20,7 @@ use gta_proto::wire::Timestamp;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 
 use super::schemas::{self, Channel};
-use super::{META_FINAL, META_RECORDING, hex};
+use super::{META_CHECKPOINT, META_FINAL, META_RECORDING, hex};
 use crate::config::Config;
 use crate::hal::{Clock, duration_between};
 use crate::mapping::{CameraIntrinsics, DepthFrame, DepthImage, TsdfIntegrator};
@@ -82,12 +82,22 @@ pub struct ReplayReport {
     pub integrated: u64,
     /// Integrated-pose messages without a matching frame (not integrated).
     pub unmatched: u64,
+    /// Frames the integrator refused (as it did when recording: the map is left alone).
+    pub refused: u64,
     /// The map after replay: content hash (hex) and version.
     pub content_hash: String,
     /// Its version.
     pub map_version: u64,
     /// The `gta.final` metadata, if the recording was finished.
     pub recorded: Option<BTreeMap<String, String>>,
+    /// Checkpoints (`gta.checkpoint`) whose hash the replayed map had at their version.
+    pub checkpoints_equal: u64,
+    /// Checkpoints whose hash differed at their version (the first: map version, hash).
+    pub checkpoints_different: u64,
+    /// The first differing checkpoint's map version.
+    pub first_difference: Option<u64>,
+    /// Checkpoints at another version than the replayed map's (frames lost before them).
+    pub checkpoints_skipped: u64,
     /// Time spent, on the clock given to [`replay`].
     pub elapsed: Duration,
     /// Time spent in integration alone.
@@ -103,9 +113,16 @@ impl ReplayReport {
             .map(String::as_str)
     }
 
-    /// Whether the replayed hash equals the recorded one (`None`: the recording has none).
+    /// Whether the replayed hash equals the recorded final one (`None`: the recording has
+    /// none).
     pub fn matches(&self) -> Option<bool> {
         self.recorded_hash().map(|h| h == self.content_hash)
+    }
+
+    /// The verdict of `gta-onboard replay`: no checkpoint differs, and the final hash is equal
+    /// (or, for a recording that was never finished, at least one checkpoint was checked).
+    pub fn ok(&self) -> bool {
+        self.checkpoints_different == 0 && self.matches().unwrap_or(self.checkpoints_equal > 0)
     }
 }
 
@@ -213,14 +230,21 @@ pub fn replay(
         frames: 0,
         integrated: 0,
         unmatched: 0,
+        refused: 0,
         content_hash: String::new(),
         map_version: 0,
         recorded: None,
+        checkpoints_equal: 0,
+        checkpoints_different: 0,
+        first_difference: None,
+        checkpoints_skipped: 0,
         elapsed: Duration::ZERO,
         integrate_time: Duration::ZERO,
     };
     // (first integrated stamp, when it was integrated) for pacing
     let mut pace: Option<(i64, Timestamp)> = None;
+    // checkpoints not yet reached: map version -> recorded hash
+    let mut checkpoints: BTreeMap<u64, String> = BTreeMap::new();
     while let Some(event) = reader.next_event() {
         match event.map_err(bad)? {
             mcap::sans_io::LinearReadEvent::ReadRequest(n) => {
@@ -261,6 +285,20 @@ pub fn replay(
                         });
                         report.robot_id = m.metadata.get("robot_id").cloned().unwrap_or_default();
                         report.config_toml = toml;
+                    }
+                    mcap::records::Record::Metadata(c) if c.name == META_CHECKPOINT => {
+                        let version = c.metadata.get("map_version").and_then(|v| v.parse().ok());
+                        let hash = c.metadata.get("content_hash").cloned();
+                        match (mapper.as_ref(), version, hash) {
+                            (Some(m), Some(v), Some(h)) if v >= m.map.version() => {
+                                // checked when the replayed map reaches version v (now, or
+                                // after the frame it follows, for a recorder that wrote the
+                                // checkpoint before the frame)
+                                checkpoints.insert(v, h);
+                                check(m, &mut checkpoints, &mut report);
+                            }
+                            _ => report.checkpoints_skipped += 1,
+                        }
                     }
                     mcap::records::Record::Metadata(m) if m.name == META_FINAL => {
                         report.recorded = Some(m.metadata);
@@ -342,11 +380,14 @@ pub fn replay(
                                     color: Some(color),
                                 };
                                 let t0 = clock.now();
-                                m.integrator
-                                    .integrate(&mut m.map, &frame)
-                                    .map_err(|e| ReplayError::Mapping(e.to_string()))?;
+                                let result = m.integrator.integrate(&mut m.map, &frame);
                                 report.integrate_time += duration_between(t0, clock.now());
-                                report.integrated += 1;
+                                if result.is_ok() {
+                                    report.integrated += 1;
+                                    check(m, &mut checkpoints, &mut report);
+                                } else {
+                                    report.refused += 1;
+                                }
                             }
                             _ => {}
                         }
@@ -359,10 +400,30 @@ pub fn replay(
     let Some(m) = mapper else {
         return Err(ReplayError::NoConfig(path.to_owned()));
     };
+    report.checkpoints_skipped += checkpoints.len() as u64;
     report.content_hash = hex(&m.map.content_hash());
     report.map_version = m.map.version();
     report.elapsed = duration_between(started, clock.now());
     Ok(report)
+}
+
+/// Checks the checkpoint at the map's version, if there is one, and drops those it passed.
+fn check(m: &Mapper, checkpoints: &mut BTreeMap<u64, String>, report: &mut ReplayReport) {
+    let v = m.map.version();
+    while let Some(entry) = checkpoints.first_entry() {
+        if *entry.key() > v {
+            break;
+        }
+        let (cv, hash) = entry.remove_entry();
+        if cv < v {
+            report.checkpoints_skipped += 1;
+        } else if hash == hex(&m.map.content_hash()) {
+            report.checkpoints_equal += 1;
+        } else {
+            report.checkpoints_different += 1;
+            report.first_difference.get_or_insert(v);
+        }
+    }
 }
 
 /// Sleeps until the frame stamped `stamp` is due at `rate` times the recorded pace.

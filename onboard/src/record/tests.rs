@@ -383,6 +383,9 @@ fn replay_reproduces_the_recorded_content_hash() {
     assert_eq!(r.content_hash, hex(&w.map.content_hash()));
     assert_eq!(r.map_version, w.map.version());
     assert_eq!(r.matches(), Some(true));
+    // the checkpoints at the first frame and a second later
+    assert_eq!((r.checkpoints_equal, r.checkpoints_different), (2, 0));
+    assert!(r.ok());
     // With another thread count too.
     let r2 = replay(
         &w.path,
@@ -406,6 +409,10 @@ fn replay_of_a_recording_missing_a_frame_reports_a_mismatch() {
     assert_eq!(r.integrated, w.integrated as u64 - 1);
     assert_eq!(r.recorded_hash(), Some(hex(&w.map.content_hash()).as_str()));
     assert_eq!(r.matches(), Some(false));
+    assert!(!r.ok());
+    // the first checkpoint (frame 0) still agrees; the last is at a version replay never had
+    assert_eq!(r.checkpoints_equal, 1);
+    assert_eq!(r.checkpoints_skipped, 1);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -420,13 +427,23 @@ fn an_unfinished_recording_replays_without_a_recorded_hash() {
         Timestamp::from_ns(START_NS),
     )
     .unwrap();
+    let mut integrator = TsdfIntegrator::new(config.mapping.integrator_config()).unwrap();
+    let mut map = VoxelMap::new(config.mapping.map_params().unwrap());
     let cam = camera([0.0, 0.0, 1.2], 0.3);
-    rec.record_frame(&render(START_NS, &cam), Some(&cam));
+    let frame = render(START_NS, &cam);
+    integrator
+        .integrate(&mut map, &frame.depth_frame(cam))
+        .unwrap();
+    rec.record_frame(&frame, Some(&cam));
+    assert!(rec.record_map(frame.stamp, &map));
     let path = rec.path().to_owned();
     drop(rec);
     let r = replay(&path, &ReplayOptions::default(), &ManualClock::default()).unwrap();
     assert_eq!(r.integrated, 1);
     assert_eq!(r.matches(), None);
+    // checked against the checkpoint instead
+    assert_eq!(r.checkpoints_equal, 1);
+    assert!(r.ok());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -554,5 +571,52 @@ fn a_full_queue_drops_and_counts() {
         metadata[META_FINAL]["dropped_integrated"],
         s.dropped.to_string()
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn checkpoints_written_before_their_frame_are_checked_too() {
+    let dir = temp_dir("order");
+    let config = config();
+    let mut rec = Recorder::with_options(
+        options(&dir),
+        "r1",
+        &config.to_toml().unwrap(),
+        Timestamp::from_ns(START_NS),
+    )
+    .unwrap();
+    let mut integrator = TsdfIntegrator::new(config.mapping.integrator_config()).unwrap();
+    let mut map = VoxelMap::new(config.mapping.map_params().unwrap());
+    for i in 0..4 {
+        let stamp = START_NS + i * 500_000_000;
+        #[allow(clippy::cast_precision_loss)]
+        let cam = camera([0.0, 0.0, 1.2], i as f64);
+        let frame = render(stamp, &cam);
+        integrator
+            .integrate(&mut map, &frame.depth_frame(cam))
+            .unwrap();
+        // the run loop's order: the map right after integrating, then the frame
+        rec.record_map(frame.stamp, &map);
+        rec.record_frame(&frame, Some(&cam));
+    }
+    let fin = rec
+        .finish(Timestamp::from_ns(START_NS + 2_000_000_000), &map)
+        .unwrap();
+    let r = replay(
+        &fin.path,
+        &ReplayOptions::default(),
+        &ManualClock::default(),
+    )
+    .unwrap();
+    // one cloud and checkpoint a second: at frames 0 and 2
+    assert_eq!(
+        (
+            r.checkpoints_equal,
+            r.checkpoints_different,
+            r.checkpoints_skipped
+        ),
+        (2, 0, 0)
+    );
+    assert_eq!(r.matches(), Some(true));
     let _ = std::fs::remove_dir_all(&dir);
 }

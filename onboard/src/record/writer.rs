@@ -16,9 +16,7 @@ use gta_proto::wire::Timestamp;
 use nalgebra::Isometry3;
 
 use super::schemas::{self, Channel, Log, POINT_FIELD_FLOAT32, PointCloud2, PointField};
-use super::{
-    Item, META_FINAL, META_RECORDING, RecordError, RecorderOptions, Shared, enforce_quota,
-};
+use super::{Item, META_RECORDING, RecordError, RecorderOptions, Shared, enforce_quota};
 use crate::ros2::capture::{CapturedFrame, DepthData};
 
 /// A `Write + Seek` that counts the bytes written (the file's size so far).
@@ -246,23 +244,28 @@ impl Writer {
                 };
                 self.write(Channel::Log, stamp, &schemas::cdr_message(&log))?;
             }
-            Item::Final { metadata } => {
-                let mut metadata = metadata;
-                let s = &self.shared;
-                metadata.insert(
-                    "dropped".to_owned(),
-                    s.dropped.load(Ordering::Relaxed).to_string(),
-                );
-                metadata.insert(
-                    "dropped_integrated".to_owned(),
-                    s.dropped_integrated.load(Ordering::Relaxed).to_string(),
-                );
+            Item::Meta {
+                name,
+                mut metadata,
+                final_counts,
+            } => {
+                if final_counts {
+                    let s = &self.shared;
+                    metadata.insert(
+                        "dropped".to_owned(),
+                        s.dropped.load(Ordering::Relaxed).to_string(),
+                    );
+                    metadata.insert(
+                        "dropped_integrated".to_owned(),
+                        s.dropped_integrated.load(Ordering::Relaxed).to_string(),
+                    );
+                }
                 if let Some(m) = self.mcap.as_mut() {
                     m.write_metadata(&mcap::records::Metadata {
-                        name: META_FINAL.to_owned(),
+                        name: name.to_owned(),
                         metadata,
                     })
-                    .map_err(mcap_err("writing the final metadata"))?;
+                    .map_err(mcap_err("writing metadata"))?;
                 }
             }
         }
