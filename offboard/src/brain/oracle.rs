@@ -47,6 +47,11 @@ impl OracleBrain {
 
     /// The point it aims at from `position` (world x, y), or `None` for stop.
     pub fn target(&self, position: [f64; 3]) -> Option<[f64; 2]> {
+        self.target_within(position, self.lookahead_m)
+    }
+
+    /// [`OracleBrain::target`] with another lookahead.
+    fn target_within(&self, position: [f64; 3], lookahead_m: f64) -> Option<[f64; 2]> {
         if dist2(position, self.goal) <= self.stop_radius_m {
             return None;
         }
@@ -77,7 +82,7 @@ impl OracleBrain {
             s0 += len;
         }
         // Walk `lookahead` further along the path, less what it takes to get back onto it.
-        let ahead = (self.lookahead_m - best.0).max(0.0);
+        let ahead = (lookahead_m - best.0).max(0.0);
         let mut s = best.1 + ahead;
         for &(a, b, len) in &segs {
             if s <= len {
@@ -87,14 +92,14 @@ impl OracleBrain {
                     return Some(q);
                 }
                 // Far from the path: head straight for its nearest point, at most lookahead.
-                return Some(clamp_towards(position, q, self.lookahead_m));
+                return Some(clamp_towards(position, q, lookahead_m));
             }
             s -= len;
         }
         Some(clamp_towards(
             position,
             [self.goal[0], self.goal[1]],
-            self.lookahead_m,
+            lookahead_m,
         ))
     }
 
@@ -110,7 +115,15 @@ impl OracleBrain {
         })?;
         let checklist =
             json!([{"done": false, "item": "Follow the instruction to its goal and stop there"}]);
-        let Some([x, y]) = self.target(ctx.position) else {
+        // Each earlier answer in the conversation was refused (the episode sends the error back):
+        // aim half as far per refusal, since a far point is the likeliest to be unobserved.
+        let refusals = request
+            .messages
+            .iter()
+            .filter(|m| m.role == super::Role::Assistant)
+            .count();
+        let lookahead_m = self.lookahead_m / f64::from(1u32 << refusals.min(4));
+        let Some(target) = self.target_within(ctx.position, lookahead_m) else {
             let done = json!([{"done": true, "item": "Follow the instruction to its goal and stop there"}]);
             // The same shape ends a proposal and a step.
             return Ok(json!({
@@ -120,6 +133,7 @@ impl OracleBrain {
             })
             .to_string());
         };
+        let [x, y] = inside_bev(&ctx, target);
         let [u, v] = ctx.bev.world_to_uv(x, y);
         let (u, v) = (u.round().clamp(0.0, 1000.0), v.round().clamp(0.0, 1000.0));
         let reasoning = format!(
@@ -140,6 +154,40 @@ impl OracleBrain {
         }
         .to_string())
     }
+}
+
+/// Margin kept from the BEV's edge, in grid units: the edge is where the map ends.
+const BEV_MARGIN: f64 = 30.0;
+
+/// `target`, pulled back towards the robot until it lies inside the BEV (with a margin): a point
+/// off the image cannot be named, and clamping it to the border would name another place.
+fn inside_bev(ctx: &super::StepContext, target: [f64; 2]) -> [f64; 2] {
+    let inside = |p: [f64; 2]| {
+        let [u, v] = ctx.bev.world_to_uv(p[0], p[1]);
+        (BEV_MARGIN..=1000.0 - BEV_MARGIN).contains(&u)
+            && (BEV_MARGIN..=1000.0 - BEV_MARGIN).contains(&v)
+    };
+    if inside(target) {
+        return target;
+    }
+    let from = [ctx.position[0], ctx.position[1]];
+    let at = |t: f64| {
+        [
+            from[0] + t * (target[0] - from[0]),
+            from[1] + t * (target[1] - from[1]),
+        ]
+    };
+    // The robot is inside its own map; bisect for the farthest inside point on the way.
+    let (mut lo, mut hi) = (0.0, 1.0);
+    for _ in 0..30 {
+        let mid = 0.5 * (lo + hi);
+        if inside(at(mid)) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    at(lo)
 }
 
 fn dist2(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -206,6 +254,43 @@ mod tests {
                 bev: bev(),
             }),
         }
+    }
+
+    fn move_uv(text: &str) -> (f64, f64) {
+        match parse_step_answer(text).unwrap().action {
+            Action::Move(m) => (m.u, m.v),
+            other => panic!("not a move: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn keeps_the_target_inside_the_bev_and_aims_shorter_after_each_refusal() {
+        // A path leaving the 10 m BEV to the right: the target is pulled back inside it, on the
+        // way from the robot (not clamped onto the border somewhere else).
+        let o = OracleBrain::new(
+            &[[5.0, 5.0, 0.0], [30.0, 5.0, 0.0]],
+            [30.0, 5.0, 0.0],
+            8.0,
+            1.0,
+        );
+        let mut req = request(Purpose::Step, [5.0, 5.0, 0.0]);
+        let (u, v) = move_uv(&o.answer(&req).unwrap());
+        assert!((960.0..=970.0).contains(&u), "u {u}");
+        assert!((v - 500.0).abs() < 1.0, "v {v}");
+
+        // After a refused answer it aims half as far: 4 m ahead → u 900.
+        let o = OracleBrain::new(
+            &[[1.0, 5.0, 0.0], [9.0, 5.0, 0.0]],
+            [9.0, 5.0, 0.0],
+            4.0,
+            0.5,
+        );
+        req = request(Purpose::Step, [1.0, 5.0, 0.0]);
+        assert_eq!(move_uv(&o.answer(&req).unwrap()).0, 500.0);
+        req.messages.push(Message::text(Role::Assistant, "{}"));
+        req.messages
+            .push(Message::text(Role::User, "that point is unobserved"));
+        assert_eq!(move_uv(&o.answer(&req).unwrap()).0, 300.0);
     }
 
     #[test]
