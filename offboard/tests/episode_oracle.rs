@@ -440,3 +440,96 @@ async fn a_link_cut_mid_move_is_waited_out_and_the_episode_still_succeeds() {
     s.link.shutdown().await.expect("shutdown");
     let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_robots_run_their_own_episodes_at_once() {
+    let (s, tokens) = common::server_with(&["r2"]).await;
+    let map = Room::with_table().build(default_params()).expect("room");
+    let logs = [
+        Arc::new(Mutex::new(Log::default())),
+        Arc::new(Mutex::new(Log::default())),
+    ];
+    let r1 = tokio::spawn(robot_stand_in(
+        s.link.addr,
+        s.creds.cert_pem.clone(),
+        hello("r1", &s.token),
+        map.clone(),
+        [1.0, 1.0, 0.0],
+        logs[0].clone(),
+    ));
+    let r2 = tokio::spawn(robot_stand_in(
+        s.link.addr,
+        s.creds.cert_pem.clone(),
+        hello("r2", &tokens[0]),
+        map,
+        [1.0, 3.2, 0.0],
+        logs[1].clone(),
+    ));
+    let hub = s.link.hub.clone();
+    tokio::time::timeout(Duration::from_secs(10), async {
+        while hub.robots().iter().filter(|r| r.connected).count() < 2 {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await
+    .expect("both connected");
+    let manager = EpisodeManager::new(
+        hub.clone(),
+        Arc::new(SystemClock::new()),
+        settings(2),
+        BrainSource::Oracle(OracleSection::default()),
+    );
+    let goals = [[4.8, 1.0, 0.0], [4.8, 3.2, 0.0]];
+    for (robot, (start, goal)) in ["r1", "r2"]
+        .iter()
+        .zip([[1.0, 1.0, 0.0], [1.0, 3.2, 0.0]].iter().zip(goals))
+    {
+        manager
+            .start(
+                robot,
+                &EpisodeSpec {
+                    instruction: "Go to the far end of the room.".into(),
+                    oracle: Some(OracleSpec {
+                        reference_path: vec![*start, goal],
+                        goal,
+                    }),
+                },
+            )
+            .expect("started");
+    }
+    for (i, robot) in ["r1", "r2"].iter().enumerate() {
+        let report = manager
+            .wait_finished(robot, Duration::from_mins(1))
+            .await
+            .expect("the episode ends");
+        assert_eq!(
+            report.status,
+            EpisodeStatus::Stopped,
+            "{robot}: {:?}",
+            report.reason
+        );
+        assert_eq!(report.robot_id, *robot);
+        // Every GoTo this robot got kept it on its own side of the table.
+        let commands = logs[i].lock().expect("log").commands.clone();
+        let ys: Vec<f64> = commands
+            .iter()
+            .filter_map(|c| match c {
+                downlink::Body::GoTo(g) => g.target_m.map(|t| t.y),
+                _ => None,
+            })
+            .collect();
+        assert!(!ys.is_empty());
+        assert!(
+            ys.iter().all(|y| (y - goals[i][1]).abs() < 0.6),
+            "{robot}: {ys:?}"
+        );
+        let end = report.trajectory_m.last().expect("trajectory");
+        assert!(
+            (end[0] - goals[i][0]).hypot(end[1] - goals[i][1]) <= 1.0,
+            "{robot}: {end:?}"
+        );
+    }
+    s.link.shutdown().await.expect("shutdown");
+    let _ = tokio::time::timeout(Duration::from_secs(5), r1).await;
+    let _ = tokio::time::timeout(Duration::from_secs(5), r2).await;
+}

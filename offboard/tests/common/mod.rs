@@ -233,9 +233,18 @@ pub struct Server {
 }
 
 pub async fn server() -> Server {
+    server_with(&[]).await.0
+}
+
+/// A server accepting `r1` and the robots of `more`; their tokens in order.
+pub async fn server_with(more: &[&str]) -> (Server, Vec<String>) {
     let creds = ServerCredentials::generate_localhost().expect("credentials");
     let mut tokens = TokenStore::new();
     let token = tokens.issue("r1").expect("token");
+    let others: Vec<String> = more
+        .iter()
+        .map(|r| tokens.issue(r).expect("token"))
+        .collect();
     let server = link::serve(
         "127.0.0.1:0".parse().expect("addr"),
         &creds,
@@ -243,11 +252,14 @@ pub async fn server() -> Server {
     )
     .await
     .expect("serve");
-    Server {
-        link: server,
-        creds,
-        token,
-    }
+    (
+        Server {
+            link: server,
+            creds,
+            token,
+        },
+        others,
+    )
 }
 
 pub async fn wait_connected(hub: &link::Hub) {
