@@ -590,6 +590,8 @@ pub struct Servo {
     pub rate_radps: f64,
     /// Wait after reaching an angle before the frame counts, seconds.
     pub settle_s: f64,
+    /// `[servo.pwm]`: drive the servo on Linux sysfs PWM (absent: its angle comes from ROS 2).
+    pub pwm: Option<crate::servo::PwmConfig>,
 }
 
 impl Default for Servo {
@@ -600,6 +602,7 @@ impl Default for Servo {
             max_angle_rad: std::f64::consts::PI,
             rate_radps: 1.5,
             settle_s: 0.3,
+            pwm: None,
         }
     }
 }
@@ -1044,6 +1047,9 @@ impl Config {
             }
             c.positive("servo.rate_radps", servo.rate_radps);
             c.non_negative("servo.settle_s", servo.settle_s);
+            if let Some(Err(e)) = servo.pwm.as_ref().map(crate::servo::PwmConfig::check) {
+                c.0.push("servo.pwm", e);
+            }
         }
         match self.scan_mode() {
             ScanMode::Servo if !servo.enabled => {

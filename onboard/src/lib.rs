@@ -33,6 +33,7 @@ pub mod record;
 pub mod ros2;
 pub mod runtime;
 pub mod safety;
+pub mod servo;
 pub mod topo;
 pub mod uplink;
 pub mod validate;

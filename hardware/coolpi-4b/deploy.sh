@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Builds gta-onboard for the CoolPi 4B (aarch64), copies it with the config, the systemd units,
+# the udev rules and the sysctl settings to HOST over ssh, installs them and enables the service
+# (it does not start it). See hardware/README.md.
+#   hardware/coolpi-4b/deploy.sh pi@drone1.local [--dry-run] [--binary PATH] [--native]
+set -euo pipefail
+ROBOT_DIR="$(cd "$(dirname "$0")" && pwd)"
+UNITS="gta-onboard.service realsense-camera.service"
+EXTRA_FILES="99-gta.rules:/etc/udev/rules.d/99-gta.rules 90-gta.conf:/etc/sysctl.d/90-gta.conf"
+export ROBOT_DIR UNITS EXTRA_FILES
+# shellcheck source=SCRIPTDIR/../deploy-lib.sh
+source "$ROBOT_DIR/../deploy-lib.sh"
+deploy_main "$@"
