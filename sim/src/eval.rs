@@ -1,9 +1,12 @@
 //! Scoring agents' trajectories against episode files (the `gta-sim metrics` command).
 //!
 //! Distances to the goal are geodesic on the scene's ground-truth grid (the scene must be a
-//! generated house, `scene_id` `gta:seed:N`, which is regenerated from its seed) or Euclidean.
-//! Geodesic distances are measured on the floor plane of the chosen vehicle's grid; heights are
-//! ignored. Path lengths and nDTW always use the Euclidean distance between recorded positions,
+//! generated house, `scene_id` `gta:seed:N` or `gta:seed:N:2f`, which is regenerated from its
+//! seed) or Euclidean. Geodesic distances are measured on the floor plane of the chosen vehicle's
+//! grid of the floor a point is on; in a two-storey house a point's floor is given by its height
+//! ([`StoreyTruth::level_of`]), and the drone's distance across floors goes through the
+//! stairwell: the geodesic to the stair on one floor, the climb ([`crate::world::storey::Stair::climb_m`]),
+//! the geodesic from the stair on the other (the rover has none across floors). Path lengths and nDTW always use the Euclidean distance between recorded positions,
 //! as VLN-CE does.
 
 use std::collections::BTreeMap;
@@ -14,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::episode::{EpisodeFile, GroundTruthFile, TrajectoryFile, habitat_to_world};
 use crate::metrics::{self, EpisodeMetrics, Euclidean, GoalDistance, Summary};
 use crate::truth::{DistanceField, NavGrid, Vehicle};
+use crate::world::storey::{self, StoreyTruth};
 use crate::world::{Scene, generate_house};
 
 /// How distances to the goal are measured.
@@ -40,9 +44,17 @@ pub enum Error {
     MissingGroundTruth(String),
     /// Geodesic distances need a generated scene.
     #[error(
-        "episode {episode} has scene_id {scene_id:?}: geodesic distances need a gta scene (scene_id gta:seed:N); score it with --distance euclidean"
+        "episode {episode} has scene_id {scene_id:?}: geodesic distances need a gta scene (scene_id gta:seed:N or gta:seed:N:2f); score it with --distance euclidean"
     )]
     NotAGtaScene {
+        /// The episode.
+        episode: String,
+        /// Its scene id.
+        scene_id: String,
+    },
+    /// A two-storey scene id whose seed gives no stair.
+    #[error("episode {episode} has scene_id {scene_id:?}, but that seed gives no two-storey house")]
+    NoStair {
         /// The episode.
         episode: String,
         /// Its scene id.
@@ -112,6 +124,61 @@ impl GoalDistance for Geodesic<'_> {
     }
 }
 
+/// The distance to a goal in a two-storey house; positions in Habitat coordinates.
+struct StoreyGeodesic<'a> {
+    truth: &'a StoreyTruth,
+    goal_level: u32,
+    /// From the goal, on its floor.
+    here: DistanceField<'a>,
+    /// The drone's: from the stair on the other floor, and what the rest costs (the climb and
+    /// the goal floor's geodesic from the stair to the goal).
+    other: Option<(DistanceField<'a>, f64)>,
+}
+
+impl<'a> StoreyGeodesic<'a> {
+    /// `None` if the goal (world frame) is off its floor's grid.
+    fn new(truth: &'a StoreyTruth, vehicle: Vehicle, goal: [f64; 3]) -> Option<Self> {
+        let goal_level = truth.level_of(goal);
+        let here = truth
+            .grid(vehicle, goal_level)
+            .distance_field([goal[0], goal[1]])?;
+        let stair = truth.stair();
+        let (near, far) = if goal_level == 0 {
+            (stair.entry, stair.exit)
+        } else {
+            (stair.exit, stair.entry)
+        };
+        let other = if vehicle == Vehicle::Drone {
+            here.distance_from(near).and_then(|rest| {
+                let field = truth
+                    .grid(vehicle, u32::from(goal_level == 0))
+                    .distance_field(far)?;
+                Some((field, rest + stair.climb_m()))
+            })
+        } else {
+            None
+        };
+        Some(Self {
+            truth,
+            goal_level,
+            here,
+            other,
+        })
+    }
+}
+
+impl GoalDistance for StoreyGeodesic<'_> {
+    fn distance_to_goal(&self, p: [f64; 3]) -> Option<f64> {
+        let w = habitat_to_world(p);
+        if self.truth.level_of(w) == self.goal_level {
+            self.here.distance_from([w[0], w[1]])
+        } else {
+            let (field, rest) = self.other.as_ref()?;
+            field.distance_from([w[0], w[1]]).map(|d| d + rest)
+        }
+    }
+}
+
 /// Scores `trajectories` against `episodes`; the dense reference paths come from `gt` when given,
 /// else from each episode's `reference_path`.
 pub fn evaluate(
@@ -141,6 +208,7 @@ pub fn evaluate(
     }
     // Scenes are regenerated once per seed.
     let mut grids: BTreeMap<u64, (Scene, NavGrid)> = BTreeMap::new();
+    let mut storeys: BTreeMap<u64, Option<StoreyTruth>> = BTreeMap::new();
     let mut reports = Vec::with_capacity(episodes.episodes.len());
     for episode in &episodes.episodes {
         let id = episode.episode_id.to_string();
@@ -163,27 +231,48 @@ pub fn evaluate(
         let metrics = match mode {
             DistanceMode::Euclidean => metrics::score(trajectory, reference, &Euclidean { goal }),
             DistanceMode::Geodesic => {
-                let seed = Scene::parse_seed_scene_id(&episode.scene_id).ok_or_else(|| {
-                    Error::NotAGtaScene {
-                        episode: id.clone(),
-                        scene_id: episode.scene_id.clone(),
-                    }
-                })?;
-                let (_, grid) = grids.entry(seed).or_insert_with(|| {
-                    let scene = generate_house(seed);
-                    let grid = NavGrid::new(&scene, vehicle);
-                    (scene, grid)
-                });
-                let w = habitat_to_world(goal);
-                let field =
-                    grid.distance_field([w[0], w[1]])
+                if let Some(seed) = storey::parse_scene_id(&episode.scene_id) {
+                    let truth = storeys
+                        .entry(seed)
+                        .or_insert_with(|| {
+                            storey::generate_two_storey_house(seed).map(|h| StoreyTruth::new(&h))
+                        })
+                        .as_ref()
+                        .ok_or_else(|| Error::NoStair {
+                            episode: id.clone(),
+                            scene_id: episode.scene_id.clone(),
+                        })?;
+                    let distance = StoreyGeodesic::new(truth, vehicle, habitat_to_world(goal))
                         .ok_or_else(|| Error::GoalOffGrid {
                             episode: id.clone(),
                             scene_id: episode.scene_id.clone(),
                             vehicle: vehicle.name(),
                             goal,
                         })?;
-                metrics::score(trajectory, reference, &Geodesic { field })
+                    metrics::score(trajectory, reference, &distance)
+                } else {
+                    let seed = Scene::parse_seed_scene_id(&episode.scene_id).ok_or_else(|| {
+                        Error::NotAGtaScene {
+                            episode: id.clone(),
+                            scene_id: episode.scene_id.clone(),
+                        }
+                    })?;
+                    let (_, grid) = grids.entry(seed).or_insert_with(|| {
+                        let scene = generate_house(seed);
+                        let grid = NavGrid::new(&scene, vehicle);
+                        (scene, grid)
+                    });
+                    let w = habitat_to_world(goal);
+                    let field =
+                        grid.distance_field([w[0], w[1]])
+                            .ok_or_else(|| Error::GoalOffGrid {
+                                episode: id.clone(),
+                                scene_id: episode.scene_id.clone(),
+                                vehicle: vehicle.name(),
+                                goal,
+                            })?;
+                    metrics::score(trajectory, reference, &Geodesic { field })
+                }
             }
         }
         .map_err(|source| Error::Metric {

@@ -8,8 +8,8 @@
 //! is the `geodesic_distance`. Instructions name the stair's room and the goal room by what it is
 //! and what lies under it ("the office above the kitchen"), with several phrasings.
 //!
-//! Scoring: these episodes cross floors, which `eval`'s geodesic mode does not model yet (its
-//! grids are single-floor); score them with `--distance euclidean` (3-D straight lines).
+//! Scoring: `eval`'s geodesic mode measures these across floors for the drone (through the
+//! stairwell, as [`StoreyTruth::geodesic_distance`] does).
 
 use super::EpisodeId;
 use super::generate::{DRONE_HEIGHT_M, EpisodeSpec, SUCCESS_RADIUS_M};
