@@ -259,7 +259,7 @@ mod tests {
     fn move_uv(text: &str) -> (f64, f64) {
         match parse_step_answer(text).unwrap().action {
             Action::Move(m) => (m.u, m.v),
-            other => panic!("not a move: {other:?}"),
+            other @ Action::Stop => panic!("not a move: {other:?}"),
         }
     }
 
