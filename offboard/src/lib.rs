@@ -29,6 +29,7 @@ pub mod answer;
 pub mod brain;
 pub mod columns;
 pub mod config;
+pub mod console;
 pub mod counterfactual;
 pub mod decode;
 pub mod episode;

@@ -123,7 +123,7 @@ pub fn router(manager: EpisodeManager, token: &str, ack_timeout: Duration) -> Ro
         token: Arc::from(token),
         ack_timeout,
     };
-    Router::new()
+    let api = Router::new()
         .route("/api/robots", get(list_robots))
         .route("/api/robots/{id}/state", get(robot_state))
         .route(
@@ -137,7 +137,9 @@ pub fn router(manager: EpisodeManager, token: &str, ack_timeout: Duration) -> Ro
             get(step_image),
         )
         .route("/api/robots/{id}/{command}", post(command))
-        .with_state(state)
+        .with_state(state);
+    // The web console (issue 7): the page at `/` and the live stream, see [`crate::console`].
+    crate::console::with_console(api, token)
 }
 
 /// A running API server.
