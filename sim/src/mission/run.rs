@@ -397,6 +397,14 @@ pub fn run(
         config.vehicle.name(),
         episode.scene_id
     )));
+    // The robot's world is where it starts: the drone's local NED origin (axes along the
+    // simulator's), the rover's odom frame (its start pose, heading included). The episode's
+    // points are given to the server in that frame.
+    let start = control_status(&control_addr)?;
+    let to_robot = RobotFrame::new(config.vehicle, start.position, start.yaw_rad);
+    let goal_robot = to_robot.point(goal_world);
+    let reference_robot: Vec<[f64; 3]> =
+        reference_world.iter().map(|&p| to_robot.point(p)).collect();
 
     // The robot.
     let mut robot_cfg = parse_table(
@@ -493,7 +501,7 @@ pub fn run(
     // The episode.
     let mut body = json!({ "instruction": instruction });
     if config.brain == Brain::Oracle {
-        body["oracle"] = json!({ "reference_path": reference_world, "goal": goal_world });
+        body["oracle"] = json!({ "reference_path": reference_robot, "goal": goal_robot });
     }
     let r = api.post(&format!("/api/robots/{robot}/episode"), &body)?;
     if r.status != 200 {
@@ -535,7 +543,7 @@ pub fn run(
             let to_goal_m = state["pose"]["x_m"]
                 .as_f64()
                 .zip(state["pose"]["y_m"].as_f64())
-                .map(|(x, y)| ((x - goal_world[0]).powi(2) + (y - goal_world[1]).powi(2)).sqrt());
+                .map(|(x, y)| ((x - goal_robot[0]).powi(2) + (y - goal_robot[1]).powi(2)).sqrt());
             let alerts: Vec<String> = state["alerts"]
                 .as_array()
                 .map(|a| {
@@ -599,6 +607,67 @@ pub fn run(
         metrics,
         out_dir: out,
     })
+}
+
+/// The vehicle's pose as the simulator's control port reports it.
+#[derive(Debug, Clone, Copy)]
+struct SimPose {
+    position: [f64; 3],
+    yaw_rad: f64,
+}
+
+/// Asks the control port for the status (the vehicle's pose, without moving anything).
+fn control_status(addr: &str) -> Result<SimPose, MissionError> {
+    use std::io::{BufRead as _, Write as _};
+    let bad =
+        |why: String| MissionError::Setup(format!("the simulator's control port {addr}: {why}"));
+    let stream = std::net::TcpStream::connect(addr).map_err(|e| bad(e.to_string()))?;
+    stream
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .map_err(|e| bad(e.to_string()))?;
+    (&stream)
+        .write_all(b"status\n")
+        .map_err(|e| bad(e.to_string()))?;
+    let mut line = String::new();
+    std::io::BufReader::new(&stream)
+        .read_line(&mut line)
+        .map_err(|e| bad(e.to_string()))?;
+    let v: Value = serde_json::from_str(&line).map_err(|e| bad(format!("{e}: {line:?}")))?;
+    let p = v["position"]
+        .as_array()
+        .filter(|p| p.len() == 3)
+        .ok_or_else(|| bad(format!("no position in {line:?}")))?;
+    let c = |i: usize| p[i].as_f64().unwrap_or(f64::NAN);
+    Ok(SimPose {
+        position: [c(0), c(1), c(2)],
+        yaw_rad: v["yaw_rad"].as_f64().unwrap_or(0.0),
+    })
+}
+
+/// The simulator's world → the robot's world (see where it is used).
+#[derive(Debug, Clone, Copy)]
+struct RobotFrame {
+    origin: [f64; 3],
+    yaw_rad: f64,
+}
+
+impl RobotFrame {
+    fn new(vehicle: Vehicle, start: [f64; 3], start_yaw_rad: f64) -> Self {
+        Self {
+            origin: start,
+            // MAVLink's local frame keeps north along the world's x; odom turns with the rover.
+            yaw_rad: match vehicle {
+                Vehicle::Drone => 0.0,
+                Vehicle::Rover => start_yaw_rad,
+            },
+        }
+    }
+
+    fn point(&self, p: [f64; 3]) -> [f64; 3] {
+        let (dx, dy) = (p[0] - self.origin[0], p[1] - self.origin[1]);
+        let (s, c) = self.yaw_rad.sin_cos();
+        [c * dx + s * dy, -s * dx + c * dy, p[2] - self.origin[2]]
+    }
 }
 
 fn is_terminal(status: &Value) -> bool {
