@@ -24,16 +24,18 @@ use std::sync::OnceLock;
 use std::time::Duration;
 
 use gta_offboard::link::{self, Mirror, ServerConfig, ServerCredentials, TokenStore};
-use gta_onboard::config::Config;
+use gta_onboard::config::{Config, MavlinkFlavor};
 use gta_proto::wire::{
     AckReason, ActionStatus, AlertKind, ControlMode, GoTo, Scan, Vec3, downlink,
 };
 
 const ROBOT: &str = "sim-drone";
-/// DDS domain of this test. (The range given for it, 240–249, is past the last valid DDS
+/// DDS domains of these tests. (The range given for it, 240–249, is past the last valid DDS
 /// domain id, 232; every valid one is some test's. 231 is shared only with a sim unit test that
 /// picks it for 1 in 12 process ids.)
 const DOMAIN: u16 = 231;
+/// The ArduPilot test's domain (shared the same way).
+const DOMAIN_ARDUPILOT: u16 = 230;
 const FLIGHT_HEIGHT_M: f64 = 1.2;
 
 fn root() -> PathBuf {
@@ -144,13 +146,24 @@ impl Drop for Proc {
 }
 
 /// The sim-drone config with this test's ports, domain, server pin and short link timeouts.
-fn robot_config(dir: &Path, mavlink_port: u16, server: SocketAddr, fingerprint: &str) -> PathBuf {
+fn robot_config(
+    dir: &Path,
+    mavlink_port: u16,
+    server: SocketAddr,
+    fingerprint: &str,
+    flavor: &str,
+    domain: u16,
+) -> PathBuf {
     let text = std::fs::read_to_string(root().join("onboard/config/sim-drone.toml")).unwrap();
     let mut c = Config::from_toml_str(&text).unwrap();
     c.autopilot.url = format!("udpin:127.0.0.1:{mavlink_port}");
     c.server.address = server.to_string();
     c.server.fingerprint = Some(fingerprint.to_owned());
-    c.ros2.domain_id = Some(DOMAIN);
+    c.ros2.domain_id = Some(domain);
+    c.autopilot.flavor = match flavor {
+        "ardupilot" => MavlinkFlavor::Ardupilot,
+        _ => MavlinkFlavor::Px4,
+    };
     c.safety.link_land_after_s = 3.0;
     // The simulated flight controller's heartbeat comes at 1 Hz of simulation time, seen through
     // a 100 Hz /clock: a 1 s limit trips on jitter. Frames may stall on a loaded machine.
@@ -208,11 +221,28 @@ fn wrap_deg(a: f64) -> f64 {
     (a + 180.0).rem_euclid(360.0) - 180.0
 }
 
-#[test]
-fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
+/// The Link server, `gta-sim serve` (drone, `autopilot`) and `gta-onboard run` for one test.
+struct Rig {
+    rt: tokio::runtime::Runtime,
+    creds: ServerCredentials,
+    tokens: TokenStore,
+    server: link::RunningServer,
+    sim: Proc,
+    robot: Proc,
+    dir: PathBuf,
+    report: PathBuf,
+}
+
+/// One rig at a time: two simulators rendering on a small machine starve each other's cameras.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn rig(autopilot: &str, domain: u16) -> Rig {
     let sim_bin = binary("gta-sim", "gta-sim");
     let onboard_bin = binary("gta-onboard", "gta-onboard");
-    let dir = std::env::temp_dir().join(format!("gta-onboard-run-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!(
+        "gta-onboard-run-{autopilot}-{}",
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
 
@@ -231,12 +261,11 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
             ServerConfig::new(tokens.clone()),
         ))
         .unwrap();
-    let addr = server.addr;
 
     let mav_port = free_udp_port();
     let report = dir.join("sim-report.json");
     let sim_log = dir.join("sim.log");
-    let mut sim = Proc {
+    let sim = Proc {
         name: "gta-sim",
         child: Command::new(&sim_bin)
             .args([
@@ -246,7 +275,7 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
                 "--vehicle",
                 "drone",
                 "--autopilot",
-                "px4",
+                autopilot,
                 "--mavlink",
                 &format!("udp:127.0.0.1:{mav_port}"),
                 "--mavlink-listen",
@@ -254,7 +283,7 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
                 "--camera",
                 "320x240@15",
                 "--ros-domain",
-                &DOMAIN.to_string(),
+                &domain.to_string(),
                 "--duration-s",
                 "900",
                 "--report",
@@ -267,9 +296,16 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
         log: Some(sim_log),
     };
 
-    let config = robot_config(&dir, mav_port, addr, &creds.fingerprint);
+    let config = robot_config(
+        &dir,
+        mav_port,
+        server.addr,
+        &creds.fingerprint,
+        autopilot,
+        domain,
+    );
     let robot_log = dir.join("robot.log");
-    let mut robot = Proc {
+    let robot = Proc {
         name: "gta-onboard run",
         child: Command::new(&onboard_bin)
             .args(["run", "--sim-time", "--config"])
@@ -281,6 +317,50 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
             .expect("starting gta-onboard run"),
         log: Some(robot_log),
     };
+    Rig {
+        rt,
+        creds,
+        tokens,
+        server,
+        sim,
+        robot,
+        dir,
+        report,
+    }
+}
+
+/// The simulator's run report: the drone climbed to the flight height, ended on the ground,
+/// and never collided.
+fn check_report(report: &Path) {
+    let text = std::fs::read_to_string(report).unwrap();
+    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let traj = report["trajectory"].as_array().expect("a trajectory");
+    let top = traj
+        .iter()
+        .map(|s| -s["ned"][2].as_f64().unwrap())
+        .fold(f64::NEG_INFINITY, f64::max);
+    assert!((top - FLIGHT_HEIGHT_M).abs() < 0.3, "highest {top}");
+    let last = &traj[traj.len() - 1]["ned"];
+    assert!(last[2].as_f64().unwrap().abs() < 0.1, "landed: {last:?}");
+    assert_eq!(report["collisions"].as_f64(), Some(0.0));
+}
+
+#[test]
+fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
+    let _one = ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let Rig {
+        rt,
+        creds,
+        tokens,
+        server,
+        mut sim,
+        mut robot,
+        dir,
+        report,
+    } = rig("px4", DOMAIN);
+    let addr = server.addr;
 
     rt.block_on(async {
         let hub = &server.hub;
@@ -430,15 +510,55 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
         .collect();
     assert_eq!(mcaps.len(), 1, "{mcaps:?}");
     assert!(mcaps[0].metadata().unwrap().len() > 100_000, "{mcaps:?}");
-    let text = std::fs::read_to_string(&report).unwrap();
-    let report: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let traj = report["trajectory"].as_array().expect("a trajectory");
-    let top = traj
-        .iter()
-        .map(|s| -s["ned"][2].as_f64().unwrap())
-        .fold(f64::NEG_INFINITY, f64::max);
-    assert!((top - FLIGHT_HEIGHT_M).abs() < 0.3, "highest {top}");
-    let last = &traj[traj.len() - 1]["ned"];
-    assert!(last[2].as_f64().unwrap().abs() < 0.1, "landed: {last:?}");
-    assert_eq!(report["collisions"].as_f64(), Some(0.0));
+    check_report(&report);
+}
+
+#[test]
+fn drone_ardupilot_scans_and_lands_before_exiting_on_ctrl_c() {
+    let _one = ONE_AT_A_TIME
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let Rig {
+        rt,
+        server,
+        mut sim,
+        mut robot,
+        report,
+        ..
+    } = rig("ardupilot", DOMAIN_ARDUPILOT);
+    rt.block_on(async {
+        let hub = &server.hub;
+        wait_for(hub, "the map in sync", Duration::from_secs(90), |m| {
+            (m.version() > 5 && m.hash_matches()).then_some(())
+        })
+        .await;
+        // The scan takes off first (GUIDED, arm, takeoff) and yaws through 4 marked views.
+        hub.send(ROBOT, downlink::Body::Scan(Scan { command_id: 1 }))
+            .unwrap();
+        wait_for(hub, "the scan done", Duration::from_mins(2), |m| {
+            let st = m.state()?;
+            let marked = m
+                .keyframes()
+                .filter(|k| k.keyframe.scan_angle_index.is_some())
+                .count();
+            (st.action_command_id == Some(1)
+                && st.action_status() == ActionStatus::Succeeded
+                && st.mode() != ControlMode::Landed
+                && marked == 4)
+                .then_some(())
+        })
+        .await;
+    });
+    // Ctrl-C in the air: it lands, then exits cleanly.
+    let status = robot.interrupt(Duration::from_secs(90));
+    assert!(status.success(), "gta-onboard run exited with {status}");
+    let log = robot.log_text();
+    assert!(
+        log.contains("landing before exit") && log.contains("landed"),
+        "{log}"
+    );
+    rt.block_on(server.shutdown()).unwrap();
+    let status = sim.interrupt(Duration::from_secs(30));
+    assert!(status.success(), "gta-sim exited with {status}");
+    check_report(&report);
 }

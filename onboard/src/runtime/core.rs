@@ -598,6 +598,8 @@ impl Runtime {
             yaw_rad: Some(s.commanded_yaw),
         };
         if !proceed {
+            // A hold interrupts the view: settle again (and the timeout starts again) after it.
+            s.stage = ScanStage::Turning;
             return Some(sp);
         }
         let secs = |a: Timestamp| (now.ns - a.ns) as f64 * 1e-9;
