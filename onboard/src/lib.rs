@@ -14,6 +14,9 @@
 //! - [`mavlink`]: the drone's flight controller over MAVLink 2 (PX4 or ArduPilot).
 //! - [`ros2`]: the ROS 2 camera, odometry and Nav2 client (ros2-client, no ROS 2 install).
 //! - [`record`]: the always-on MCAP recorder and `replay` of a recording.
+//! - [`notify`]: systemd's `sd_notify` (`READY=1`, `WATCHDOG=1`), std only.
+//! - [`servo`]: the camera servo on Linux sysfs PWM (calibration, rate limit, angle over time).
+//! - [`realsense`]: RealSense frameset conversion and hardware-timestamp mapping (plain Rust).
 //! - [`runtime`]: `gta-onboard run`, the run loop that ties the parts together.
 //! - [`mapping`]: projective TSDF integration of depth frames into the shared
 //!   [`gta_proto::map::VoxelMap`].
@@ -27,8 +30,10 @@ pub mod hal;
 pub mod keyframe;
 pub mod mapping;
 pub mod mavlink;
+pub mod notify;
 pub mod pose;
 pub mod preflight;
+pub mod realsense;
 pub mod record;
 pub mod ros2;
 pub mod runtime;

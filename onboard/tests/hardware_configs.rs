@@ -1,7 +1,7 @@
 //! The deployment material in `hardware/`: every robot config parses and validates with the real
 //! config types, the deploy scripts pass `shellcheck` and their `--dry-run` prints the steps, and
 //! the systemd units pass `systemd-analyze verify` (the workstation's config and unit are
-//! checked by offboard/tests/hardware_configs.rs).
+//! checked by `offboard/tests/hardware_configs.rs`).
 //!
 //! `shellcheck` and `systemd-analyze` are installed by `.ci/run`; where they are missing
 //! locally, those two tests say so and fail unless `GTA_SKIP_MISSING_TOOLS=1` is set.

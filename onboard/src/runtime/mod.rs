@@ -484,8 +484,16 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     let mut refusal_logged = false;
     let mut last_status = clock.now();
     let (mut last_now, mut frozen) = (clock.now(), 0u32);
+    // systemd (Type=notify, WatchdogSec=): ready once the loop runs, alive once a second
+    let notifier = crate::notify::Notifier::from_env();
+    let _ = notifier.ready();
+    let mut last_watchdog = clock.now();
     let result = loop {
         let now = clock.now();
+        if gta_proto::clock::duration_between(last_watchdog, now) >= Duration::from_secs(1) {
+            let _ = notifier.watchdog();
+            last_watchdog = now;
+        }
         let fc_pose = ap.pose();
         let pose = fc_pose.map(|p| p.world_from_body);
         while let Ok(cmd) = commands.try_recv() {
