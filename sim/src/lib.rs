@@ -27,7 +27,9 @@
 //! - [`world::storey`], [`episode::stairs`]: an optional second storey reached by stairs (the
 //!   drone flies up, the rover cannot), its per-floor ground truth and stair episodes.
 //!
-//! Still to come: mesh (OBJ) scenes.
+//! - [`world::mesh_scene`]: static scenes from OBJ meshes (real scans): their MJCF (one mesh
+//!   geom per connected piece) and ground truth by ray casting the triangles. Not yet behind the
+//!   `scene` / `serve` / `episodes` / `metrics` commands.
 
 pub mod camera;
 pub mod clock;

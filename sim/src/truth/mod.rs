@@ -135,6 +135,11 @@ impl NavGrid {
         Self { profile, grid }
     }
 
+    /// A grid built elsewhere (mesh scenes) for `profile`.
+    pub fn from_grid(profile: VehicleProfile, grid: Grid) -> Self {
+        Self { profile, grid }
+    }
+
     /// The occupancy grid.
     pub fn grid(&self) -> &Grid {
         &self.grid

@@ -7,6 +7,7 @@
 
 pub mod colour;
 pub mod house;
+pub mod mesh_scene;
 pub mod mjcf;
 pub mod storey;
 

@@ -1,0 +1,98 @@
+//! Mesh (OBJ) scenes: the shipped two-room scan (`tests/data/two_rooms.obj`, Y up, two 4 m × 4 m
+//! rooms side by side, a 1 m doorway at y 1.5–2.5 in the middle wall at x = 4, a red box in the
+//! east room) loads into `MuJoCo`, its walls stop a body thrown at them while the doorway lets
+//! one through, and its ground truth has the doorway's geodesic distances.
+
+#![allow(
+    clippy::unwrap_used,
+    reason = "test helpers: a failure there is the test failing"
+)]
+
+use std::path::Path;
+
+use gta_sim::physics::Physics;
+use gta_sim::truth::Vehicle;
+use gta_sim::world::mesh_scene::{self, MeshTruth, UpAxis};
+
+fn scene() -> mesh_scene::MeshScene {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/two_rooms.obj");
+    mesh_scene::load(&path).unwrap()
+}
+
+#[test]
+fn the_scan_loads_with_its_pieces_colours_and_annotations() {
+    let s = scene();
+    assert_eq!(s.sidecar.up, UpAxis::Y);
+    // Nine boxes, each a connected piece.
+    assert_eq!(s.pieces.len(), 9);
+    let red = s.pieces.iter().find(|p| p.name == "mesh:box:0").unwrap();
+    assert_eq!(red.rgb, [0.8, 0.1, 0.1]);
+    // Y up became Z up: the box stands 0.8 m tall on the floor, at y 0.5–1.5.
+    let z = red
+        .vertices
+        .iter()
+        .map(|v| v[2])
+        .fold(f64::NEG_INFINITY, f64::max);
+    let y = red
+        .vertices
+        .iter()
+        .map(|v| v[1])
+        .fold(f64::INFINITY, f64::min);
+    assert!((z - 0.8).abs() < 1e-9 && (y - 0.5).abs() < 1e-9, "{z} {y}");
+    assert_eq!(s.sidecar.rooms.len(), 2);
+    assert_eq!(s.sidecar.objects[0].label, "box");
+    assert!((s.bounds.max[0] - 8.1).abs() < 1e-9);
+}
+
+#[test]
+fn in_mujoco_the_walls_stop_a_ball_and_the_doorway_lets_one_through() {
+    let s = scene();
+    let balls = concat!(
+        "    <body name=\"wall_ball\" pos=\"2 0.8 0.2\"><freejoint/>",
+        "<geom type=\"sphere\" size=\"0.17\" mass=\"1\"/></body>\n",
+        "    <body name=\"door_ball\" pos=\"2 2 0.2\"><freejoint/>",
+        "<geom type=\"sphere\" size=\"0.17\" mass=\"1\"/></body>\n",
+    );
+    // Gravity tilted towards +x pushes both balls east at 3 m/s².
+    let mjcf =
+        mesh_scene::write_mjcf(&s, balls).replace("gravity=\"0 0 -9.81\"", "gravity=\"3 0 -9.81\"");
+    let mut physics = Physics::from_mjcf(&mjcf).unwrap();
+    assert_eq!(physics.geom_count(), 11);
+    while physics.time_s() < 3.0 {
+        physics.step();
+    }
+    let wall = physics.body_position("wall_ball").unwrap();
+    let door = physics.body_position("door_ball").unwrap();
+    println!("after 3 s: wall ball at {wall:?}, door ball at {door:?}");
+    assert!(wall[0] < 3.95 - 0.15, "through the wall: {wall:?}");
+    assert!(wall[2] > 0.1 && door[2] > 0.1, "through the floor");
+    assert!(door[0] > 4.5, "the doorway is closed: {door:?}");
+    assert!(door[0] < 8.0 - 0.15, "through the east wall: {door:?}");
+}
+
+#[test]
+fn ground_truth_goes_through_the_doorway() {
+    let s = scene();
+    let truth = MeshTruth::new(&s);
+    for vehicle in Vehicle::ALL {
+        let grid = truth.grid(vehicle);
+        let r = grid.profile().inflation_m();
+        assert!(grid.is_navigable([2.0, 2.0]) && grid.is_navigable([6.0, 2.0]));
+        assert!(!grid.is_navigable([4.0, 0.8]), "{vehicle:?}: in the wall");
+        assert!(
+            !grid.is_navigable([2.0, 0.1]),
+            "{vehicle:?}: at the south wall"
+        );
+        assert!(!grid.is_navigable([9.0, 2.0]), "{vehicle:?}: outside");
+        // The rover goes round the box, the drone flies over it.
+        assert_eq!(grid.is_navigable([7.0, 1.0]), vehicle == Vehicle::Drone);
+        let straight = grid.geodesic_distance([2.0, 2.0], [6.0, 2.0]).unwrap();
+        assert!((straight - 4.0).abs() < 0.02, "{vehicle:?}: {straight}");
+        // From the north of one room to the north of the other: round the doorway's corners.
+        let (x0, x1, y) = (3.95 - r, 4.05 + r, 2.5 - r);
+        let expected = 2.0 * (x0 - 2.0).hypot(3.5 - y) + (x1 - x0);
+        let d = grid.geodesic_distance([2.0, 3.5], [6.0, 3.5]).unwrap();
+        println!("{vehicle:?}: geodesic {d:.3} m, expected {expected:.3} m");
+        assert!((d - expected).abs() < 0.1, "{vehicle:?}: {d} vs {expected}");
+    }
+}
