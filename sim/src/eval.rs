@@ -6,7 +6,9 @@
 //! grid of the floor a point is on; in a two-storey house a point's floor is given by its height
 //! ([`StoreyTruth::level_of`]), and the drone's distance across floors goes through the
 //! stairwell: the geodesic to the stair on one floor, the climb ([`crate::world::storey::Stair::climb_m`]),
-//! the geodesic from the stair on the other (the rover has none across floors). Path lengths and nDTW always use the Euclidean distance between recorded positions,
+//! the geodesic from the stair on the other (the rover has none across floors). A `scene_id`
+//! ending in `.obj` is a mesh scene ([`mesh_scene`]) loaded from that path (as R2R-CE names
+//! dataset files; relative paths are relative to the working directory). Path lengths and nDTW always use the Euclidean distance between recorded positions,
 //! as VLN-CE does.
 
 use std::collections::BTreeMap;
@@ -16,7 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::episode::{EpisodeFile, GroundTruthFile, TrajectoryFile, habitat_to_world};
 use crate::metrics::{self, EpisodeMetrics, Euclidean, GoalDistance, Summary};
-use crate::truth::{DistanceField, NavGrid, Vehicle};
+use crate::truth::{CELL_M, DistanceField, NavGrid, Vehicle};
+use crate::world::mesh_scene;
 use crate::world::storey::{self, StoreyTruth};
 use crate::world::{Scene, generate_house};
 
@@ -44,13 +47,21 @@ pub enum Error {
     MissingGroundTruth(String),
     /// Geodesic distances need a generated scene.
     #[error(
-        "episode {episode} has scene_id {scene_id:?}: geodesic distances need a gta scene (scene_id gta:seed:N or gta:seed:N:2f); score it with --distance euclidean"
+        "episode {episode} has scene_id {scene_id:?}: geodesic distances need a gta scene (scene_id gta:seed:N, gta:seed:N:2f or a path to an .obj mesh scene); score it with --distance euclidean"
     )]
     NotAGtaScene {
         /// The episode.
         episode: String,
         /// Its scene id.
         scene_id: String,
+    },
+    /// A mesh scene (`scene_id` a path to an OBJ file) that cannot be loaded.
+    #[error("episode {episode}: {source}")]
+    MeshScene {
+        /// The episode.
+        episode: String,
+        /// The cause.
+        source: mesh_scene::Error,
     },
     /// A two-storey scene id whose seed gives no stair.
     #[error("episode {episode} has scene_id {scene_id:?}, but that seed gives no two-storey house")]
@@ -209,6 +220,7 @@ pub fn evaluate(
     // Scenes are regenerated once per seed.
     let mut grids: BTreeMap<u64, (Scene, NavGrid)> = BTreeMap::new();
     let mut storeys: BTreeMap<u64, Option<StoreyTruth>> = BTreeMap::new();
+    let mut meshes: BTreeMap<String, NavGrid> = BTreeMap::new();
     let mut reports = Vec::with_capacity(episodes.episodes.len());
     for episode in &episodes.episodes {
         let id = episode.episode_id.to_string();
@@ -231,7 +243,28 @@ pub fn evaluate(
         let metrics = match mode {
             DistanceMode::Euclidean => metrics::score(trajectory, reference, &Euclidean { goal }),
             DistanceMode::Geodesic => {
-                if let Some(seed) = storey::parse_scene_id(&episode.scene_id) {
+                if mesh_scene::is_mesh_scene_id(&episode.scene_id) {
+                    if !meshes.contains_key(&episode.scene_id) {
+                        let scene = mesh_scene::load(std::path::Path::new(&episode.scene_id))
+                            .map_err(|source| Error::MeshScene {
+                                episode: id.clone(),
+                                source,
+                            })?;
+                        let grid = mesh_scene::nav_grid(&scene, vehicle, CELL_M);
+                        meshes.insert(episode.scene_id.clone(), grid);
+                    }
+                    let grid = &meshes[&episode.scene_id];
+                    let w = habitat_to_world(goal);
+                    let field =
+                        grid.distance_field([w[0], w[1]])
+                            .ok_or_else(|| Error::GoalOffGrid {
+                                episode: id.clone(),
+                                scene_id: episode.scene_id.clone(),
+                                vehicle: vehicle.name(),
+                                goal,
+                            })?;
+                    metrics::score(trajectory, reference, &Geodesic { field })
+                } else if let Some(seed) = storey::parse_scene_id(&episode.scene_id) {
                     let truth = storeys
                         .entry(seed)
                         .or_insert_with(|| {

@@ -96,3 +96,54 @@ fn ground_truth_goes_through_the_doorway() {
         assert!((d - expected).abs() < 0.1, "{vehicle:?}: {d} vs {expected}");
     }
 }
+
+#[test]
+fn metrics_score_geodesically_on_a_mesh_scene() {
+    use gta_sim::episode::{EpisodeFile, TrajectoryFile, world_to_habitat};
+    use gta_sim::eval::{self, DistanceMode};
+    use gta_sim::metrics::Trajectory;
+
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/two_rooms.obj");
+    let (start, goal) = (
+        world_to_habitat([2.0, 3.5, 0.0]),
+        world_to_habitat([6.0, 3.5, 0.0]),
+    );
+    let json = serde_json::json!({"episodes": [{
+        "episode_id": 1,
+        "scene_id": path.display().to_string(),
+        "start_position": start,
+        "start_rotation": [0.0, 0.0, 0.0, 1.0],
+        "goals": [{"position": goal, "radius": 3.0}],
+        "reference_path": [start, goal],
+        "instruction": {"instruction_text": "go through the doorway"},
+    }]});
+    let file: EpisodeFile = serde_json::from_value(json).unwrap();
+    // Stopping at the start: 4 m straight, but the geodesic goes round the doorway (≈ 4.75 m).
+    let trajectories: TrajectoryFile = [(
+        "1".to_owned(),
+        Trajectory {
+            positions: vec![start],
+            stop_called: true,
+        },
+    )]
+    .into();
+    let geodesic = eval::evaluate(
+        &file,
+        None,
+        &trajectories,
+        DistanceMode::Geodesic,
+        Vehicle::Rover,
+    )
+    .unwrap();
+    let ne = geodesic.episodes[0].metrics.distance_to_goal;
+    assert!((ne - 4.77).abs() < 0.1, "NE {ne}");
+    let straight = eval::evaluate(
+        &file,
+        None,
+        &trajectories,
+        DistanceMode::Euclidean,
+        Vehicle::Rover,
+    )
+    .unwrap();
+    assert!((straight.episodes[0].metrics.distance_to_goal - 4.0).abs() < 1e-9);
+}
