@@ -170,6 +170,11 @@ struct RunArgs {
     /// hardware). Default: the simulator is paused during each model request.
     #[arg(long)]
     realtime_reasoning: bool,
+    /// Start no episode: with everything up, print the operator console's URL and wait for an
+    /// episode started there to end (or Ctrl-C). The operator token is `GTA_OPERATOR_TOKEN`
+    /// when set.
+    #[arg(long)]
+    operator_only: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -483,6 +488,7 @@ fn mission(args: &RunArgs) -> Result<()> {
         max_steps: args.max_steps,
         max_time_s: args.max_time_s,
         realtime_reasoning: args.realtime_reasoning,
+        operator_only: args.operator_only,
     };
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     {

@@ -12,6 +12,7 @@ let lastMessage = 0;
 let lastStep = null;
 let lastEpisodeId = null;
 let lastUplink = null;
+let loading = false;
 
 function showLogin(message) {
   token = '';
@@ -141,10 +142,10 @@ function render(s) {
   $('thought').textContent = e && e.last_thought ? e.last_thought : '';
   $('action').textContent = e ? [e.last_action, e.last_outcome].filter(Boolean).join(' → ') : '';
   renderAlerts(s.alerts || []);
-  if (e && (e.step !== lastStep || e.episode_id !== lastEpisodeId)) {
-    lastStep = e.step;
-    lastEpisodeId = e.episode_id;
-    loadStep();
+  // A new step (or a BEV that could not be loaded yet): the images and the step history.
+  if (e && !loading && (e.step !== lastStep || e.episode_id !== lastEpisodeId)) {
+    loading = true;
+    loadStep(e.step, e.episode_id).finally(() => { loading = false; });
   }
 }
 
@@ -185,11 +186,14 @@ async function loadImage(img, path) {
   } catch (e) { return false; }
 }
 
-async function loadStep() {
+async function loadStep(step, episodeId) {
   const base = '/api/robots/' + encodeURIComponent(robot);
-  if (await loadImage($('bev'), base + '/bev.png?step=' + lastStep)) {
-    $('bev').dataset.step = String(lastStep);
-    $('bev-step').textContent = 'step ' + lastStep;
+  if (await loadImage($('bev'), base + '/bev.png?step=' + step)) {
+    // Only a BEV that arrived counts; otherwise the next state tries again.
+    lastStep = step;
+    lastEpisodeId = episodeId;
+    $('bev').dataset.step = String(step);
+    $('bev-step').textContent = 'step ' + step;
   }
   let r;
   try { r = await api('GET', base + '/episode'); } catch (e) { return; }

@@ -88,6 +88,10 @@ pub struct MissionConfig {
     pub max_time_s: f64,
     /// Let the world run while the brain thinks (as on hardware).
     pub realtime_reasoning: bool,
+    /// Start nothing: with everything up, print the operator console's URL and wait for an
+    /// episode someone starts there (the web console, issue 7) to end, or for Ctrl-C. The
+    /// oracle block for the episode is written to `oracle.json` in the episode folder.
+    pub operator_only: bool,
 }
 
 /// Why a mission could not run to an end.
@@ -304,7 +308,11 @@ pub fn run(
         .map_err(io_err(&token_path))?
         .trim()
         .to_owned();
-    let operator_token = random_token()?;
+    // `GTA_OPERATOR_TOKEN` when set (a browser test logs in with it), else a fresh one.
+    let operator_token = match std::env::var("GTA_OPERATOR_TOKEN") {
+        Ok(t) if !t.trim().is_empty() => t.trim().to_owned(),
+        _ => random_token()?,
+    };
 
     // The server.
     let mut server_cfg = parse_table(SERVER_CONFIG, "server")?;
@@ -503,19 +511,28 @@ pub fn run(
     if config.brain == Brain::Oracle {
         body["oracle"] = json!({ "reference_path": reference_robot, "goal": goal_robot });
     }
-    let r = api.post(&format!("/api/robots/{robot}/episode"), &body)?;
-    if r.status != 200 {
-        return Err(MissionError::Api(format!(
-            "starting the episode: {} {}",
-            r.status,
-            r.text()
+    if config.operator_only {
+        let path = out.join("oracle.json");
+        write(&path, &body["oracle"].to_string())?;
+        progress(Progress::Note(format!(
+            "operator console: http://{operator_addr}/ (waiting for an episode; oracle block in {})",
+            path.display()
+        )));
+    } else {
+        let r = api.post(&format!("/api/robots/{robot}/episode"), &body)?;
+        if r.status != 200 {
+            return Err(MissionError::Api(format!(
+                "starting the episode: {} {}",
+                r.status,
+                r.text()
+            )));
+        }
+        let started = r.json().unwrap_or(Value::Null);
+        progress(Progress::Note(format!(
+            "episode {} started with brain {}: {instruction:?}",
+            config.episode_id, started["brain"]
         )));
     }
-    let started = r.json().unwrap_or(Value::Null);
-    progress(Progress::Note(format!(
-        "episode {} started with brain {}: {instruction:?}",
-        config.episode_id, started["brain"]
-    )));
 
     let mut reported = 0usize;
     let mut seen_alerts = 0usize;
