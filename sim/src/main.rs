@@ -13,6 +13,9 @@
 //! - `gta-sim serve --scene S|--episode ID --vehicle drone|rover [--start X,Y,YAW] [--control
 //!   tcp:127.0.0.1:PORT] …` runs a vehicle behind its real interfaces until Ctrl-C; `--control`
 //!   pauses, steps and paces it from outside (`gta_sim::control`).
+//! - `gta-sim eval --out DIR [--episodes FILE] [--group G] [--shard i/n] [--workers N]
+//!   [--resume] [--max-episodes K] …` runs many missions (`gta_sim::mission::eval`) and writes
+//!   results.jsonl, summary.md/json and report.html; `--merge DIR...` combines shard folders.
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -114,6 +117,10 @@ enum Command {
     /// over the real transports on 127.0.0.1, a benchmark episode's instruction started through
     /// the operator API, until the brain says stop or a budget ends. Writes an episode folder.
     Run(Box<RunArgs>),
+    /// Run many missions (the shipped benchmark, or an episode file's benchmark episodes) in
+    /// parallel workers, sharded and resumable; write results.jsonl, summary.md/json and
+    /// report.html. `--merge DIR...` combines shard folders instead.
+    Eval(Box<EvalArgs>),
     /// Time the drone simulation (physics + flight controller, no camera, no UDP) hovering and
     /// flying as fast as possible; prints JSON.
     DroneBench {
@@ -438,6 +445,7 @@ fn main() -> Result<()> {
         Command::Benchmark { out, check } => benchmark(&out, check),
         Command::Serve(args) => serve(&args),
         Command::Run(args) => mission(&args),
+        Command::Eval(args) => evaluate(&args),
         Command::DroneBench { scene, sim_s } => drone_bench(&scene, sim_s),
     }
 }
@@ -996,4 +1004,154 @@ fn serve_rover(args: &ServeArgs) -> Result<()> {
         episode::save(path, &report).context("writing the report")?;
     }
     Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    /// The eval folder: episodes/ID per episode, results.jsonl, summary.md, summary.json,
+    /// report.html.
+    #[arg(long)]
+    out: PathBuf,
+    /// Episodes in the R2R-CE layout whose ids are benchmark ids (default: the shipped
+    /// benchmark).
+    #[arg(long)]
+    episodes: Option<PathBuf>,
+    /// Only this episode group (single-room, multi-room, long-horizon, object-goal).
+    #[arg(long, alias = "split")]
+    group: Option<String>,
+    /// Every n-th episode starting at i (i/n, 0 <= i < n), for independent shard jobs.
+    #[arg(long)]
+    shard: Option<gta_sim::mission::eval::Shard>,
+    /// At most this many episodes (after group and shard).
+    #[arg(long)]
+    max_episodes: Option<usize>,
+    /// Parallel workers (each with its own ROS 2 domain: --ros-domain-base + worker).
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// The ROS 2 domain of the first worker.
+    #[arg(long, default_value_t = gta_sim::mission::eval::DOMAIN_BASE)]
+    ros_domain_base: u16,
+    /// Skip the episodes already in DIR/results.jsonl.
+    #[arg(long)]
+    resume: bool,
+    /// Combine these eval folders' results.jsonl (de-duplicated by id) into --out's
+    /// summaries instead of running anything.
+    #[arg(long, num_args = 1..)]
+    merge: Vec<PathBuf>,
+    /// The vehicle.
+    #[arg(long, value_enum, default_value_t = VehicleArg::Drone)]
+    vehicle: VehicleArg,
+    /// The drone's flight controller.
+    #[arg(long, value_enum, default_value_t = AutopilotArg::Px4)]
+    autopilot: AutopilotArg,
+    /// Who answers (default: openai when `GTA_MLLM_BASE_URL` is set, else oracle).
+    #[arg(long, value_enum)]
+    brain: Option<BrainArg>,
+    /// Simulation speed (1: real time).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// The camera stream, WIDTHxHEIGHT@HZ.
+    #[arg(long, default_value = "320x240@15")]
+    camera: String,
+    /// Where gta-onboard and gta-offboard are (default: next to this binary).
+    #[arg(long)]
+    bin_dir: Option<PathBuf>,
+    /// The step budget of each episode.
+    #[arg(long, default_value_t = 40)]
+    max_steps: u32,
+    /// The time budget of each episode, wall-clock seconds.
+    #[arg(long, default_value_t = 900.0)]
+    max_time_s: f64,
+    /// Let the world run while the brain thinks.
+    #[arg(long)]
+    realtime_reasoning: bool,
+}
+
+fn evaluate(args: &EvalArgs) -> Result<()> {
+    use gta_sim::mission::eval::{self, EvalConfig};
+    use gta_sim::mission::{Brain, MissionConfig};
+    if !args.merge.is_empty() {
+        let results = eval::merge(&args.merge)?;
+        let summary = eval::write_summaries(&args.out, &results)?;
+        return write_stdout(&eval::summary_markdown(&summary));
+    }
+    let all = match &args.episodes {
+        Some(path) => {
+            let file: EpisodeFile = episode::load(path)?;
+            eval::episodes_of(&file).map_err(anyhow::Error::msg)?
+        }
+        None => eval::benchmark_episodes(),
+    };
+    let selected = eval::select(&all, args.group.as_deref(), args.shard, args.max_episodes);
+    anyhow::ensure!(!selected.is_empty(), "no episodes selected");
+    let model_env = std::env::var("GTA_MLLM_BASE_URL").is_ok_and(|v| !v.is_empty());
+    let brain = match args.brain {
+        None if model_env => Brain::OpenAi,
+        Some(BrainArg::Openai) => Brain::OpenAi,
+        Some(BrainArg::Replay) => anyhow::bail!("gta-sim eval does not replay; use gta-sim run"),
+        Some(BrainArg::Oracle) | None => Brain::Oracle,
+    };
+    let bin_dir = match &args.bin_dir {
+        Some(d) => d.clone(),
+        None => std::env::current_exe()?
+            .parent()
+            .context("the directory of gta-sim")?
+            .to_owned(),
+    };
+    let config = EvalConfig {
+        mission: MissionConfig {
+            episode_id: 0,
+            vehicle: match args.vehicle {
+                VehicleArg::Drone => Vehicle::Drone,
+                VehicleArg::Rover => Vehicle::Rover,
+            },
+            autopilot: match args.autopilot {
+                AutopilotArg::Px4 => "px4".into(),
+                AutopilotArg::Ardupilot => "ardupilot".into(),
+            },
+            brain,
+            speed: args.speed,
+            camera: args.camera.clone(),
+            ros_domain: eval::DOMAIN_BASE,
+            out_dir: args.out.clone(),
+            bin_dir,
+            max_steps: args.max_steps,
+            max_time_s: args.max_time_s,
+            realtime_reasoning: args.realtime_reasoning,
+            operator_only: false,
+        },
+        out_dir: args.out.clone(),
+        workers: args.workers,
+        ros_domain_base: args.ros_domain_base,
+        resume: args.resume,
+    };
+    write_stdout(&format!(
+        "gta-sim eval: {} episodes ({} workers), brain {:?}, into {}\n",
+        selected.len(),
+        args.workers,
+        config.mission.brain,
+        args.out.display()
+    ))?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let stop = std::sync::Arc::clone(&stop);
+        ctrlc::set_handler(move || stop.store(true, std::sync::atomic::Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+    }
+    let clock = gta_proto::clock::SystemClock::new();
+    let progress = |line: &str| {
+        let mut err = std::io::stderr().lock();
+        let _ = write!(err, "\r{line}   ");
+        let _ = err.flush();
+    };
+    let outcome = eval::run_eval(&config, &selected, &clock, &progress, &|| {
+        stop.load(std::sync::atomic::Ordering::Relaxed)
+    });
+    let _ = writeln!(std::io::stderr());
+    let (_, summary) = outcome?;
+    write_stdout(&eval::summary_markdown(&summary))?;
+    write_stdout(&format!(
+        "results: {}\n",
+        args.out.join(eval::RESULTS).display()
+    ))
 }

@@ -19,6 +19,7 @@
 //! answer, so a slow model does not let the world move on; with it on, the robot holds in real
 //! time, as on hardware.
 
+pub mod eval;
 pub mod http;
 pub mod procs;
 pub mod run;
