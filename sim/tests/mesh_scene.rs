@@ -147,3 +147,30 @@ fn metrics_score_geodesically_on_a_mesh_scene() {
     .unwrap();
     assert!((straight.episodes[0].metrics.distance_to_goal - 4.0).abs() < 1e-9);
 }
+
+#[test]
+fn the_camera_sees_the_mesh_wall_at_its_distance() {
+    use gta_sim::camera::{CameraConfig, Intrinsics, RgbdCamera, world_from_optical};
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+    let s = scene();
+    let mut physics = Physics::from_mjcf(&mesh_scene::write_mjcf(&s, "")).unwrap();
+    physics.data_mut().forward();
+    let config = CameraConfig {
+        intrinsics: Intrinsics::d435_at(320, 240),
+        ..CameraConfig::default()
+    };
+    let mut cam = RgbdCamera::new(physics.model(), config).unwrap();
+    // In the west room at (2, 0.75, 1.2), looking +x at the middle wall's face (x = 3.95).
+    let pose = world_from_optical(&Isometry3::from_parts(
+        Translation3::new(2.0, 0.75, 1.2),
+        UnitQuaternion::identity(),
+    ));
+    let frame = cam.render(&mut physics, &pose, 0).unwrap();
+    let depth = frame.depth_at(160, 120);
+    let rgb = frame.rgb_at(160, 120);
+    println!("centre pixel: depth {depth} m, colour {rgb:?}");
+    assert!((f64::from(depth) - 1.95).abs() < 0.02, "depth {depth}");
+    // The middle wall is blue.
+    assert!(rgb[2] > rgb[0] + 40 && rgb[2] > rgb[1] + 30, "{rgb:?}");
+}
