@@ -235,6 +235,9 @@ pub struct StepSection {
     pub goto_timeout_s: f64,
     /// How long the first `Scan` may take, seconds.
     pub scan_timeout_s: f64,
+    /// Start every episode with the 4-view scan (paper Alg. 1: the agent first looks around);
+    /// off, an episode scans only when the robot has sent no keyframe yet.
+    pub initial_scan: bool,
     /// How long an episode waits for a robot whose link dropped to reconnect and resync,
     /// seconds (then it fails).
     pub reconnect_timeout_s: f64,
@@ -252,6 +255,7 @@ impl Default for StepSection {
             ack_timeout_s: 5.0,
             goto_timeout_s: 120.0,
             scan_timeout_s: 60.0,
+            initial_scan: true,
             reconnect_timeout_s: 30.0,
         }
     }

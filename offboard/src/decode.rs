@@ -93,7 +93,8 @@ impl DecodeConfig {
     pub fn drone() -> Self {
         Self {
             d_max_m: 5.0,
-            target_height_m: 1.0,
+            // the onboard default flight height (`motion.flight_height_m`)
+            target_height_m: 1.2,
             ..Self::ground()
         }
     }
@@ -460,7 +461,7 @@ mod tests {
             Err(DecodeError::TooFar { .. })
         ));
         let w = decode_move(&inputs(&s), &far, &DecodeConfig::drone()).unwrap();
-        assert!((w.target_m[2] - 1.0).abs() < 0.01);
+        assert!((w.target_m[2] - DecodeConfig::drone().target_height_m).abs() < 0.01);
     }
 
     #[test]

@@ -692,12 +692,13 @@ impl Runner {
         let fail = |r: String| (EpisodeStatus::Failed, r);
         self.wait_ready(Duration::from_secs_f64(s.scan_timeout_s))
             .await?;
-        // A scan first when there are no keyframes, so the first step has ego views.
+        // A scan first (always, unless the config says otherwise; and whenever there are no
+        // keyframes), so the first step sees all around and has ego views.
         let keyframes = self
             .hub()
             .with_mirror(&self.robot_id, |m| m.keyframes().len())
             .unwrap_or(0);
-        if keyframes == 0 {
+        if keyframes == 0 || s.initial_scan {
             self.update(|sh| sh.report.reason = Some("scanning".into()));
             let id = self.manager.next_command_id();
             self.send(downlink::Body::Scan(wire::Scan { command_id: id }))

@@ -466,6 +466,10 @@ pub struct Mapping {
     pub max_depth_m: f32,
     /// Integration threads (0: one per core).
     pub threads: usize,
+    /// Integrate the space in front of surfaces as observed free space
+    /// ([`IntegratorConfig::carve_free_space`]); `GoTo` validation needs it to see open space
+    /// as free.
+    pub carve_free_space: bool,
 }
 
 impl Default for Mapping {
@@ -476,6 +480,7 @@ impl Default for Mapping {
             min_depth_m: 0.1,
             max_depth_m: 5.0,
             threads: 1,
+            carve_free_space: true,
         }
     }
 }
@@ -487,6 +492,7 @@ impl Mapping {
             min_depth_m: self.min_depth_m,
             max_depth_m: self.max_depth_m,
             threads: self.threads,
+            carve_free_space: self.carve_free_space,
             ..IntegratorConfig::default()
         }
     }

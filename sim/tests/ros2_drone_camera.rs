@@ -121,8 +121,8 @@ fn the_drone_publishes_clock_tf_and_its_camera_over_ros2() {
         assert!(w[1].clock.to_ns() > w[0].clock.to_ns());
     }
     assert!(clocks.iter().all(|c| c.clock.to_ns() % 10_000_000 == 0));
-    // /tf: base_link → the optical frame, where the MJCF puts the camera, looking forward
-    // (optical z along body x).
+    // /tf: base_link → the optical frame, where the MJCF puts the camera, looking forward and
+    // down by the camera's pitch (optical z along body x tilted down).
     let tf = tfs.last().expect("no tf");
     assert_eq!(tf.transforms.len(), 1);
     let cam = &tf.transforms[0];
@@ -141,8 +141,9 @@ fn the_drone_publishes_clock_tf_and_its_camera_over_ros2() {
     let r =
         nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
     let forward = r * nalgebra::Vector3::z();
+    let (sp, cp) = drone::CAMERA_PITCH_DOWN_RAD.sin_cos();
     assert!(
-        (forward - nalgebra::Vector3::x()).norm() < 1e-6,
+        (forward - nalgebra::Vector3::new(cp, 0.0, -sp)).norm() < 1e-3,
         "{forward:?}"
     );
     // Camera: realsense-ros encodings and sizes, sim-time stamps on the 15 Hz grid.

@@ -92,6 +92,13 @@ pub struct IntegratorConfig {
     /// where one pixel's footprint covers thousands of blocks). A 640×480 frame touches about
     /// 200 blocks at 5 cm voxels and 1 000 – 3 000 at 2 cm.
     pub max_blocks_per_frame: usize,
+    /// Also allocate the blocks between the camera and the nearest surface of each image tile,
+    /// so the space a ray passed through is integrated as observed free space (the kernel
+    /// updates every allocated voxel in front of its surface with `+truncation`). Without it
+    /// only the truncation band around surfaces is ever allocated and open space stays unknown,
+    /// which a planner that demands observed free space cannot fly or drive through. Costs more
+    /// blocks per frame (and map size and uplink bytes).
+    pub carve_free_space: bool,
 }
 
 impl Default for IntegratorConfig {
@@ -106,6 +113,7 @@ impl Default for IntegratorConfig {
             threads: 0,
             allocation_tile_px: 0,
             max_blocks_per_frame: 1 << 16,
+            carve_free_space: false,
         }
     }
 }
@@ -513,6 +521,7 @@ impl TsdfIntegrator {
         scratch.tmin.resize(tiles_x, 0.0);
         scratch.tmax.resize(tiles_x, 0.0);
         let mut valid = 0u64;
+        let (carve, near) = (self.config.carve_free_space, self.config.min_depth_m);
         for v0 in (0..h).step_by(tile) {
             let th = tile.min(h - v0);
             valid += depth.scan_band(v0, v0 + th, tile, &mut scratch.tmin, &mut scratch.tmax);
@@ -526,6 +535,11 @@ impl TsdfIntegrator {
                         h: th,
                     };
                     geo.tile_ranges(depth, rect, lo, hi, &mut scratch.ranges);
+                    // In front of the tile's nearest surface every ray of the tile is free:
+                    // one band over the whole tile, from the nearest usable depth.
+                    if carve && lo > near {
+                        geo.push_band(rect, f64::from(near), f64::from(lo), &mut scratch.ranges);
+                    }
                 }
             }
         }

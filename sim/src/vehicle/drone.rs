@@ -6,7 +6,8 @@
 //! sites `drone:rotor0..3`, each a force along the body z axis plus a reaction torque about it
 //! ([`YAW_TORQUE_PER_N`] N·m per N, alternating sign), so thrust, roll, pitch and yaw are all
 //! controllable. Its collision geoms are named `drone:*`; the four feet are `drone:foot0..3`.
-//! A forward camera `drone_camera` (`MuJoCo` camera, looking along body +x, image up = body +z)
+//! A forward camera `drone_camera` (`MuJoCo` camera, looking along body +x tilted down by
+//! [`CAMERA_PITCH_DOWN_RAD`], image x = body right)
 //! sits at the front; the camera module renders from its pose.
 //!
 //! Rotor layout (body frame, x forward, y left): rotor 0 front-left (+x, +y), 1 back-left
@@ -41,6 +42,10 @@ pub const BODY: &str = "drone";
 pub const CAMERA: &str = "drone_camera";
 /// Forward camera position in the body frame.
 pub const CAMERA_POS: [f64; 3] = [0.08, 0.0, 0.0];
+/// How far the forward camera looks down from the body's x axis, radians (25°). Level, its
+/// 64° vertical field of view would first see the floor about 1.9 m ahead at the 1.2 m flight
+/// height; tilted, from about 0.8 m, so the floor the robot is asked to move over is mapped.
+pub const CAMERA_PITCH_DOWN_RAD: f64 = 0.436_332_312_998_582_4;
 
 /// Rotor positions (x, y) in the body frame, in motor order.
 pub fn rotor_positions() -> [[f64; 2]; 4] {
@@ -144,12 +149,17 @@ pub fn body_mjcf(start: &StartPose) -> String {
         );
     }
     let [cx, cy, cz] = CAMERA_POS;
+    // image x = body right; image up = body z tilted forward by the pitch (the view direction
+    // −z_cam = x × y is then body x tilted down)
+    let (sp, cp) = CAMERA_PITCH_DOWN_RAD.sin_cos();
     let _ = writeln!(
         out,
-        "      <camera name=\"{CAMERA}\" pos=\"{} {} {}\" xyaxes=\"0 -1 0 0 0 1\" fovy=\"64\"/>",
+        "      <camera name=\"{CAMERA}\" pos=\"{} {} {}\" xyaxes=\"0 -1 0 {} 0 {}\" fovy=\"64\"/>",
         f(cx),
         f(cy),
-        f(cz)
+        f(cz),
+        f(sp),
+        f(cp)
     );
     let _ = writeln!(
         out,
