@@ -266,6 +266,8 @@ struct RunResult {
     peak_rss_mb: Option<f64>,
     map: VoxelMap,
     delta_bytes: Vec<u64>,
+    /// Time to encode each frame's delta (content hash included), milliseconds.
+    delta_ms: Vec<f64>,
     snapshot_bytes: Option<u64>,
 }
 
@@ -312,6 +314,7 @@ fn run(args: &Args, meta: &Meta, frames: &[Frame], threads: usize) -> Result<Run
     let mut ms = Vec::with_capacity(frames.len() * args.repeat);
     let mut stats = Vec::with_capacity(frames.len() * args.repeat);
     let mut delta_bytes = Vec::with_capacity(frames.len() * args.repeat);
+    let mut delta_ms = Vec::with_capacity(frames.len() * args.repeat);
     let (mut depth_buf, mut color_buf) = (Vec::new(), Vec::new());
     for _ in 0..args.repeat {
         for f in frames {
@@ -337,8 +340,10 @@ fn run(args: &Args, meta: &Meta, frames: &[Frame], threads: usize) -> Result<Run
             ms.push(dt.as_secs_f64() * 1e3);
             if args.deltas {
                 // Outside the timed region: this frame's map delta, as the uplink would send it.
-                let delta = map.delta_since(before).context("encoding a frame delta")?;
+                let (delta, dt) = timed(|| map.delta_since(before));
+                let delta = delta.context("encoding a frame delta")?;
                 delta_bytes.push(delta.bytes.len() as u64);
+                delta_ms.push(dt.as_secs_f64() * 1e3);
             }
         }
     }
@@ -352,6 +357,7 @@ fn run(args: &Args, meta: &Meta, frames: &[Frame], threads: usize) -> Result<Run
         peak_rss_mb,
         map,
         delta_bytes,
+        delta_ms,
         snapshot_bytes,
     })
 }
@@ -389,6 +395,11 @@ fn summary(args: &Args, r: &RunResult) -> Value {
         "peak_rss_mb": r.peak_rss_mb,
         "snapshot_bytes": r.snapshot_bytes,
         "delta_bytes_median": if r.delta_bytes.is_empty() { Value::Null } else { json!(median_u64(r.delta_bytes.clone())) },
+        "delta_encode_ms_median": if r.delta_ms.is_empty() { Value::Null } else {
+            let mut d = r.delta_ms.clone();
+            d.sort_by(f64::total_cmp);
+            json!(percentile(&d, 0.5))
+        },
         "valid_pixels_median": col(|s| s.valid_pixels),
         "blocks_visited_median": col(|s| s.blocks_visited),
         "blocks_updated_median": col(|s| s.blocks_updated),

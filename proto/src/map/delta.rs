@@ -43,7 +43,7 @@
 
 use std::io::{self, BufReader, Read};
 
-use xxhash_rust::xxh3::{Xxh3Default, xxh3_64};
+use xxhash_rust::xxh3::{Xxh3Default, xxh3_64, xxh3_128};
 
 use super::storage::{BLOCK_SIDE, BLOCK_VOXELS, Block, BlockKey, MapError, MapParams, VoxelMap};
 
@@ -65,7 +65,7 @@ const WINDOW_LOG_MAX: u32 = 24;
 /// Bytes of the integrity trailer after the zstd frame.
 pub const TRAILER_LEN: usize = 8;
 const FLAG_FULL: u8 = 1;
-const HASH_DOMAIN: &[u8] = b"gta map content v1";
+const HASH_DOMAIN: &[u8] = b"gta map content v2";
 
 /// Errors from encoding, decoding or applying a delta. On any of them the map is unchanged.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -433,7 +433,9 @@ impl Header {
     }
 }
 
-/// Streaming xxh3-128 over parameters and quantised blocks in key order.
+/// xxh3-128 over the parameters and, in key order, each block's key and the xxh3-128 digest of
+/// its quantised contents ([`block_digest`]). Hashing digests rather than the blocks lets a map
+/// keep the digests of unchanged blocks between hashes.
 struct ContentHasher(Xxh3Default);
 
 impl ContentHasher {
@@ -446,13 +448,11 @@ impl ContentHasher {
         Self(h)
     }
 
-    fn block(&mut self, b: &QuantBlock) {
-        for c in [b.key.x, b.key.y, b.key.z] {
+    fn block(&mut self, key: BlockKey, digest: u128) {
+        for c in [key.x, key.y, key.z] {
             self.0.update(&c.to_le_bytes());
         }
-        self.0.update(&b.tsdf.map(|q| q as u8));
-        self.0.update(&b.weight);
-        self.0.update(b.color.as_flattened());
+        self.0.update(&digest.to_le_bytes());
     }
 
     fn finish(&self) -> [u8; 16] {
@@ -460,10 +460,19 @@ impl ContentHasher {
     }
 }
 
+/// The digest of one quantised block's contents (codes, weights, colours; not its key).
+fn block_digest(b: &QuantBlock) -> u128 {
+    let mut bytes = Vec::with_capacity(BLOCK_VOXELS * 5);
+    bytes.extend(b.tsdf.iter().map(|&q| q as u8));
+    bytes.extend_from_slice(&b.weight);
+    bytes.extend_from_slice(b.color.as_flattened());
+    xxh3_128(&bytes)
+}
+
 fn hash_blocks(params: MapParams, blocks: &[QuantBlock]) -> [u8; 16] {
     let mut h = ContentHasher::new(params, blocks.len());
     for b in blocks {
-        h.block(b);
+        h.block(b.key, block_digest(b));
     }
     h.finish()
 }
@@ -783,12 +792,27 @@ impl VoxelMap {
     /// as that map at the same version.
     pub fn content_hash(&self) -> [u8; 16] {
         let trunc = self.params().truncation_m;
-        let keys = self.sorted_keys();
-        let mut h = ContentHasher::new(*self.params(), keys.len());
-        for k in keys {
-            if let Some(b) = self.block(k) {
-                h.block(&QuantBlock::from_block(k, b, trunc));
-            }
+        let n = self.block_count();
+        let mut slots: Vec<usize> = (0..n).collect();
+        slots.sort_unstable_by_key(|&s| self.key_at(s));
+        let mut cache = self.digest_cache().lock();
+        cache.resize(n, None);
+        let mut h = ContentHasher::new(*self.params(), n);
+        for s in slots {
+            let (Some(key), Some(block), Some(stamp)) =
+                (self.key_at(s), self.block_at(s), self.changed_in(s))
+            else {
+                continue;
+            };
+            let digest = match cache[s] {
+                Some((at, d)) if at == stamp => d,
+                _ => {
+                    let d = block_digest(&QuantBlock::from_block(key, block, trunc));
+                    cache[s] = Some((stamp, d));
+                    d
+                }
+            };
+            h.block(key, digest);
         }
         h.finish()
     }
@@ -955,6 +979,57 @@ mod tests {
             }
         }
         map
+    }
+
+    /// The hash with no cached digests: straight from the quantised blocks.
+    fn uncached_hash(map: &VoxelMap) -> [u8; 16] {
+        hash_blocks(*map.params(), &map.quantised_blocks())
+    }
+
+    #[test]
+    fn cached_block_digests_never_hide_a_change() {
+        let mut map = sample_map();
+        let first = map.content_hash();
+        assert_eq!(first, uncached_hash(&map));
+        assert_eq!(
+            map.content_hash(),
+            first,
+            "a second hash from the cache is the same"
+        );
+
+        // An edit of one block changes the hash, and only that block is re-quantised.
+        {
+            let mut edit = map.edit();
+            let slot = edit.map().slot(BlockKey::new(-1, 2, 0)).unwrap();
+            edit.block_mut(slot).unwrap().tsdf[17] = 0.11;
+        }
+        let edited = map.content_hash();
+        assert_ne!(edited, first);
+        assert_eq!(edited, uncached_hash(&map));
+
+        // A clone carries the cache and stays right when it diverges.
+        let mut other = map.clone();
+        assert_eq!(other.content_hash(), edited);
+        {
+            let mut edit = other.edit();
+            let slot = edit.allocate(BlockKey::new(5, 5, 5)).unwrap();
+            edit.block_mut(slot).unwrap().weight[0] = 2.0;
+        }
+        assert_eq!(other.content_hash(), uncached_hash(&other));
+        assert_eq!(map.content_hash(), edited, "the original is unchanged");
+
+        // A block rewritten in place by a delta at the stamp it already had is re-hashed.
+        let slot = map.slot(BlockKey::new(0, 0, 0)).unwrap();
+        let stamp = map.changed_in(slot).unwrap();
+        let mut block = map.block_at(slot).unwrap().clone();
+        block.color[3] = [1, 2, 3];
+        map.put_block(BlockKey::new(0, 0, 0), block, stamp);
+        assert_eq!(map.content_hash(), uncached_hash(&map));
+        assert_ne!(map.content_hash(), edited);
+
+        // Dropping every block drops the cache with them.
+        map.clear_blocks();
+        assert_eq!(map.content_hash(), uncached_hash(&map));
     }
 
     #[test]

@@ -1,5 +1,7 @@
 //! Sparse block storage, parameters and dirty tracking.
 
+use std::sync::{Mutex, MutexGuard, PoisonError};
+
 use rustc_hash::FxHashMap;
 
 /// Voxels along one side of a block.
@@ -218,6 +220,42 @@ pub struct VoxelMap {
     index: FxHashMap<BlockKey, u32>,
     /// Smallest and largest block coordinates on each axis over all allocated blocks.
     bounds: Option<(BlockKey, BlockKey)>,
+    /// Per-slot digests for [`VoxelMap::content_hash`], each with the `changed_in` stamp it
+    /// was computed at, so a hash re-quantises only the blocks changed since the last one.
+    digests: DigestCache,
+}
+
+/// Per-slot `(changed_in stamp, digest)` of the quantised block; `None`: not computed or
+/// invalidated. Behind a mutex because hashing takes `&self`.
+#[derive(Debug, Default)]
+pub(crate) struct DigestCache(Mutex<Vec<Option<(u64, u128)>>>);
+
+impl DigestCache {
+    pub(crate) fn lock(&self) -> MutexGuard<'_, Vec<Option<(u64, u128)>>> {
+        // The cache holds no invariant a panic could break: every entry is checked against
+        // its block's stamp before use.
+        self.0.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn invalidate(&mut self, slot: usize) {
+        let v = self.0.get_mut().unwrap_or_else(PoisonError::into_inner);
+        if let Some(e) = v.get_mut(slot) {
+            *e = None;
+        }
+    }
+
+    fn clear(&mut self) {
+        self.0
+            .get_mut()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clear();
+    }
+}
+
+impl Clone for DigestCache {
+    fn clone(&self) -> Self {
+        Self(Mutex::new(self.lock().clone()))
+    }
 }
 
 impl VoxelMap {
@@ -231,6 +269,7 @@ impl VoxelMap {
             changed_in: Vec::new(),
             index: FxHashMap::default(),
             bounds: None,
+            digests: DigestCache::default(),
         }
     }
 
@@ -325,6 +364,8 @@ impl VoxelMap {
         if let Some(slot) = self.slot(key) {
             self.blocks[slot] = block;
             self.changed_in[slot] = changed_in;
+            // The stamp alone could repeat (a block rewritten at the version it had).
+            self.digests.invalidate(slot);
             return slot;
         }
         self.push_block(key, block, changed_in)
@@ -337,6 +378,12 @@ impl VoxelMap {
         self.changed_in.clear();
         self.index.clear();
         self.bounds = None;
+        self.digests.clear();
+    }
+
+    /// The digest cache of [`VoxelMap::content_hash`].
+    pub(crate) fn digest_cache(&self) -> &DigestCache {
+        &self.digests
     }
 
     fn push_block(&mut self, key: BlockKey, block: Block, changed_in: u64) -> usize {
