@@ -28,8 +28,8 @@
 //!   drone flies up, the rover cannot), its per-floor ground truth and stair episodes.
 //!
 //! - [`world::mesh_scene`]: static scenes from OBJ meshes (real scans): their MJCF (one mesh
-//!   geom per connected piece) and ground truth by ray casting the triangles. Not yet behind the
-//!   `scene` / `serve` / `episodes` / `metrics` commands.
+//!   geom per connected piece) and ground truth by ray casting the triangles, behind
+//!   `gta-sim scene --mesh` and `gta-sim metrics` (geodesic); not yet behind `serve` / `episodes`.
 
 pub mod camera;
 pub mod clock;

@@ -47,8 +47,11 @@ enum Command {
     /// Generate the house of a seed: its MJCF and its annotations.
     Scene {
         /// The seed (the scene id is gta:seed:SEED).
+        #[arg(long, required_unless_present = "mesh", conflicts_with = "mesh")]
+        seed: Option<u64>,
+        /// A mesh scene instead: an OBJ file (with its .mtl and FILE.gta.json sidecar).
         #[arg(long)]
-        seed: u64,
+        mesh: Option<PathBuf>,
         /// Where to write the MJCF (default: stdout).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -310,6 +313,66 @@ fn write_stdout(text: &str) -> Result<()> {
         .context("writing to stdout")
 }
 
+/// `gta-sim scene --mesh FILE.obj`: the MJCF of a mesh scene and its ground truth.
+fn mesh_scene(path: &Path, out: Option<&Path>, json: Option<&Path>, check: bool) -> Result<()> {
+    use gta_sim::world::mesh_scene::{self, MeshTruth};
+    let t0 = now();
+    let scene = mesh_scene::load(path)?;
+    let truth = MeshTruth::new(&scene);
+    let t_truth = t0.elapsed();
+    let xml = mesh_scene::write_mjcf(&scene, "");
+    let ground_truth: Vec<serde_json::Value> = Vehicle::ALL
+        .iter()
+        .map(|&v| {
+            let g = truth.grid(v);
+            serde_json::json!({
+                "vehicle": v.name(),
+                "cells": g.grid().len(),
+                "navigable_area_m2": g.navigable_area_m2(),
+            })
+        })
+        .collect();
+    eprintln!(
+        "gta-sim scene: mesh {}: {} pieces, {} triangles; load and ground truth {:.2} ms; {}",
+        path.display(),
+        scene.pieces.len(),
+        scene
+            .pieces
+            .iter()
+            .map(|p| p.triangles.len())
+            .sum::<usize>(),
+        ms(t_truth),
+        serde_json::to_string(&ground_truth)?
+    );
+    if check {
+        let mut physics = Physics::from_mjcf(&xml).context("loading the mesh MJCF in MuJoCo")?;
+        for _ in 0..CHECK_STEPS {
+            physics.step();
+        }
+        eprintln!(
+            "gta-sim scene: MuJoCo loaded {} geoms and ran {CHECK_STEPS} steps",
+            physics.geom_count()
+        );
+    }
+    match out {
+        Some(p) => std::fs::write(p, &xml)
+            .with_context(|| format!("writing the MJCF to {}", p.display()))?,
+        None => write_stdout(&xml)?,
+    }
+    if let Some(p) = json {
+        let annotations = serde_json::json!({
+            "scene_id": scene.scene_id,
+            "bounds": scene.bounds,
+            "rooms": scene.sidecar.rooms,
+            "objects": scene.sidecar.objects,
+            "ground_truth": ground_truth,
+        });
+        std::fs::write(p, serde_json::to_string_pretty(&annotations)?)
+            .with_context(|| format!("writing the annotations to {}", p.display()))?;
+    }
+    Ok(())
+}
+
 fn scene(seed: u64, out: Option<&Path>, json: Option<&Path>, check: bool) -> Result<()> {
     let t0 = now();
     let scene = generate_house(seed);
@@ -417,10 +480,15 @@ fn main() -> Result<()> {
     match cli.command {
         Command::Scene {
             seed,
+            mesh,
             out,
             json,
             check,
-        } => scene(seed, out.as_deref(), json.as_deref(), check),
+        } => match (seed, mesh) {
+            (_, Some(mesh)) => mesh_scene(&mesh, out.as_deref(), json.as_deref(), check),
+            (Some(seed), None) => scene(seed, out.as_deref(), json.as_deref(), check),
+            (None, None) => anyhow::bail!("give --seed or --mesh"),
+        },
         Command::Metrics {
             episodes,
             gt,

@@ -174,3 +174,26 @@ fn the_camera_sees_the_mesh_wall_at_its_distance() {
     // The middle wall is blue.
     assert!(rgb[2] > rgb[0] + 40 && rgb[2] > rgb[1] + 30, "{rgb:?}");
 }
+
+#[test]
+fn the_cli_writes_a_mesh_scenes_mjcf() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/two_rooms.obj");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_gta-sim"))
+        .args(["scene", "--check", "--mesh"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("9 pieces") && stderr.contains("MuJoCo loaded 9 geoms"),
+        "{stderr}"
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("name=\"mesh:box:0\""));
+    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_gta-sim"))
+        .args(["scene", "--mesh", "no/such.obj"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("no/such.obj"));
+}
