@@ -525,6 +525,12 @@ pub fn step_config(vehicle: VehicleKind, s: &StepSection) -> StepConfig {
     if vehicle == VehicleKind::Drone {
         "drone".clone_into(&mut c.robot_kind);
         c.decode = DecodeConfig::drone();
+        // its camera, tilted down, first sees the floor about 0.8 m ahead at flight height; the
+        // air it has flown through is free
+        c.nav.occupied_radius_m = 1.0;
+        // the onboard planner's clearance (robot radius 0.25 m + margin 0.15 m of the example
+        // drone config): a waypoint closer to an obstacle would be refused there
+        c.nav.robot_radius_m = 0.4;
     }
     if let Some(d) = s.d_max_m {
         c.decode.d_max_m = d;

@@ -26,6 +26,10 @@ pub struct NavConfig {
     pub robot_height_m: f64,
     /// Largest step up or down that is still floor, metres.
     pub step_m: f64,
+    /// Unobserved cells within this distance of where the robot is or has been count as
+    /// traversable ([`NavGrid::from_columns_occupied`]): a camera does not see the ground right under
+    /// the robot, and a drone's forward camera first sees the floor some way ahead.
+    pub occupied_radius_m: f64,
 }
 
 impl Default for NavConfig {
@@ -34,6 +38,7 @@ impl Default for NavConfig {
             robot_radius_m: 0.2,
             robot_height_m: 0.5,
             step_m: 0.1,
+            occupied_radius_m: 0.4,
         }
     }
 }
@@ -60,13 +65,50 @@ impl NavGrid {
 
     /// The grid over already computed columns (the BEV's, when the parameters agree).
     pub fn from_columns(columns: ColumnGrid, robot_radius_m: f64) -> Self {
+        Self::from_columns_occupied(columns, robot_radius_m, &[], 0.0)
+    }
+
+    /// [`NavGrid::from_columns`], where the cells within `occupied_radius_m` of each of
+    /// `occupied` (world x, y: where the robot is and has been) count as floor when the map saw
+    /// no floor there (`Unknown`, or `Void`: free space over ground never seen): the robot has
+    /// stood or flown there, and a camera does not see the ground right under the robot (a
+    /// drone's forward camera first sees the floor some way ahead). Observed obstacles and
+    /// drops below the floor stay blocking.
+    pub fn from_columns_occupied(
+        columns: ColumnGrid,
+        robot_radius_m: f64,
+        occupied: &[[f64; 2]],
+        occupied_radius_m: f64,
+    ) -> Self {
         let (nx, ny) = (columns.nx, columns.ny);
+        let mut been = vec![false; nx * ny];
+        let ro = (occupied_radius_m / columns.cell_m).max(0.0);
+        let roi = ro.ceil() as i64;
+        for p in occupied {
+            let ci = (p[0] / columns.cell_m).floor() as i64 - i64::from(columns.ix0);
+            let cj = (p[1] / columns.cell_m).floor() as i64 - i64::from(columns.iy0);
+            for dj in -roi..=roi {
+                for di in -roi..=roi {
+                    let (a, b) = (ci + di, cj + dj);
+                    if ((di * di + dj * dj) as f64) <= ro * ro
+                        && a >= 0
+                        && b >= 0
+                        && (a as usize) < nx
+                        && (b as usize) < ny
+                    {
+                        been[b as usize * nx + a as usize] = true;
+                    }
+                }
+            }
+        }
         let mut free = vec![false; nx * ny];
         for j in 0..ny {
             for i in 0..nx {
-                free[j * nx + i] = columns
-                    .cell(i, j)
-                    .is_some_and(|c| c.class == ColumnClass::Floor);
+                free[j * nx + i] = columns.cell(i, j).is_some_and(|c| {
+                    c.class == ColumnClass::Floor
+                        || (been[j * nx + i]
+                            && matches!(c.class, ColumnClass::Unknown | ColumnClass::Void))
+                });
             }
         }
         let r = (robot_radius_m / columns.cell_m).max(0.0);
@@ -82,11 +124,10 @@ impl NavGrid {
         let mut inflated = free.clone();
         for j in 0..ny {
             for i in 0..nx {
-                let blocking = columns.cell(i, j).is_some_and(|c| {
-                    matches!(
-                        c.class,
-                        ColumnClass::Obstacle | ColumnClass::Below | ColumnClass::Void
-                    )
+                let blocking = columns.cell(i, j).is_some_and(|c| match c.class {
+                    ColumnClass::Obstacle | ColumnClass::Below => true,
+                    ColumnClass::Void => !been[j * nx + i],
+                    _ => false,
                 });
                 if !blocking {
                     continue;
@@ -116,10 +157,14 @@ impl NavGrid {
     /// World `(x, y, z)` of cell `c`: its centre on the column's surface.
     pub fn point(&self, c: Cell) -> [f64; 3] {
         let [x, y] = self.columns.center(c.0, c.1);
+        // A cell with no surface seen (traversable because the robot has been there) is at the
+        // floor's height.
         let z = self
             .columns
             .cell(c.0, c.1)
-            .map_or(f64::NAN, |col| f64::from(col.height_m));
+            .map(|col| f64::from(col.height_m))
+            .filter(|z| z.is_finite())
+            .unwrap_or(self.columns.params.floor_z_m);
         [x, y, z]
     }
 

@@ -204,7 +204,15 @@ pub fn prepare_cached(
             camera: k.info.camera,
         });
     }
-    let grid = NavGrid::from_columns(columns, config.nav.robot_radius_m);
+    // Where the robot is and has been is free, seen or not.
+    let mut occupied: Vec<[f64; 2]> = world.trajectory.to_vec();
+    occupied.push([world.position.x, world.position.y]);
+    let grid = NavGrid::from_columns_occupied(
+        columns,
+        config.nav.robot_radius_m,
+        &occupied,
+        config.nav.occupied_radius_m,
+    );
     let empty = wire::TopoGraph::default();
     let topo = TopoState::from_graph(world.graph.unwrap_or(&empty), world.height_change_m);
     let alerts = Alerts::collect(&topo, config.tau_loop, world.alerts);

@@ -372,6 +372,16 @@ impl Probe<'_> {
                 Occupancy::Free => {}
             }
         }
+        // A drone's camera looks ahead and down, so the band above flight height is often
+        // unseen at the target: flying needs the flight height itself seen free and nothing
+        // seen occupied in the band (the executor's obstacle watch along the path guards the
+        // rest in flight).
+        if !floor
+            && unknown
+            && self.map.occupancy_at([x, y, self.params.flight_height_m]) == Occupancy::Free
+        {
+            unknown = false;
+        }
         if floor {
             match self
                 .map
@@ -404,6 +414,9 @@ struct Grid<'a> {
     near_obstacle: Vec<Option<bool>>,
     /// Cell offsets within the clearance (a disk).
     disk: Vec<(isize, isize)>,
+    /// Where the robot is: unseen columns within the clearance of it are free (the robot is
+    /// there; its camera does not see the space it occupies).
+    start_xy: [f64; 2],
 }
 
 impl<'a> Grid<'a> {
@@ -427,6 +440,7 @@ impl<'a> Grid<'a> {
             .filter(|&(di, dj)| ((di * di + dj * dj) as f64).sqrt() <= r)
             .collect();
         Self {
+            start_xy: [start[0], start[1]],
             probe,
             geofence,
             x0,
@@ -446,7 +460,12 @@ impl<'a> Grid<'a> {
             return col;
         }
         let (x, y) = self.center(c);
-        let col = self.probe.column(x, y);
+        let mut col = self.probe.column(x, y);
+        if col == Column::Unknown
+            && (x - self.start_xy[0]).hypot(y - self.start_xy[1]) <= self.probe.params.clearance_m
+        {
+            col = Column::Free;
+        }
         self.column[c] = Some(col);
         col
     }

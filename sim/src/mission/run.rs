@@ -172,6 +172,10 @@ fn write(path: &Path, text: &str) -> Result<(), MissionError> {
     std::fs::write(path, text).map_err(io_err(path))
 }
 
+fn write_bytes(path: &Path, bytes: &[u8]) -> Result<(), MissionError> {
+    std::fs::write(path, bytes).map_err(io_err(path))
+}
+
 /// A free UDP port on 127.0.0.1 (free when asked; the child binds it a moment later).
 fn free_udp_port() -> Result<u16, MissionError> {
     let s = UdpSocket::bind("127.0.0.1:0").map_err(io_err(Path::new("udp:127.0.0.1:0")))?;
@@ -585,6 +589,31 @@ pub fn run(
         }
         thread::sleep(POLL);
     };
+    // The images each step showed the brain, for the transcript (before the server goes).
+    let images_dir = out.join("images");
+    std::fs::create_dir_all(&images_dir).map_err(io_err(&images_dir))?;
+    for s in episode_json["steps"].as_array().into_iter().flatten() {
+        let n = s["step"].as_u64().unwrap_or(0);
+        let labels: Vec<String> = s["exchanges"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .flat_map(|x| x["images"].as_array().cloned().unwrap_or_default())
+            .filter_map(|l| l.as_str().map(|l| l.replace(' ', "_")))
+            .collect();
+        for label in labels {
+            let file = images_dir.join(format!("step{n}_{label}.png"));
+            if file.exists() {
+                continue;
+            }
+            if let Ok(r) = api.get(&format!(
+                "/api/robots/{robot}/episode/steps/{n}/{label}.png"
+            )) && r.status == 200
+            {
+                write_bytes(&file, &r.body)?;
+            }
+        }
+    }
     let ep_path = out.join("episode.json");
     write(
         &ep_path,
@@ -799,6 +828,23 @@ fn transcript(ep: &Value, instruction: &str) -> String {
     h.push_str("<h2>Checklist</h2>");
     exchanges(&mut h, &ep["checklist_exchanges"]);
     for s in ep["steps"].as_array().into_iter().flatten() {
+        let n = s["step"].as_u64().unwrap_or(0);
+        let mut imgs = String::new();
+        for x in s["exchanges"].as_array().into_iter().flatten().take(1) {
+            for l in x["images"].as_array().into_iter().flatten() {
+                if let Some(l) = l.as_str() {
+                    let file = format!("images/step{n}_{}.png", l.replace(' ', "_"));
+                    let _ = write!(
+                        imgs,
+                        "<figure style=display:inline-block><img src=\"{f}\" width=240>\
+                         <figcaption>{c}</figcaption></figure>",
+                        f = escape(&file),
+                        c = escape(l)
+                    );
+                }
+            }
+        }
+        h.push_str(&imgs);
         let _ = write!(
             h,
             "<h2>Step {} — {} → {}</h2><p>{}</p>",
