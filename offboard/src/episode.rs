@@ -450,6 +450,7 @@ impl EpisodeManager {
             waypoints: Vec::new(),
             start_z: None,
             cache: None,
+            unusable_streak: 0,
         };
         tokio::spawn(runner.run());
         episodes.insert(
@@ -572,7 +573,13 @@ struct Runner {
     waypoints: Vec<[f64; 2]>,
     start_z: Option<f64>,
     cache: Option<ColumnGrid>,
+    /// Steps in a row that ended with no usable answer.
+    unusable_streak: u32,
 }
+
+/// Steps in a row with no usable answer after which the episode fails; before that the robot
+/// holds, scans (so the next step sees more of where it is) and the episode goes on.
+const MAX_UNUSABLE_STEPS: u32 = 3;
 
 fn pose_of(state: &wire::State) -> Option<([f64; 3], f64)> {
     let iso = wire::isometry(state.world_from_body.as_ref(), "world_from_body").ok()?;
@@ -1234,12 +1241,36 @@ impl Runner {
                     format!("no usable answer after {retries} retries: {last}; robot held");
                 self.push_record(&record);
                 self.push_history(&record);
-                return Err((
-                    EpisodeStatus::Failed,
-                    format!("step {step_no}: no usable answer after {retries} retries: {last}"),
-                ));
+                self.unusable_streak += 1;
+                if self.unusable_streak >= MAX_UNUSABLE_STEPS {
+                    return Err((
+                        EpisodeStatus::Failed,
+                        format!(
+                            "step {step_no}: no usable answer after {retries} retries \
+                             ({MAX_UNUSABLE_STEPS} steps in a row): {last}"
+                        ),
+                    ));
+                }
+                // Look around where the robot is now, then go on with the next step.
+                self.failed_alert = Some(format!("no usable move was found: {last}"));
+                let id = self.manager.next_command_id();
+                let s = self.settings.step;
+                self.send(downlink::Body::Scan(wire::Scan { command_id: id }))
+                    .map_err(|r| (EpisodeStatus::Failed, r))?;
+                return match self
+                    .await_action(id, Duration::from_secs_f64(s.scan_timeout_s))
+                    .await
+                {
+                    ActionEnd::Done | ActionEnd::Failed(_) => Ok(()),
+                    ActionEnd::Aborted => {
+                        Err((EpisodeStatus::Aborted, "stopped by the operator".into()))
+                    }
+                };
             }
-            Ok(Ok(d)) => d,
+            Ok(Ok(d)) => {
+                self.unusable_streak = 0;
+                d
+            }
         };
         let waypoint = match decision {
             Decision::Stop => {

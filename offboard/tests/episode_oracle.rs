@@ -99,6 +99,14 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
             .is_some_and(|p| p.starts_with(b"\x89PNG"))
     );
     let commands = log.lock().expect("log").commands.clone();
+    let scans = commands
+        .iter()
+        .filter(|c| matches!(c, downlink::Body::Scan(_)))
+        .count();
+    assert_eq!(
+        scans, 3,
+        "the first scan and one after each of the first two failed steps"
+    );
     assert!(
         matches!(commands[0], downlink::Body::Scan(_)),
         "{commands:?}"
@@ -201,6 +209,10 @@ async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held(
     assert_eq!(report.status, EpisodeStatus::Failed, "{:?}", report.reason);
     let reason = report.reason.clone().unwrap_or_default();
     assert!(reason.contains("cannot be reached"), "{reason}");
+    // Three steps in a row with no usable answer end it; after each of the first two the robot
+    // scanned again and the episode went on.
+    assert!(reason.contains("3 steps in a row"), "{reason}");
+    assert_eq!(report.steps.len(), 3);
     let step = &report.steps[0];
     assert_eq!(step.exchanges.len(), 3, "the first answer and 2 retries");
     assert!(step.waypoint_m.is_none());
@@ -210,7 +222,7 @@ async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held(
         .iter()
         .filter(|r| r.purpose == Purpose::Step)
         .collect();
-    assert_eq!(steps.len(), 3);
+    assert_eq!(steps.len(), 9, "3 steps of an answer and 2 retries");
     let last = steps[2];
     assert_eq!(last.messages.len(), 5, "prompt, (answer, error) x 2");
     let Part::Text(feedback) = &last.messages[4].parts[0] else {

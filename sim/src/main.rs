@@ -174,7 +174,7 @@ struct RunArgs {
     #[arg(long, default_value_t = 40)]
     max_steps: u32,
     /// The time budget, wall-clock seconds.
-    #[arg(long, default_value_t = 900.0)]
+    #[arg(long, default_value_t = 300.0)]
     max_time_s: f64,
     /// Let the world run while the brain thinks (the robot holds in real time, as on
     /// hardware). Default: the simulator is paused during each model request.

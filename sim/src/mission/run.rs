@@ -13,8 +13,10 @@ use serde_json::{Value, json};
 
 use super::http::{Client, HttpError};
 use super::procs::{Proc, ProcError};
+use crate::episode::generate::{EpisodeSpec, GT_STEP_M};
 use crate::episode::{
-    Episode, EpisodeFile, TrajectoryFile, benchmark, habitat_to_world, world_to_habitat,
+    Episode, EpisodeFile, GroundTruthFile, TrajectoryFile, benchmark, habitat_to_world,
+    world_to_habitat,
 };
 use crate::eval::{self, DistanceMode};
 use crate::metrics::{EpisodeMetrics, Trajectory};
@@ -540,6 +542,11 @@ pub fn run(
 
     let mut reported = 0usize;
     let mut seen_alerts = 0usize;
+    // The server ends the episode at its time budget between steps; should a step hang, the
+    // runner stops it a little after that, and gives up waiting a little later still.
+    let mut polled = Duration::ZERO;
+    let budget = Duration::from_secs_f64(config.max_time_s.max(1.0));
+    let mut stop_sent = false;
     let episode_json = loop {
         check_all(&mut [&mut offboard, &mut sim, &mut onboard])?;
         if interrupted() {
@@ -587,7 +594,21 @@ pub fn run(
         if is_terminal(&ep["status"]) {
             break ep;
         }
+        if polled > budget + Duration::from_secs(30) && !stop_sent {
+            progress(Progress::Note(format!(
+                "the episode ran past its time budget ({budget:?}); stopping it"
+            )));
+            let _ = api.post(&format!("/api/robots/{robot}/episode/stop"), &json!({}));
+            stop_sent = true;
+        }
+        if polled > budget + Duration::from_mins(1) {
+            let mut ep = ep;
+            ep["status"] = json!("aborted");
+            ep["reason"] = json!("the episode did not end after its time budget and a stop");
+            break ep;
+        }
         thread::sleep(POLL);
+        polled += POLL;
     };
     // The images each step showed the brain, for the transcript (before the server goes).
     let images_dir = out.join("images");
@@ -757,7 +778,14 @@ fn score(
                 .collect()
         })
         .unwrap_or_default();
+    // VLN-CE agents move in 0.25 m steps; the 10 Hz samples are resampled at that spacing so
+    // nDTW compares like with like (the dense reference has the same spacing).
+    let positions = resample(&positions, GT_STEP_M);
     let id = episode.episode_id.to_string();
+    let spec = EpisodeSpec::from_episode(episode)
+        .map_err(|e| MissionError::Setup(format!("episode {id}: {e}")))?;
+    let mut gt = GroundTruthFile::new();
+    gt.insert(id.clone(), spec.ground_truth());
     let mut trajectories = TrajectoryFile::new();
     trajectories.insert(
         id.clone(),
@@ -772,7 +800,7 @@ fn score(
     };
     let report = eval::evaluate(
         &file,
-        None,
+        Some(&gt),
         &trajectories,
         DistanceMode::Geodesic,
         config.vehicle,
@@ -783,6 +811,23 @@ fn score(
         .next()
         .map(|e| e.metrics)
         .ok_or_else(|| MissionError::Setup(format!("episode {id} was not scored")))
+}
+
+/// The first point, then each point at least `step_m` from the last one kept, and the last.
+fn resample(points: &[[f64; 3]], step_m: f64) -> Vec<[f64; 3]> {
+    let mut out: Vec<[f64; 3]> = Vec::new();
+    for &p in points {
+        match out.last() {
+            Some(&q) if crate::metrics::distance(p, q) < step_m => {}
+            _ => out.push(p),
+        }
+    }
+    if let (Some(&last), Some(&kept)) = (points.last(), out.last())
+        && last != kept
+    {
+        out.push(last);
+    }
+    out
 }
 
 fn escape(s: &str) -> String {
