@@ -99,14 +99,6 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
             .is_some_and(|p| p.starts_with(b"\x89PNG"))
     );
     let commands = log.lock().expect("log").commands.clone();
-    let scans = commands
-        .iter()
-        .filter(|c| matches!(c, downlink::Body::Scan(_)))
-        .count();
-    assert_eq!(
-        scans, 3,
-        "the first scan and one after each of the first two failed steps"
-    );
     assert!(
         matches!(commands[0], downlink::Body::Scan(_)),
         "{commands:?}"
@@ -248,6 +240,14 @@ async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held(
         .await
         .expect("a Hold reached the robot");
     let commands = log.lock().expect("log").commands.clone();
+    let scans = commands
+        .iter()
+        .filter(|c| matches!(c, downlink::Body::Scan(_)))
+        .count();
+    assert_eq!(
+        scans, 3,
+        "the first scan and one after each of the first two failed steps"
+    );
     assert!(
         !commands
             .iter()
