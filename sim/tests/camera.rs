@@ -460,7 +460,12 @@ fn the_drones_forward_camera_sees_the_house_and_not_the_drone() {
     use gta_sim::vehicle::drone;
     let scene = generate_house(3);
     let [x, y] = scene.rooms[0].interior.centre();
-    let start = drone::StartPose::on_ground(x, y, 0.0, 0.5);
+    // at flight height, where the tilted camera sees the room (on the ground it sees mostly
+    // the floor within 0.3 m)
+    let start = drone::StartPose {
+        position: [x, y, 1.2],
+        yaw_rad: 0.5,
+    };
     let mjcf = drone::insert_into_mjcf(&write_mjcf(&scene), &start).unwrap();
     let mut physics = physics(&mjcf);
     let mut cam = RgbdCamera::from_model_camera(
@@ -472,10 +477,14 @@ fn the_drones_forward_camera_sees_the_house_and_not_the_drone() {
     )
     .unwrap_or_else(|err| panic!("{err}"));
     let pose = model_camera_pose(physics.data(), drone::CAMERA).unwrap();
-    // looking along the body's +x (heading 0.5 rad), image x to the body's right (the MJCF
-    // writes the start quaternion to five decimals)
+    // looking along the body's +x (heading 0.5 rad) tilted down by the camera's pitch, image x
+    // to the body's right (the MJCF writes the start quaternion to five decimals)
     let forward = pose.rotation * Vector3::z();
-    assert!((forward - Vector3::new(0.5f64.cos(), 0.5f64.sin(), 0.0)).norm() < 1e-4);
+    let (sp, cp) = drone::CAMERA_PITCH_DOWN_RAD.sin_cos();
+    assert!(
+        (forward - Vector3::new(cp * 0.5f64.cos(), cp * 0.5f64.sin(), -sp)).norm() < 1e-4,
+        "{forward:?}"
+    );
     assert!(
         (pose.rotation * Vector3::x() - Vector3::new(0.5f64.sin(), -0.5f64.cos(), 0.0)).norm()
             < 1e-4
