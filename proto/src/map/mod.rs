@@ -13,6 +13,8 @@
 //! - storage: [`VoxelMap`], [`Block`], [`BlockKey`], [`MapParams`], versioned [`MapEdit`]s.
 //! - queries: [`VoxelMap::sdf_at`], [`VoxelMap::sample_at`], [`VoxelMap::ray_cast`],
 //!   [`VoxelMap::top_surface_height`], [`VoxelMap::occupancy_at`].
+//! - traversability: [`traverse`], the column rule the robot's `GoTo` validation and the
+//!   server's planning grid share.
 //! - surface: [`VoxelMap::extract_mesh`] (marching cubes with a derived case table) and
 //!   [`Mesh::write_ply`].
 //! - link: [`VoxelMap::delta_since`], [`VoxelMap::snapshot`], [`VoxelMap::apply`],
@@ -22,6 +24,7 @@ pub mod delta;
 mod mesh;
 mod query;
 mod storage;
+pub mod traverse;
 
 pub use delta::{
     ApplyOutcome, DecodeLimits, DecodedDelta, Delta, DeltaError, QuantBlock, dequantise_tsdf,
