@@ -20,6 +20,9 @@
 //!    when the search first reaches them, so a direct path reads little of the map; the search is
 //!    bounded by a number of expanded cells.
 //!
+//! The column classification of 4 and 6 is [`gta_proto::map::traverse`], shared with the
+//! server's planning grid, so that what the server plans to is what the robot accepts.
+//!
 //! The result is the goal point for the local planner (rover: on the floor; drone: at flight
 //! height) and the grid path to it. While the robot follows a path, [`path_obstacle_distance`]
 //! gives the safety supervisor its obstacle input on the growing map.
@@ -27,7 +30,8 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use gta_proto::map::{Occupancy, VoxelMap};
+use gta_proto::map::VoxelMap;
+use gta_proto::map::traverse::{self, ColumnState, FlightBand, FloorBand};
 use gta_proto::wire::{AckReason, CommandAck};
 use thiserror::Error;
 
@@ -164,13 +168,8 @@ pub struct Validated {
     pub path_length_m: f64,
 }
 
-/// What a column of the grid holds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Column {
-    Free,
-    Obstacle,
-    Unknown,
-}
+/// What a column of the grid holds (the shared rule's classes).
+type Column = ColumnState;
 
 /// Validates `target_m` for a robot at `position_m` on `map`.
 pub fn validate_goto(
@@ -347,55 +346,29 @@ impl Probe<'_> {
         f64::from(self.map.params().voxel_size_m)
     }
 
-    /// What the column at `(x, y)` holds for this vehicle.
+    /// What the column at `(x, y)` holds for this vehicle: the shared rule of
+    /// [`gta_proto::map::traverse`] (the server's drone grid uses the same).
     fn column(&self, x: f64, y: f64) -> Column {
-        let s = self.voxel_m();
-        let (lo, hi, floor) = match self.params.kind {
-            VehicleKind::Rover => (
-                self.floor_z + self.params.max_floor_step_m + 0.5 * s,
-                self.floor_z + self.params.body_height_m,
-                true,
+        match self.params.kind {
+            VehicleKind::Rover => traverse::floor_column(
+                self.map,
+                x,
+                y,
+                &FloorBand {
+                    floor_z_m: self.floor_z,
+                    max_step_m: self.params.max_floor_step_m,
+                    body_height_m: self.params.body_height_m,
+                },
             ),
-            VehicleKind::Drone => (
-                self.params.flight_height_m - self.params.clearance_m,
-                self.params.flight_height_m + self.params.clearance_m,
-                false,
+            VehicleKind::Drone => traverse::flight_column(
+                self.map,
+                x,
+                y,
+                &FlightBand {
+                    flight_height_m: self.params.flight_height_m,
+                    clearance_m: self.params.clearance_m,
+                },
             ),
-        };
-        let mut unknown = false;
-        let steps = ((hi - lo) / s).ceil().max(0.0) as usize;
-        for i in 0..=steps {
-            let z = (lo + i as f64 * s).min(hi);
-            match self.map.occupancy_at([x, y, z]) {
-                Occupancy::Occupied => return Column::Obstacle,
-                Occupancy::Unknown => unknown = true,
-                Occupancy::Free => {}
-            }
-        }
-        // A drone's camera looks ahead and down, so the band above flight height is often
-        // unseen at the target: flying needs the flight height itself seen free and nothing
-        // seen occupied in the band (the executor's obstacle watch along the path guards the
-        // rest in flight).
-        if !floor
-            && unknown
-            && self.map.occupancy_at([x, y, self.params.flight_height_m]) == Occupancy::Free
-        {
-            unknown = false;
-        }
-        if floor {
-            match self
-                .map
-                .top_surface_height(x, y, self.floor_z + self.params.body_height_m)
-            {
-                Some(h) if (h - self.floor_z).abs() <= self.params.max_floor_step_m => {}
-                Some(_) => return Column::Obstacle,
-                None => return Column::Unknown,
-            }
-        }
-        if unknown {
-            Column::Unknown
-        } else {
-            Column::Free
         }
     }
 }
@@ -433,12 +406,7 @@ impl<'a> Grid<'a> {
         let y0 = ((start[1].min(goal[1]) - margin) / cell_m).floor() * cell_m;
         let nx = (((start[0].max(goal[0]) + margin) - x0) / cell_m).ceil() as usize + 1;
         let ny = (((start[1].max(goal[1]) + margin) - y0) / cell_m).ceil() as usize + 1;
-        let r = probe.params.clearance_m / cell_m;
-        let ri = r.ceil() as isize;
-        let disk = (-ri..=ri)
-            .flat_map(|dj| (-ri..=ri).map(move |di| (di, dj)))
-            .filter(|&(di, dj)| ((di * di + dj * dj) as f64).sqrt() <= r)
-            .collect();
+        let disk = traverse::clearance_disk(probe.params.clearance_m, cell_m);
         Self {
             start_xy: [start[0], start[1]],
             probe,
