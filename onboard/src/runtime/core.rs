@@ -1,8 +1,16 @@
 //! The run loop's logic, without threads or I/O: [`Runtime`] takes the server's commands and,
 //! every control tick, the vehicle's latest inputs, and returns what to do ([`Effects`]): the
-//! executor's tick for the flight controller, a takeoff, acks, alerts, the `State` and the
-//! topological graph. The wiring in [`super`] feeds it from the real parts and carries the
-//! effects out.
+//! executor's tick for the flight controller and a takeoff (drone), a Nav2 goal or cancel and
+//! the camera servo's angle (rover), acks, alerts, the `State` and the topological graph. The
+//! wiring in [`super`] feeds it from the real parts (for a rover also Nav2's answers, through
+//! [`Runtime::nav_event`] and [`Runtime::nav_error`]) and carries the effects out.
+//!
+//! What is the same for both kinds: command validation, the safety supervisor, the 4-view scan's
+//! stages, the graph and the state. What differs: a drone takes off, follows the executor's
+//! setpoints and lands; a rover hands a validated `GoTo` to Nav2 (a hold or a supervisor's hold
+//! cancels the goal and sends it again when it clears; a stop or abort cancels it for good, and
+//! a rover never lands) and scans by sweeping its camera servo (`scan.mode = "servo"`) or by
+//! Nav2 goals that turn the base in place (`"rotate"`).
 
 use std::f64::consts::FRAC_PI_2;
 
@@ -13,11 +21,13 @@ use gta_proto::wire::{
 };
 use nalgebra::{Isometry3, Vector3};
 
-use crate::config::{Config, VehicleKind};
+use crate::config::{Config, ScanMode, VehicleKind};
 use crate::control::{self, Executor, ExecutorParams, Failure, Outcome, Request};
 use crate::geofence::Geofence;
 use crate::keyframe::angle_difference;
 use crate::mavlink::{Landed, Setpoint};
+use crate::ros2::Nav2Event;
+use crate::ros2::nav2::{Nav2Failure, Nav2Outcome};
 use crate::safety::{self, Decision, Response, Supervisor};
 use crate::topo::TopoGraph;
 use crate::validate;
@@ -30,6 +40,9 @@ const SCAN_SETTLE_S: f64 = 0.5;
 const SCAN_VIEW_TIMEOUT_S: f64 = 5.0;
 /// The drone counts as at the takeoff height within this, metres.
 const TAKEOFF_TOLERANCE_M: f64 = 0.15;
+/// A rover turning its base for a scan view counts as at the angle within this (Nav2's own
+/// `yaw_goal_tolerance` is 0.25 rad), radians.
+const ROVER_TURN_TOLERANCE_RAD: f64 = 0.25;
 
 /// Where the drone is in its flight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -74,6 +87,24 @@ pub struct VehicleInputs {
     pub integration_rate_hz: f32,
     /// Frames not integrated, since start.
     pub frames_dropped: u64,
+    /// The camera servo's measured angle now (rover with a servo), radians.
+    pub servo_rad: Option<f64>,
+}
+
+/// What the rover's Nav2 should do this tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum NavRequest {
+    /// Send this `NavigateToPose` goal (world = odometry frame); it replaces any goal Nav2 has.
+    Goal {
+        /// x, metres.
+        x: f64,
+        /// y, metres.
+        y: f64,
+        /// Heading at the goal, radians.
+        yaw_rad: f64,
+    },
+    /// Cancel the goal Nav2 has.
+    Cancel,
 }
 
 /// What one tick asks the wiring to do.
@@ -94,6 +125,10 @@ pub struct Effects {
     pub topo: Option<wire::TopoGraph>,
     /// The safety decision of this tick.
     pub decision: Option<Decision>,
+    /// Rover: a goal to send to Nav2, or a cancel.
+    pub nav: Option<NavRequest>,
+    /// Rover with a servo: the angle to command the camera servo to, radians.
+    pub servo_rad: Option<f64>,
 }
 
 /// What the mapping thread should mark as a scan view: frames captured at or after `since`
@@ -115,6 +150,21 @@ enum ScanStage {
     Waiting(Timestamp),
 }
 
+/// What a scan view turns, toward what, and how fast.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ScanAxis {
+    /// The view's angle.
+    target: f64,
+    /// The measured angle now.
+    actual: Option<f64>,
+    /// How fast the command moves toward the target (infinite: at once; the actuator limits it).
+    rate_radps: f64,
+    /// At the angle within this.
+    tolerance_rad: f64,
+    /// The actuator says it is done (a rover's Nav2 turn); true where there is no such report.
+    ready: bool,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct ScanState {
     command_id: u64,
@@ -123,6 +173,19 @@ struct ScanState {
     index: u32,
     commanded_yaw: f64,
     stage: ScanStage,
+}
+
+/// The goal a rover's Nav2 has (or will have once a hold clears).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct NavGoal {
+    /// The `GoTo` it carries out (`None`: a scan view's turn in place).
+    command_id: Option<u64>,
+    target_m: [f64; 3],
+    yaw_rad: f64,
+    /// Sent to Nav2 (false: waiting to be sent, e.g. during a hold).
+    sent: bool,
+    /// Nav2's last feedback: path length left, metres.
+    remaining_m: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -161,6 +224,13 @@ pub struct Runtime {
     acks: Vec<CommandAck>,
     alerts: Vec<Alert>,
     last_decision: Option<Decision>,
+    scan_mode: ScanMode,
+    servo_range_rad: [f64; 2],
+    nav: Option<NavGoal>,
+    nav_request: Option<NavRequest>,
+    /// Rover rotate scan: the view whose turn Nav2 reported done.
+    turned_for: Option<u32>,
+    last_pose: Option<Isometry3<f64>>,
 }
 
 fn position_of(pose: &Isometry3<f64>) -> [f64; 3] {
@@ -241,7 +311,25 @@ impl Runtime {
             acks: Vec::new(),
             alerts: Vec::new(),
             last_decision: None,
+            scan_mode: if config.servo.enabled {
+                config.scan_mode()
+            } else {
+                ScanMode::Rotate
+            },
+            servo_range_rad: [config.servo.min_angle_rad, config.servo.max_angle_rad],
+            nav: None,
+            nav_request: None,
+            turned_for: None,
+            last_pose: None,
         }
+    }
+
+    fn held(&self) -> bool {
+        self.operator_hold
+            || self
+                .last_decision
+                .as_ref()
+                .is_some_and(|d| d.response != Response::Proceed)
     }
 
     /// The flight phase.
@@ -254,13 +342,16 @@ impl Runtime {
         if let Some(id) = self.executor.active_command() {
             return Some((id, self.executor.action_status()));
         }
+        if let Some(id) = self.nav.and_then(|g| g.command_id) {
+            let status = if self.held() {
+                ActionStatus::Held
+            } else {
+                ActionStatus::Running
+            };
+            return Some((id, status));
+        }
         if let Some(s) = &self.scan {
-            let held = self
-                .last_decision
-                .as_ref()
-                .is_some_and(|d| d.response != Response::Proceed)
-                || self.operator_hold;
-            let status = if held {
+            let status = if self.held() {
                 ActionStatus::Held
             } else {
                 ActionStatus::Running
@@ -372,8 +463,123 @@ impl Runtime {
         if let Some(o) = self.executor.fail(failure, text, pose) {
             self.finish(now, &o, pose);
         }
+        self.cancel_nav(now, failure, text);
         self.cancel_scan(now, failure, text);
         self.cancel_pending(now, text);
+    }
+
+    /// Drops the rover's Nav2 goal (cancelling it at Nav2 if it was sent); a `GoTo`'s fails
+    /// with `failure`.
+    fn cancel_nav(&mut self, now: Timestamp, failure: Failure, text: &str) {
+        let Some(g) = self.nav.take() else {
+            return;
+        };
+        if g.sent {
+            self.nav_request = Some(NavRequest::Cancel);
+        }
+        if let Some(command_id) = g.command_id {
+            let outcome = Outcome::Failed {
+                command_id,
+                failure,
+                text: text.to_owned(),
+            };
+            self.finish(now, &outcome, None);
+        }
+    }
+
+    /// Rover: what Nav2 said about the goal it was sent (from [`crate::ros2::Nav2Client::poll`]).
+    /// Feedback is the goal's progress; the result ends the `GoTo` (reached, or failed with
+    /// Nav2's error in the text) or the scan view's turn. A result for a goal cancelled here (a
+    /// hold, a replaced goal) is ignored.
+    pub fn nav_event(&mut self, now: Timestamp, event: &Nav2Event) {
+        let Some(g) = self.nav.as_mut() else {
+            return;
+        };
+        if !g.sent {
+            return;
+        }
+        match event {
+            Nav2Event::Accepted => {}
+            Nav2Event::Feedback(f) => g.remaining_m = Some(f.distance_remaining),
+            Nav2Event::Done(outcome) => {
+                let g = *g;
+                self.nav = None;
+                self.nav_done(now, &g, outcome);
+            }
+        }
+    }
+
+    fn nav_done(&mut self, now: Timestamp, g: &NavGoal, outcome: &Nav2Outcome) {
+        let failed = match outcome {
+            Nav2Outcome::Reached => None,
+            Nav2Outcome::Failed {
+                failure,
+                error_code,
+                reason,
+            } => {
+                let how = match failure {
+                    Nav2Failure::Rejected => "rejected",
+                    Nav2Failure::Aborted => "aborted",
+                    Nav2Failure::Canceled => "cancelled",
+                };
+                let failure = match failure {
+                    Nav2Failure::Rejected | Nav2Failure::Aborted => Failure::Blocked,
+                    Nav2Failure::Canceled => Failure::Aborted,
+                };
+                Some((
+                    failure,
+                    format!("Nav2 {how} the goal: {reason} (error code {error_code})"),
+                ))
+            }
+        };
+        let pose = self.last_pose;
+        match (g.command_id, failed) {
+            (Some(command_id), None) => {
+                let position_m = pose.as_ref().map_or(g.target_m, position_of);
+                let outcome = Outcome::Reached {
+                    command_id,
+                    position_m,
+                };
+                self.finish(now, &outcome, pose.as_ref());
+            }
+            (Some(command_id), Some((failure, text))) => {
+                let outcome = Outcome::Failed {
+                    command_id,
+                    failure,
+                    text,
+                };
+                self.finish(now, &outcome, pose.as_ref());
+            }
+            (None, None) => self.turned_for = self.scan.map(|s| s.index),
+            (None, Some((failure, text))) => {
+                self.cancel_scan(now, failure, &format!("turning in place: {text}"));
+            }
+        }
+    }
+
+    /// Rover: Nav2 could not be used (no action server answered, a DDS error): the goal fails
+    /// and an alert says why.
+    pub fn nav_error(&mut self, now: Timestamp, error: &str) {
+        if let Some(g) = self.nav.take() {
+            match g.command_id {
+                Some(command_id) => {
+                    let outcome = Outcome::Failed {
+                        command_id,
+                        failure: Failure::Refused,
+                        text: format!("Nav2: {error}"),
+                    };
+                    self.finish(now, &outcome, None);
+                }
+                None => self.cancel_scan(now, Failure::Refused, &format!("Nav2: {error}")),
+            }
+        }
+        self.alerts.push(alert(
+            now,
+            AlertSeverity::Error,
+            AlertKind::Autopilot,
+            format!("Nav2: {error}"),
+            None,
+        ));
     }
 
     /// Takes one server command at `now`, with the robot at `pose` and the current map.
@@ -406,14 +612,6 @@ impl Runtime {
                     self.refuse(id, AckReason::Unsafe, "no pose yet");
                     return;
                 };
-                if !drone {
-                    self.refuse(
-                        id,
-                        AckReason::NotSupported,
-                        "the rover run loop is not built yet",
-                    );
-                    return;
-                }
                 if matches!(self.phase, Phase::Landing) {
                     self.refuse(id, AckReason::Unsafe, "landing");
                     return;
@@ -425,24 +623,41 @@ impl Runtime {
                     yaw_rad: g.yaw_rad,
                     speed_mps: (g.speed_mps > 0.0).then_some(g.speed_mps),
                 };
-                if let Err(r) = validate::validate_goto(
+                let validated = match validate::validate_goto(
                     map,
                     self.geofence.as_ref(),
                     &self.validate,
                     position_of(pose),
                     goto.target_m,
                 ) {
-                    self.acks.push(r.to_ack(id));
-                    return;
-                }
-                self.cancel_scan(
-                    now,
-                    Failure::Cancelled,
-                    &format!("replaced by command {id}"),
-                );
-                self.cancel_pending(now, &format!("replaced by command {id}"));
+                    Ok(v) => v,
+                    Err(r) => {
+                        self.acks.push(r.to_ack(id));
+                        return;
+                    }
+                };
+                let replaced = format!("replaced by command {id}");
+                self.cancel_scan(now, Failure::Cancelled, &replaced);
+                self.cancel_pending(now, &replaced);
                 self.supervisor_command = Some(safety::Command::NewGoal);
                 self.accept(id);
+                if !drone {
+                    self.cancel_nav(now, Failure::Cancelled, &replaced);
+                    let [x, y, _] = validated.goal_m;
+                    let here = position_of(pose);
+                    let yaw_rad = g
+                        .yaw_rad
+                        .filter(|y| y.is_finite())
+                        .unwrap_or_else(|| (y - here[1]).atan2(x - here[0]));
+                    self.nav = Some(NavGoal {
+                        command_id: Some(id),
+                        target_m: validated.goal_m,
+                        yaw_rad,
+                        sent: false,
+                        remaining_m: None,
+                    });
+                    return;
+                }
                 match self.phase {
                     Phase::Airborne => self.start_goto(now, goto, pose, map),
                     Phase::TakingOff | Phase::Ground { .. } => {
@@ -452,14 +667,6 @@ impl Runtime {
                 }
             }
             Body::Scan(_) => {
-                if !drone {
-                    self.refuse(
-                        id,
-                        AckReason::NotSupported,
-                        "the rover run loop is not built yet",
-                    );
-                    return;
-                }
                 if matches!(self.phase, Phase::Landing) {
                     self.refuse(id, AckReason::Unsafe, "landing");
                     return;
@@ -475,12 +682,14 @@ impl Runtime {
                 {
                     self.finish(now, &o, Some(pose));
                 }
+                self.cancel_nav(now, Failure::Cancelled, &text);
                 self.cancel_scan(now, Failure::Cancelled, &text);
                 self.cancel_pending(now, &text);
                 self.accept(id);
-                match self.phase {
-                    Phase::Airborne => self.start_scan(id, pose),
-                    _ => self.pending = Some(Pending::Scan(id)),
+                if !drone || self.phase == Phase::Airborne {
+                    self.start_scan(id, pose);
+                } else {
+                    self.pending = Some(Pending::Scan(id));
                 }
             }
             Body::Hold(_) => {
@@ -559,48 +768,92 @@ impl Runtime {
             position_m[2] = self.flight_height_m;
         }
         self.scan_taken = None;
+        self.turned_for = None;
+        let servo = self.kind == VehicleKind::Rover && self.scan_mode == ScanMode::Servo;
         self.scan = Some(ScanState {
             command_id,
             base_yaw: yaw,
             position_m,
             index: 0,
-            commanded_yaw: yaw,
+            commanded_yaw: if servo { 0.0 } else { yaw },
             stage: ScanStage::Turning,
         });
     }
 
-    /// One scan step; returns the setpoint to hold.
+    /// The servo angle of scan view `index` (0°, 90°, 180°, 270° of the heading, as an angle in
+    /// (−π, π] clamped to the servo's range; the config check makes sure each is reachable).
+    pub fn servo_scan_angle(&self, index: u32) -> f64 {
+        let a = angle_difference(f64::from(index) * FRAC_PI_2, 0.0);
+        let a = if a <= -std::f64::consts::PI + 1e-9 {
+            std::f64::consts::PI
+        } else {
+            a
+        };
+        a.clamp(self.servo_range_rad[0], self.servo_range_rad[1])
+    }
+
+    /// How the current scan view is turned to: the drone yaws (rate-limited setpoints), a rover
+    /// sweeps its servo or turns its base with Nav2 (both turn at their own rate).
+    fn scan_axis(&self, v: &VehicleInputs) -> Option<ScanAxis> {
+        let s = self.scan.as_ref()?;
+        let heading = s.base_yaw + f64::from(s.index) * FRAC_PI_2;
+        let yaw = v.pose.as_ref().map(yaw_of);
+        Some(match (self.kind, self.scan_mode) {
+            (VehicleKind::Drone, _) => ScanAxis {
+                target: heading,
+                actual: yaw,
+                rate_radps: self.scan_rate_radps,
+                tolerance_rad: SCAN_YAW_TOLERANCE_RAD,
+                ready: true,
+            },
+            (VehicleKind::Rover, ScanMode::Servo) => ScanAxis {
+                target: self.servo_scan_angle(s.index),
+                actual: v.servo_rad,
+                rate_radps: f64::INFINITY,
+                tolerance_rad: SCAN_YAW_TOLERANCE_RAD,
+                ready: true,
+            },
+            (VehicleKind::Rover, ScanMode::Rotate) => ScanAxis {
+                target: heading,
+                actual: yaw,
+                rate_radps: f64::INFINITY,
+                tolerance_rad: ROVER_TURN_TOLERANCE_RAD,
+                ready: self.turned_for == Some(s.index),
+            },
+        })
+    }
+
+    /// One scan step; returns the commanded angle (drone: yaw; rover: servo angle or heading).
     fn step_scan(
         &mut self,
         now: Timestamp,
         dt: f64,
+        axis: &ScanAxis,
         pose: Option<&Isometry3<f64>>,
         proceed: bool,
-    ) -> Option<Setpoint> {
+    ) -> Option<f64> {
         let taken = self.scan_taken;
-        let rate = self.scan_rate_radps;
         let s = self.scan.as_mut()?;
-        let target = s.base_yaw + f64::from(s.index) * FRAC_PI_2;
+        let target = axis.target;
         if proceed {
             let err = angle_difference(target, s.commanded_yaw);
-            let step = rate * dt;
-            s.commanded_yaw = if err.abs() <= step {
+            let step = axis.rate_radps * dt;
+            s.commanded_yaw = if axis.rate_radps.is_infinite() || err.abs() <= step {
                 target
             } else {
                 s.commanded_yaw + step.copysign(err)
             };
         }
-        let actual = pose.map(yaw_of);
-        let at_angle = s.commanded_yaw == target
-            && actual.is_some_and(|y| angle_difference(target, y).abs() < SCAN_YAW_TOLERANCE_RAD);
-        let sp = Setpoint {
-            position_m: s.position_m,
-            yaw_rad: Some(s.commanded_yaw),
-        };
+        let at_angle = axis.ready
+            && s.commanded_yaw == target
+            && axis
+                .actual
+                .is_some_and(|y| angle_difference(target, y).abs() < axis.tolerance_rad);
+        let commanded = s.commanded_yaw;
         if !proceed {
             // A hold interrupts the view: settle again (and the timeout starts again) after it.
             s.stage = ScanStage::Turning;
-            return Some(sp);
+            return Some(commanded);
         }
         let secs = |a: Timestamp| (now.ns - a.ns) as f64 * 1e-9;
         match s.stage {
@@ -634,7 +887,7 @@ impl Runtime {
                 }
             }
         }
-        Some(sp)
+        Some(commanded)
     }
 
     /// The link's last sign of life: now while a session is open, else when it last was.
@@ -683,9 +936,13 @@ impl Runtime {
             self.visit(now, p);
         }
 
-        // Flight phases.
-        if self.kind == VehicleKind::Drone {
-            self.drone_phase(now, dt, v, map, &decision, &mut fx);
+        // Flight phases, or the rover's goal.
+        if pose.is_some() {
+            self.last_pose = v.pose;
+        }
+        match self.kind {
+            VehicleKind::Drone => self.drone_phase(now, dt, v, map, &decision, &mut fx),
+            VehicleKind::Rover => self.rover_control(now, dt, v, &decision, &mut fx),
         }
 
         fx.acks = std::mem::take(&mut self.acks);
@@ -802,8 +1059,14 @@ impl Runtime {
             );
             self.cancel_pending(now, "aborted by the safety supervisor");
         }
-        if let Some(sp) = self.step_scan(now, dt, pose, proceed) {
-            self.executor.set_hold(sp);
+        if let Some(axis) = self.scan_axis(v)
+            && let Some(yaw) = self.step_scan(now, dt, &axis, pose, proceed)
+            && let Some(s) = &self.scan
+        {
+            self.executor.set_hold(Setpoint {
+                position_m: s.position_m,
+                yaw_rad: Some(yaw),
+            });
         }
         let tick = self.executor.tick(now, pose, map, &decision);
         if let Some(o) = &tick.outcome {
@@ -814,6 +1077,78 @@ impl Runtime {
             self.phase = Phase::Landing;
         }
         fx.tick = Some(tick);
+    }
+
+    /// The rover's tick: the supervisor's and the operator's holds cancel the Nav2 goal (sent
+    /// again when they clear), a stop or abort drops it for good; the scan's servo or turn.
+    fn rover_control(
+        &mut self,
+        now: Timestamp,
+        dt: f64,
+        v: &VehicleInputs,
+        decision: &Decision,
+        fx: &mut Effects,
+    ) {
+        let pose = v.pose.as_ref();
+        let mut response = decision.response;
+        if self.operator_hold && response == Response::Proceed {
+            response = Response::PauseInPlace;
+        }
+        let proceed = response == Response::Proceed;
+        if matches!(
+            response,
+            Response::AbortInPlace | Response::Land | Response::Disarm | Response::HaltMotors
+        ) {
+            let text = format!("{} {:?}", decision.action, decision.causes);
+            self.cancel_nav(now, Failure::Aborted, &text);
+            self.cancel_scan(now, Failure::Aborted, &text);
+            self.cancel_pending(now, "aborted by the safety supervisor");
+        }
+        let servo = self.scan_mode == ScanMode::Servo;
+        if let Some(axis) = self.scan_axis(v) {
+            let index = self.scan.map(|s| s.index);
+            let commanded = self.step_scan(now, dt, &axis, pose, proceed);
+            if servo {
+                fx.servo_rad = commanded;
+            } else if let (Some(s), Some(yaw)) = (self.scan, commanded)
+                && index == Some(s.index)
+                && self.turned_for != Some(s.index)
+                && self.nav.is_none()
+            {
+                // This view's turn in place, at the scan's position.
+                self.nav = Some(NavGoal {
+                    command_id: None,
+                    target_m: s.position_m,
+                    yaw_rad: yaw,
+                    sent: false,
+                    remaining_m: None,
+                });
+            }
+        }
+        if servo && self.scan.is_none() {
+            // Between scans the camera looks ahead.
+            fx.servo_rad = Some(0.0);
+        }
+        if let Some(g) = self.nav.as_mut() {
+            if proceed && !g.sent {
+                g.sent = true;
+                self.nav_request = Some(NavRequest::Goal {
+                    x: g.target_m[0],
+                    y: g.target_m[1],
+                    yaw_rad: g.yaw_rad,
+                });
+            } else if !proceed && g.sent {
+                g.sent = false;
+                g.remaining_m = None;
+                self.nav_request = Some(NavRequest::Cancel);
+            }
+        }
+        fx.nav = self.nav_request.take();
+    }
+
+    /// Rover: path length Nav2 reported left for the current goal, metres.
+    pub fn nav_remaining_m(&self) -> Option<f64> {
+        self.nav.and_then(|g| g.remaining_m)
     }
 
     /// The flight controller refused what a tick asked (a land, a disarm, a takeoff): the
@@ -858,6 +1193,15 @@ impl Runtime {
     fn mode(&self, decision: &Decision) -> ControlMode {
         if self.estopped {
             return ControlMode::Estopped;
+        }
+        if self.kind == VehicleKind::Rover {
+            return if self.operator_hold || decision.response != Response::Proceed {
+                ControlMode::Holding
+            } else if self.nav.is_some() || self.scan.is_some() {
+                ControlMode::Autonomous
+            } else {
+                ControlMode::Idle
+            };
         }
         match self.phase {
             Phase::Ground { landed: true } => ControlMode::Landed,

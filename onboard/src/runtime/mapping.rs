@@ -26,6 +26,8 @@ use crate::uplink::{SharedMap, UplinkHandle};
 
 /// The body pose at a capture time.
 pub type PoseLookup = Box<dyn Fn(Timestamp) -> Result<Isometry3<f64>, String> + Send>;
+/// The camera servo's angle at a capture time, radians.
+pub type AngleLookup = Box<dyn Fn(Timestamp) -> Result<f64, String> + Send>;
 
 /// What the control loop and the mapping thread share about the scan.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -66,6 +68,9 @@ pub struct MappingSetup {
     pub map: SharedMap,
     /// The body pose at a capture time.
     pub pose: PoseLookup,
+    /// The camera servo's angle at a capture time (`None`: a fixed camera, angle 0), for
+    /// `T_bc(θ)`.
+    pub servo: Option<AngleLookup>,
     /// Where keyframes and map changes go.
     pub uplink: Arc<UplinkHandle>,
     /// The scan views to mark.
@@ -146,16 +151,25 @@ fn mapping_loop(
                 None => continue,
             },
         };
-        // A frame can come a little before the pose of its time: wait for it briefly.
-        let mut looked = (setup.pose)(frame.stamp);
-        for _ in 0..5 {
+        // A frame can come a little before the pose (and the servo angle) of its time: wait for
+        // them briefly (the servo's state comes at 20 Hz).
+        let lookup = |t: Timestamp| -> Result<(Isometry3<f64>, f64), String> {
+            let body = (setup.pose)(t)?;
+            let angle = match &setup.servo {
+                Some(servo) => servo(t).map_err(|e| format!("servo angle: {e}"))?,
+                None => 0.0,
+            };
+            Ok((body, angle))
+        };
+        let mut looked = lookup(frame.stamp);
+        for _ in 0..12 {
             if looked.is_ok() {
                 break;
             }
             std::thread::sleep(Duration::from_millis(10));
-            looked = (setup.pose)(frame.stamp);
+            looked = lookup(frame.stamp);
         }
-        let body = match looked {
+        let (body, servo_rad) = match looked {
             Ok(p) => p,
             Err(e) => {
                 setup.recorder.with(|s| s.frame(&frame, None));
@@ -173,7 +187,7 @@ fn mapping_loop(
                 continue;
             }
         };
-        let world_from_camera = extrinsics.world_from_camera(&body, 0.0);
+        let world_from_camera = extrinsics.world_from_camera(&body, servo_rad);
         let result = {
             let mut m = setup.map.write().unwrap_or_else(PoisonError::into_inner);
             integrator.integrate(&mut m, &frame.depth_frame(world_from_camera))

@@ -5,29 +5,37 @@
 //!   everything reads (ROS's `use_sim_time`; the camera's stamps are simulation time);
 //! - **capture** ([`crate::ros2::capture::spawn`]): the ROS 2 camera into a bounded frame queue
 //!   (the oldest frame is dropped when the mapping is behind, and counted);
-//! - **mapping** ([`mapping`]): each frame's camera pose at its capture time (the MAVLink pose
-//!   buffer), TSDF integration into the shared map, `map_changed` to the uplink, keyframe
-//!   selection (scan views always, marked) and encoding. It never waits on the network;
+//! - **mapping** ([`mapping`]): each frame's camera pose at its capture time (the pose buffer
+//!   of the MAVLink telemetry or of the rover's odometry, composed with the servo angle at that
+//!   time, `T_bc(θ_s)`), TSDF integration into the shared map, `map_changed` to the uplink,
+//!   keyframe selection (scan views always, marked) and encoding. It never waits on the
+//!   network;
+//! - **pose** (rover): `/odom` and `/servo/state` into the pose and angle buffers;
 //! - **uplink** ([`crate::uplink::start`]): the session with the server;
 //! - **control** (the caller's thread, 40 Hz): the server's commands and the vehicle's inputs
 //!   into [`Runtime`] (validation, safety supervisor, executor, scan, state, graph), whose
-//!   [`Effects`] are carried out on the flight controller and sent to the server.
+//!   [`Effects`] are carried out on the vehicle ([`vehicle`]: the drone's flight controller, or
+//!   the rover's Nav2 and camera servo) and sent to the server.
 //!
 //! Recording: every part that crosses a boundary goes through one [`Recorder`], which forwards
 //! to a [`RecordSink`] when one is installed (the MCAP recorder).
 //!
-//! Shutdown: on the stop flag (Ctrl-C) a flying drone lands first; when the flight controller
+//! Shutdown: on the stop flag (Ctrl-C) a flying drone lands first (a rover cancels its Nav2
+//! goal); when the flight controller
 //! stays silent for [`AUTOPILOT_DEAD_AFTER`] the supervisor has already stopped the setpoints
 //! (the flight controller's own failsafe lands it), a landing is tried, and [`run`] returns
-//! [`RunError::AutopilotLost`]. With `--sim-time`, simulation time that stops for
+//! [`RunError::AutopilotLost`]. With `--sim-time`, no `/clock` message for
 //! [`CLOCK_STOPPED_AFTER`] of wall time (the simulator is gone) ends it with
-//! [`RunError::ClockStopped`].
+//! [`RunError::ClockStopped`]; a paused simulator keeps republishing its frozen clock, and the
+//! runtime waits with it (every timeout is on simulation time).
 //!
-//! Not built yet: the rover (Nav2) loop; `run` refuses a rover config with a clear error.
+//! Not built yet: a camera other than ROS 2 (RealSense) in `run`, and a rover servo on PWM
+//! (`[servo.pwm]`) in `run` (its angle would come from the driver, not from `/servo/state`).
 
 pub mod core;
 pub mod mapping;
 pub mod mcap_sink;
+pub mod vehicle;
 
 #[cfg(test)]
 mod tests;
@@ -43,13 +51,13 @@ use gta_proto::wire::{
 use nalgebra::Isometry3;
 use thiserror::Error;
 
-pub use self::core::{Effects, Phase, Runtime, ScanWant, VehicleInputs};
+pub use self::core::{Effects, NavRequest, Phase, Runtime, ScanWant, VehicleInputs};
+use self::vehicle::Vehicle;
 use crate::config::{AutopilotBackend, CameraBackend, Config, VehicleKind};
 use crate::hal::{Clock, SystemClock};
-use crate::mavlink::{LinkParams, MavlinkAutopilot, age_s};
+use crate::ros2;
 use crate::ros2::CapturedFrame;
 use crate::uplink::{self, UplinkConfig};
-use crate::{control, ros2};
 
 /// The flight controller silent this long ends the run.
 pub const AUTOPILOT_DEAD_AFTER: Duration = Duration::from_secs(5);
@@ -203,9 +211,7 @@ pub enum RunError {
         landing: String,
     },
     /// The simulation clock stopped (with `--sim-time`).
-    #[error(
-        "the simulation clock has not moved for {wall_s:.1} s of wall time: the simulator is gone"
-    )]
+    #[error("no simulation clock (/clock) for {wall_s:.1} s of wall time: the simulator is gone")]
     ClockStopped {
         /// How long, wall time.
         wall_s: f64,
@@ -243,8 +249,19 @@ fn wait_until(limit: Duration, step: Duration, mut done: impl FnMut() -> bool) -
 /// The clock of a run: the system clock, or `/clock` followed on its own thread.
 struct RunClock {
     clock: Arc<dyn Clock>,
+    /// With `--sim-time`: when the last `/clock` message arrived, wall time.
+    last_message: Option<Arc<Mutex<std::time::Instant>>>,
     thread: Option<std::thread::JoinHandle<()>>,
     stop: Arc<AtomicBool>,
+}
+
+impl RunClock {
+    /// With `--sim-time`: how long no `/clock` message arrived, wall time (`None`: system time).
+    fn silent_for(&self) -> Option<Duration> {
+        self.last_message
+            .as_ref()
+            .map(|m| m.lock().unwrap_or_else(PoisonError::into_inner).elapsed())
+    }
 }
 
 impl Drop for RunClock {
@@ -261,6 +278,7 @@ fn run_clock(ctx: &ros2_client::Context, sim_time: bool) -> Result<RunClock, Run
     if !sim_time {
         return Ok(RunClock {
             clock: Arc::new(SystemClock::new()),
+            last_message: None,
             thread: None,
             stop,
         });
@@ -275,15 +293,17 @@ fn run_clock(ctx: &ros2_client::Context, sim_time: bool) -> Result<RunClock, Run
     })?;
     let clock = sim.clock();
     let received = Arc::new(AtomicBool::new(false));
-    let (flag, got) = (stop.clone(), received.clone());
+    let last_message = Arc::new(Mutex::new(std::time::Instant::now()));
+    let (flag, got, last) = (stop.clone(), received.clone(), last_message.clone());
     let thread = std::thread::Builder::new()
         .name("gta-sim-clock".into())
         .spawn(move || {
             let _node = node;
             while !flag.load(Ordering::SeqCst) {
-                sim.poll();
-                if sim.received() {
+                if sim.poll_count() > 0 {
                     got.store(true, Ordering::SeqCst);
+                    *last.lock().unwrap_or_else(PoisonError::into_inner) =
+                        std::time::Instant::now();
                 }
                 std::thread::sleep(Duration::from_millis(1));
             }
@@ -294,6 +314,7 @@ fn run_clock(ctx: &ros2_client::Context, sim_time: bool) -> Result<RunClock, Run
         })?;
     let rc = RunClock {
         clock: Arc::new(clock),
+        last_message: Some(last_message),
         thread: Some(thread),
         stop,
     };
@@ -327,14 +348,25 @@ fn hello(config: &Config, intrinsics: &crate::mapping::CameraIntrinsics) -> Hell
     }
 }
 
-/// Runs the robot until `options.stop` is set (then a flying drone lands first) or the flight
-/// controller is lost (then the result is [`RunError::AutopilotLost`]).
+/// Runs the robot until `options.stop` is set (then a flying drone lands first, a rover
+/// cancels its goal) or the flight controller is lost (then the result is
+/// [`RunError::AutopilotLost`]).
 pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
-    if config.robot.kind != VehicleKind::Drone
-        || config.autopilot.backend != AutopilotBackend::Mavlink
+    match (config.robot.kind, config.autopilot.backend) {
+        (VehicleKind::Drone, AutopilotBackend::Mavlink)
+        | (VehicleKind::Rover, AutopilotBackend::Nav2) => {}
+        (kind, backend) => {
+            return Err(RunError::Config(format!(
+                "`run` drives a drone over MAVLink or a rover through Nav2, not a {kind:?} with \
+                 autopilot.backend = {backend:?}"
+            )));
+        }
+    }
+    if config.robot.kind == VehicleKind::Rover && config.servo.enabled && config.servo.pwm.is_some()
     {
         return Err(RunError::Config(
-            "`run` drives a drone over MAVLink only so far; the rover (Nav2) loop is not built yet"
+            "`run` takes a rover's servo angle from ROS 2 (/servo/state) only so far; \
+             [servo.pwm] is not wired into the run loop yet"
                 .into(),
         ));
     }
@@ -414,14 +446,16 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         ros2::capture::spawn(camera, clock.clone(), 2, Duration::from_millis(5))
             .map_err(|e| start_err("the capture thread")(e.to_string()))?;
 
-    // The flight controller.
-    let ap = Arc::new(
-        MavlinkAutopilot::connect(&config.autopilot, clock.clone(), LinkParams::default())
-            .map_err(|e| start_err("the flight controller link")(e.to_string()))?,
-    );
-    ap.wait_ready(STARTUP_WAIT)
-        .map_err(|e| start_err("the flight controller")(e.to_string()))?;
-    log(rec, clock.now(), Level::Info, "flight controller ready");
+    // The flight controller, or Nav2 and the odometry.
+    let mut vehicle: Box<dyn Vehicle> = match config.robot.kind {
+        VehicleKind::Drone => Box::new(vehicle::Drone::start(config, clock.clone(), rec)?),
+        VehicleKind::Rover => Box::new(vehicle::Rover::start(
+            config,
+            &mut node,
+            clock.clone(),
+            rec,
+        )?),
+    };
 
     // The first frame gives the intrinsics for the Hello.
     let mut first = None;
@@ -469,10 +503,8 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         frames: frames.clone(),
         first: Some(first),
         map: map.clone(),
-        pose: {
-            let ap = ap.clone();
-            Box::new(move |t| ap.pose_at(t).map_err(|e| e.to_string()))
-        },
+        pose: vehicle.pose_lookup(),
+        servo: vehicle.servo_lookup(),
         uplink: up.clone(),
         scan: scan.clone(),
         recorder: rec.clone(),
@@ -483,7 +515,6 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     let mut rt = Runtime::new(config);
     let mut refusal_logged = false;
     let mut last_status = clock.now();
-    let (mut last_now, mut frozen) = (clock.now(), 0u32);
     // systemd (Type=notify, WatchdogSec=): ready once the loop runs, alive once a second
     let notifier = crate::notify::Notifier::from_env();
     let _ = notifier.ready();
@@ -494,53 +525,30 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
             let _ = notifier.watchdog();
             last_watchdog = now;
         }
-        let fc_pose = ap.pose();
-        let pose = fc_pose.map(|p| p.world_from_body);
+        vehicle.poll(now, &mut rt, rec);
+        let pose = vehicle.pose();
         while let Ok(cmd) = commands.try_recv() {
             rec.with(|s| s.command(now, &cmd));
             let m = map.read().unwrap_or_else(PoisonError::into_inner);
             rt.command(now, &cmd, pose.as_ref(), &m);
         }
-        let t = ap.telemetry();
         let stats = mapper.stats();
-        let mut vin = VehicleInputs {
-            pose,
-            velocity_mps: fc_pose.and_then(|p| p.velocity_mps),
-            battery_voltage_v: t.battery_voltage_v,
-            armed: t.armed(),
-            landed: Some(t.landed),
-            mode_text: t.mode().map(|m| format!("{m:?}")).unwrap_or_default(),
+        let vin = VehicleInputs {
             link_connected: up.stats().connected,
             last_frame: stats.last_frame,
             map_version: stats.map_version,
             integration_rate_hz: stats.rate_hz,
             frames_dropped: stats.dropped + frames.stats().dropped(),
-            ..VehicleInputs::default()
+            ..vehicle.inputs(now, &rt)
         };
-        ap.fill_safety_inputs(&mut vin.safety);
-        if let (Some(p), Some(fp)) = (pose.as_ref(), fc_pose) {
-            rec.with(|s| s.pose(fp.received, p));
+        if let (Some(p), Some(received)) = (vin.pose.as_ref(), vin.safety.last_pose) {
+            rec.with(|s| s.pose(received, p));
         }
         let fx = {
             let m = map.read().unwrap_or_else(PoisonError::into_inner);
             rt.tick(now, &vin, &m)
         };
-        if let Some(h) = fx.take_off_m {
-            log(rec, now, Level::Info, &format!("taking off to {h:.2} m"));
-            if let Err(e) = ap.take_off(h) {
-                rt.autopilot_refused(now, "take off", &e.to_string(), pose.as_ref());
-            }
-        }
-        if let Some(tick) = &fx.tick
-            && let Err(e) = control::apply(&ap, tick)
-        {
-            let what = match tick.request {
-                Some(control::Request::Land) => "land",
-                Some(control::Request::Disarm) => "disarm",
-                None => "follow the setpoint",
-            };
-            rt.autopilot_refused(now, what, &e.to_string(), pose.as_ref());
-        }
+        vehicle.apply(now, &fx, &mut rt, rec);
         publish(&up, rec, now, fx, &mut rt);
         {
             let mut s = scan.lock().unwrap_or_else(PoisonError::into_inner);
@@ -585,32 +593,19 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
 
         if options.stop.load(Ordering::SeqCst) {
             log(rec, now, Level::Info, "stopping");
-            land_and_wait(&ap, &rt, rec, &clock);
+            vehicle.shutdown(&rt, rec, &clock);
             break Ok(());
         }
-        if let Some(silent) = age_s(now, ap.last_heartbeat())
-            && silent > AUTOPILOT_DEAD_AFTER.as_secs_f64()
-        {
-            let landing = match ap.land() {
-                Ok(()) => "a landing was requested".to_owned(),
-                Err(e) => {
-                    format!("the landing request failed ({e}); its own failsafe must land it")
-                }
-            };
-            let err = RunError::AutopilotLost {
-                silent_s: silent,
-                landing,
-            };
-            log(rec, now, Level::Error, &err.to_string());
+        if let Some(err) = vehicle.lost(now, rec) {
             break Err(err);
         }
-        // Simulation time that stops moving: the simulator is gone (its flight controller with
-        // it, and every wait on the clock would never end).
-        frozen = if now.ns == last_now.ns { frozen + 1 } else { 0 };
-        last_now = now;
-        if options.sim_time && CONTROL_PERIOD * frozen >= CLOCK_STOPPED_AFTER {
+        // No `/clock` any more: the simulator is gone (its flight controller with it, and every
+        // wait on the clock would never end). A paused one republishes its frozen time.
+        if let Some(silent) = run_clock.silent_for()
+            && silent >= CLOCK_STOPPED_AFTER
+        {
             let err = RunError::ClockStopped {
-                wall_s: CLOCK_STOPPED_AFTER.as_secs_f64(),
+                wall_s: silent.as_secs_f64(),
             };
             log(rec, now, Level::Error, &err.to_string());
             break Err(err);
@@ -646,6 +641,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     if let Ok(up) = Arc::try_unwrap(up) {
         let _ = up.stop();
     }
+    drop(vehicle);
     drop(node);
     drop(run_clock);
     result
@@ -689,22 +685,5 @@ fn publish(
     if let Some(g) = fx.topo {
         rec.with(|r| r.graph(now, &g));
         up.set_topo(g);
-    }
-}
-
-/// Ends a run: a drone in the air lands, and the run waits for it to touch down.
-fn land_and_wait(ap: &MavlinkAutopilot, rt: &Runtime, rec: &Recorder, clock: &Arc<dyn Clock>) {
-    if matches!(rt.phase(), Phase::Ground { .. }) {
-        return;
-    }
-    log(rec, clock.now(), Level::Info, "landing before exit");
-    if let Err(e) = ap.land() {
-        log(rec, clock.now(), Level::Error, &format!("landing: {e}"));
-    }
-    match ap.wait_for("touch down and disarm", Duration::from_mins(1), |t| {
-        t.landed == crate::mavlink::Landed::OnGround && !t.armed()
-    }) {
-        Ok(_) => log(rec, clock.now(), Level::Info, "landed"),
-        Err(e) => log(rec, clock.now(), Level::Error, &format!("landing: {e}")),
     }
 }

@@ -279,3 +279,376 @@ fn after_an_emergency_stop_commands_are_refused() {
     assert_eq!(fx.acks[1].reason(), AckReason::Estopped);
     assert_eq!(fx.state.unwrap().mode(), ControlMode::Estopped);
 }
+
+// ---- the rover: Nav2 goals, holds, the servo and rotate scans ----
+
+use crate::ros2::Nav2Event;
+use crate::ros2::nav2::{Nav2Failure, Nav2Feedback, Nav2Outcome};
+
+fn rover_config(servo: bool) -> Config {
+    let mut c = Config::from_toml_str(include_str!("../../config/sim-rover.toml")).unwrap();
+    c.safety.link_land_after_s = 3.0;
+    if !servo {
+        c.servo.enabled = false;
+        c.scan.mode = None;
+    }
+    c
+}
+
+/// Fresh rover inputs at `now` at `p`, the servo at `servo_rad`.
+fn rover_inputs(now: Timestamp, p: Isometry3<f64>, servo_rad: Option<f64>) -> VehicleInputs {
+    VehicleInputs {
+        armed: true,
+        landed: None,
+        servo_rad,
+        ..inputs(now, p, true, true)
+    }
+}
+
+fn rover_goto(id: u64, x: f64, y: f64) -> downlink::Body {
+    downlink::Body::GoTo(GoTo {
+        command_id: id,
+        target_m: Some(Vec3 { x, y, z: 0.0 }),
+        yaw_rad: None,
+        speed_mps: 0.0,
+    })
+}
+
+fn feedback(remaining: f64) -> Nav2Event {
+    Nav2Event::Feedback(Nav2Feedback {
+        current: [0.0, 0.0, 0.0],
+        distance_remaining: remaining,
+        navigation_time_s: 1.0,
+        recoveries: 0,
+    })
+}
+
+#[test]
+fn a_rover_goto_becomes_a_nav2_goal_whose_result_ends_the_action() {
+    let map = open_map();
+    let mut rt = Runtime::new(&rover_config(true));
+    let p = pose(0.0, 0.0, 0.0, 0.0);
+    rt.tick(t(0.0), &rover_inputs(t(0.0), p, Some(0.0)), &map);
+    rt.command(t(0.1), &rover_goto(1, 1.5, 1.5), Some(&p), &map);
+    let fx = rt.tick(t(0.1), &rover_inputs(t(0.1), p, Some(0.0)), &map);
+    assert!(fx.acks[0].accepted, "{:?}", fx.acks);
+    assert!(
+        fx.take_off_m.is_none() && fx.tick.is_none(),
+        "a rover does not fly"
+    );
+    let Some(NavRequest::Goal { x, y, yaw_rad }) = fx.nav else {
+        panic!("no Nav2 goal: {:?}", fx.nav)
+    };
+    assert!(
+        (x - 1.5).abs() < 0.11 && (y - 1.5).abs() < 0.11,
+        "({x}, {y})"
+    );
+    // No yaw asked: it faces the way it drives.
+    assert!(
+        (yaw_rad - std::f64::consts::FRAC_PI_4).abs() < 0.1,
+        "{yaw_rad}"
+    );
+    assert_eq!(fx.state.unwrap().mode(), ControlMode::Autonomous);
+    // Sent once, then tracked.
+    rt.nav_event(t(0.2), &Nav2Event::Accepted);
+    rt.nav_event(t(0.3), &feedback(1.7));
+    let fx = rt.tick(t(0.3), &rover_inputs(t(0.3), p, Some(0.0)), &map);
+    assert_eq!(fx.nav, None);
+    assert_eq!(rt.action(), Some((1, ActionStatus::Running)));
+    assert_eq!(rt.nav_remaining_m(), Some(1.7));
+    let there = pose(1.5, 1.5, 0.0, 0.8);
+    rt.tick(t(5.0), &rover_inputs(t(5.0), there, Some(0.0)), &map);
+    rt.nav_event(t(5.0), &Nav2Event::Done(Nav2Outcome::Reached));
+    let fx = rt.tick(t(5.1), &rover_inputs(t(5.1), there, Some(0.0)), &map);
+    assert_eq!(rt.action(), Some((1, ActionStatus::Succeeded)));
+    assert_eq!(fx.state.unwrap().mode(), ControlMode::Idle);
+    // The graph gained the goal's node.
+    assert!(
+        fx.topo.is_some_and(|g| g.nodes.iter().any(|n| n.x_m > 1.0)),
+        "the reached goal is in the graph"
+    );
+    // Into the unobserved: refused, and Nav2 hears nothing.
+    rt.command(t(5.2), &rover_goto(2, 6.0, 1.5), Some(&there), &map);
+    let fx = rt.tick(t(5.2), &rover_inputs(t(5.2), there, Some(0.0)), &map);
+    assert!(!fx.acks[0].accepted, "{:?}", fx.acks);
+    assert_eq!(fx.nav, None);
+}
+
+#[test]
+fn a_rover_hold_cancels_the_nav2_goal_and_resume_sends_it_again_and_an_abort_fails_with_nav2s_error()
+ {
+    let map = open_map();
+    let mut rt = Runtime::new(&rover_config(true));
+    let p = pose(0.0, 0.0, 0.0, 0.0);
+    rt.command(t(0.0), &rover_goto(1, 2.0, 0.0), Some(&p), &map);
+    let fx = rt.tick(t(0.0), &rover_inputs(t(0.0), p, Some(0.0)), &map);
+    assert!(matches!(fx.nav, Some(NavRequest::Goal { .. })));
+    rt.command(
+        t(0.5),
+        &downlink::Body::Hold(gta_proto::wire::Hold { command_id: 2 }),
+        Some(&p),
+        &map,
+    );
+    let fx = rt.tick(t(0.5), &rover_inputs(t(0.5), p, Some(0.0)), &map);
+    assert_eq!(fx.nav, Some(NavRequest::Cancel));
+    assert_eq!(rt.action(), Some((1, ActionStatus::Held)));
+    assert_eq!(fx.state.unwrap().mode(), ControlMode::Holding);
+    // Nav2's answer to our cancel does not end the goal.
+    rt.nav_event(
+        t(0.6),
+        &Nav2Event::Done(Nav2Outcome::Failed {
+            failure: Nav2Failure::Canceled,
+            error_code: 0,
+            reason: "canceled".into(),
+        }),
+    );
+    let fx = rt.tick(t(0.7), &rover_inputs(t(0.7), p, Some(0.0)), &map);
+    assert_eq!(fx.nav, None, "nothing more while held");
+    assert_eq!(rt.action(), Some((1, ActionStatus::Held)));
+    rt.command(
+        t(1.0),
+        &downlink::Body::Resume(gta_proto::wire::Resume { command_id: 3 }),
+        Some(&p),
+        &map,
+    );
+    let fx = rt.tick(t(1.0), &rover_inputs(t(1.0), p, Some(0.0)), &map);
+    assert!(
+        matches!(fx.nav, Some(NavRequest::Goal { x, .. }) if (x - 2.0).abs() < 0.11),
+        "{:?}",
+        fx.nav
+    );
+    // Nav2 gives up: a failed action with Nav2's reason, and an alert.
+    rt.nav_event(
+        t(2.0),
+        &Nav2Event::Done(Nav2Outcome::Failed {
+            failure: Nav2Failure::Aborted,
+            error_code: 203,
+            reason: "no valid path".into(),
+        }),
+    );
+    let fx = rt.tick(t(2.0), &rover_inputs(t(2.0), p, Some(0.0)), &map);
+    assert_eq!(rt.action(), Some((1, ActionStatus::Failed)));
+    let failed = fx
+        .alerts
+        .iter()
+        .find(|a| a.text.contains("previous action failed"))
+        .expect("an alert");
+    assert!(
+        failed.text.contains("no valid path") && failed.text.contains("203"),
+        "{}",
+        failed.text
+    );
+    // Stop cancels a running goal for good.
+    rt.command(t(3.0), &rover_goto(4, 2.0, 0.0), Some(&p), &map);
+    let fx = rt.tick(t(3.0), &rover_inputs(t(3.0), p, Some(0.0)), &map);
+    assert!(matches!(fx.nav, Some(NavRequest::Goal { .. })));
+    rt.command(
+        t(3.5),
+        &downlink::Body::Stop(gta_proto::wire::Stop { command_id: 5 }),
+        Some(&p),
+        &map,
+    );
+    let fx = rt.tick(t(3.5), &rover_inputs(t(3.5), p, Some(0.0)), &map);
+    assert_eq!(fx.nav, Some(NavRequest::Cancel));
+    assert_eq!(rt.action(), Some((4, ActionStatus::Cancelled)));
+    // A rover cannot land.
+    rt.command(
+        t(4.0),
+        &downlink::Body::Land(gta_proto::wire::Land { command_id: 6 }),
+        Some(&p),
+        &map,
+    );
+    let fx = rt.tick(t(4.0), &rover_inputs(t(4.0), p, Some(0.0)), &map);
+    assert_eq!(fx.acks[0].reason(), AckReason::NotSupported);
+}
+
+#[test]
+fn a_rover_losing_the_server_or_the_camera_holds_its_goal_and_stops_for_good_later() {
+    let map = open_map();
+    let mut rt = Runtime::new(&rover_config(true));
+    let p = pose(0.0, 0.0, 0.0, 0.0);
+    rt.command(t(0.0), &rover_goto(1, 2.0, 0.0), Some(&p), &map);
+    let fx = rt.tick(t(0.0), &rover_inputs(t(0.0), p, Some(0.0)), &map);
+    assert!(matches!(fx.nav, Some(NavRequest::Goal { .. })));
+    // The camera goes stale: hold (the goal is cancelled at Nav2), then back.
+    let mut now = 0.0;
+    let mut cancelled_at = None;
+    while now < 3.0 {
+        now += 0.05;
+        let v = VehicleInputs {
+            last_frame: Some(t(0.0)),
+            ..rover_inputs(t(now), p, Some(0.0))
+        };
+        let fx = rt.tick(t(now), &v, &map);
+        if fx.nav == Some(NavRequest::Cancel) {
+            cancelled_at = Some(now);
+            break;
+        }
+    }
+    let cancelled_at = cancelled_at.expect("the stale camera holds");
+    assert!(cancelled_at <= 1.6, "held after {cancelled_at} s");
+    assert_eq!(rt.action(), Some((1, ActionStatus::Held)));
+    now += 0.05;
+    let fx = rt.tick(t(now), &rover_inputs(t(now), p, Some(0.0)), &map);
+    assert!(
+        matches!(fx.nav, Some(NavRequest::Goal { .. })),
+        "{:?}",
+        fx.nav
+    );
+    // The server goes: hold at once, stop for good after link_land_after_s (no landing).
+    let lost = now;
+    let (mut held, mut stopped) = (None, None);
+    let mut alerts = Vec::new();
+    while now < lost + 5.0 {
+        now += 0.05;
+        let v = VehicleInputs {
+            link_connected: false,
+            ..rover_inputs(t(now), p, Some(0.0))
+        };
+        let fx = rt.tick(t(now), &v, &map);
+        alerts.extend(fx.alerts);
+        assert!(fx.tick.is_none() && fx.take_off_m.is_none());
+        if held.is_none() && fx.nav == Some(NavRequest::Cancel) {
+            held = Some(now);
+        }
+        if rt.action() == Some((1, ActionStatus::Failed)) {
+            stopped = Some(now);
+            break;
+        }
+    }
+    assert!(held.expect("held") - lost <= 1.0);
+    let stopped = stopped.expect("the goal ends");
+    assert!(
+        (stopped - lost - 3.0).abs() < 0.2,
+        "after {} s",
+        stopped - lost
+    );
+    assert!(
+        alerts.iter().any(|a| a.text.contains("action hold")),
+        "{alerts:?}"
+    );
+}
+
+#[test]
+fn a_rover_scan_sweeps_the_servo_through_four_angles_then_looks_ahead_again() {
+    let map = open_map();
+    let mut rt = Runtime::new(&rover_config(true));
+    let p = pose(0.5, 0.0, 0.0, 0.3);
+    rt.tick(t(0.0), &rover_inputs(t(0.0), p, Some(0.0)), &map);
+    rt.command(
+        t(0.0),
+        &downlink::Body::Scan(Scan { command_id: 2 }),
+        Some(&p),
+        &map,
+    );
+    let mut servo = 0.0;
+    let mut now = 0.05;
+    let mut views = Vec::new();
+    for _ in 0..2000 {
+        let fx = rt.tick(t(now), &rover_inputs(t(now), p, Some(servo)), &map);
+        assert_eq!(fx.nav, None, "the base stays put");
+        let cmd = fx.servo_rad.expect("a servo command every tick");
+        // The servo moves 1.5 rad/s toward its command.
+        let step = 1.5 * 0.05;
+        let err = cmd - servo;
+        servo = if err.abs() <= step {
+            cmd
+        } else {
+            servo + step.copysign(err)
+        };
+        if let Some(w) = rt.scan_want() {
+            assert_eq!(w.index as usize, views.len());
+            views.push(servo);
+            rt.scan_view_taken(2, w.index);
+        }
+        now += 0.05;
+        if rt.action() == Some((2, ActionStatus::Succeeded)) {
+            break;
+        }
+    }
+    assert_eq!(rt.action(), Some((2, ActionStatus::Succeeded)));
+    assert_eq!(views.len(), 4);
+    for (i, a) in views.iter().enumerate() {
+        let want = i as f64 * FRAC_PI_2;
+        assert!(
+            crate::keyframe::angle_difference(*a, want).abs() < 0.07,
+            "view {i} at servo {a}"
+        );
+    }
+    let fx = rt.tick(t(now), &rover_inputs(t(now), p, Some(servo)), &map);
+    assert_eq!(fx.servo_rad, Some(0.0), "back to looking ahead");
+}
+
+#[test]
+fn a_rover_without_a_servo_scans_by_nav2_turns_in_place() {
+    let map = open_map();
+    let mut rt = Runtime::new(&rover_config(false));
+    let mut p = pose(0.5, 0.0, 0.0, 0.3);
+    rt.tick(t(0.0), &rover_inputs(t(0.0), p, None), &map);
+    rt.command(
+        t(0.0),
+        &downlink::Body::Scan(Scan { command_id: 2 }),
+        Some(&p),
+        &map,
+    );
+    let mut now = 0.05;
+    let mut turns = Vec::new();
+    let mut views = Vec::new();
+    for _ in 0..2000 {
+        let fx = rt.tick(t(now), &rover_inputs(t(now), p, None), &map);
+        assert_eq!(fx.servo_rad, None);
+        if let Some(NavRequest::Goal { x, y, yaw_rad }) = fx.nav {
+            // Nav2 turns it there at once (within its tolerance) and says so.
+            assert!((x - 0.5).abs() < 1e-9 && y.abs() < 1e-9, "({x}, {y})");
+            turns.push(yaw_rad);
+            p = pose(0.5, 0.0, 0.0, yaw_rad + 0.1);
+            rt.nav_event(t(now), &Nav2Event::Accepted);
+            rt.nav_event(t(now), &Nav2Event::Done(Nav2Outcome::Reached));
+        }
+        if let Some(w) = rt.scan_want() {
+            assert_eq!(w.index as usize, views.len());
+            views.push(p.rotation.euler_angles().2);
+            rt.scan_view_taken(2, w.index);
+        }
+        now += 0.05;
+        if rt.action() == Some((2, ActionStatus::Succeeded)) {
+            break;
+        }
+    }
+    assert_eq!(rt.action(), Some((2, ActionStatus::Succeeded)));
+    assert_eq!(turns.len(), 4, "{turns:?}");
+    assert_eq!(views.len(), 4);
+    for (i, y) in turns.iter().enumerate() {
+        let want = 0.3 + i as f64 * FRAC_PI_2;
+        assert!(
+            crate::keyframe::angle_difference(*y, want).abs() < 1e-9,
+            "turn {i} to {y}"
+        );
+    }
+    // A turn Nav2 cannot make fails the scan with its reason.
+    rt.command(
+        t(now),
+        &downlink::Body::Scan(Scan { command_id: 3 }),
+        Some(&p),
+        &map,
+    );
+    let fx = rt.tick(t(now), &rover_inputs(t(now), p, None), &map);
+    assert!(matches!(fx.nav, Some(NavRequest::Goal { .. })));
+    rt.nav_event(
+        t(now),
+        &Nav2Event::Done(Nav2Outcome::Failed {
+            failure: Nav2Failure::Aborted,
+            error_code: 105,
+            reason: "the controller failed".into(),
+        }),
+    );
+    let fx = rt.tick(t(now + 0.05), &rover_inputs(t(now + 0.05), p, None), &map);
+    assert_eq!(rt.action(), Some((3, ActionStatus::Failed)));
+    assert!(
+        fx.alerts
+            .iter()
+            .any(|a| a.text.contains("turning in place") && a.text.contains("controller")),
+        "{:?}",
+        fx.alerts
+    );
+}
