@@ -81,11 +81,19 @@ impl SimClock {
 
     /// Takes the messages that arrived; returns the time (it never goes backwards).
     pub fn poll(&mut self) -> Timestamp {
+        self.poll_count();
+        crate::hal::Clock::now(&self.clock)
+    }
+
+    /// Takes the messages that arrived, like [`Self::poll`]; returns how many there were.
+    pub fn poll_count(&mut self) -> usize {
+        let mut n = 0;
         while let Ok(Some((m, _))) = self.sub.take() {
+            n += 1;
             self.received = true;
             self.clock.set(Timestamp::from_ns(m.clock.to_ns()));
         }
-        crate::hal::Clock::now(&self.clock)
+        n
     }
 
     /// Whether any `/clock` message arrived.
