@@ -82,27 +82,38 @@ enum Command {
         #[arg(long, value_enum, default_value_t = VehicleArg::Rover)]
         vehicle: VehicleArg,
     },
-    /// Generate VLN episodes of a seeded house (R2R-CE JSON; to stdout without --out).
+    /// Generate VLN episodes of a seeded house or a mesh scene (R2R-CE JSON; to stdout without
+    /// --out).
     Episodes {
         /// The house seed (the scene id is gta:seed:SEED).
-        #[arg(long)]
-        seed: u64,
+        #[arg(long, required_unless_present = "mesh", conflicts_with = "mesh")]
+        seed: Option<u64>,
+        /// A mesh scene instead: an OBJ file (with its .mtl and FILE.gta.json sidecar). The
+        /// episodes' `scene_id` is its path relative to --out's folder when it lies under it,
+        /// else its absolute path (as given without --out).
+        #[arg(long, conflicts_with = "stairs")]
+        mesh: Option<PathBuf>,
         /// How many episodes.
         #[arg(long, default_value_t = 5)]
         count: usize,
-        /// Whose ground-truth grid the reference paths are on.
-        #[arg(long, value_enum, default_value_t = VehicleArg::Rover)]
-        vehicle: VehicleArg,
+        /// Whose ground-truth grid the reference paths are on (default: rover; with --stairs,
+        /// the drone).
+        #[arg(long, value_enum)]
+        vehicle: Option<VehicleArg>,
         /// Where to write the episodes.
         #[arg(long)]
         out: Option<PathBuf>,
         /// Where to write the dense references (`*_gt.json` layout).
         #[arg(long)]
         gt: Option<PathBuf>,
-        /// Stair episodes of the seed's two-storey house instead (gta:seed:N:2f, the drone:
-        /// go upstairs into a room of the upper floor).
+        /// Episodes of the seed's two-storey house instead (gta:seed:N:2f): for the drone, stair
+        /// episodes (go upstairs into a room of the upper floor); for the rover (--vehicle
+        /// rover), which cannot climb stairs, episodes on the ground floor.
         #[arg(long)]
         stairs: bool,
+        /// The seed of a mesh scene's episodes.
+        #[arg(long, default_value_t = 0, requires = "mesh")]
+        episode_seed: u64,
     },
     /// Build the shipped benchmark set (sim/benchmark), or check it is up to date.
     Benchmark {
@@ -197,8 +208,9 @@ enum BrainArg {
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// The scene: a seed (3, gta:seed:3), a seed's house with a second storey (3:2f,
-    /// gta:seed:3:2f; the drone only), "empty" (a bare floor) or an MJCF file (.xml). Required
-    /// unless --episode gives it.
+    /// gta:seed:3:2f; the rover stays on its ground floor), "empty" (a bare floor; the drone
+    /// only), an MJCF file (.xml; the drone only) or a mesh scene (FILE.obj, with its .mtl and
+    /// FILE.gta.json). Required unless --episode gives it.
     #[arg(long, required_unless_present = "episode")]
     scene: Option<String>,
     /// Start the vehicle here instead of the scene's start pose: world X,Y on the floor and a
@@ -213,8 +225,13 @@ struct ServeArgs {
     #[arg(long)]
     episode: Option<String>,
     /// The episode file (R2R-CE layout) --episode looks in (default: the shipped benchmark).
+    /// A `scene_id` naming an .obj file is found beside the episode file (or under --scenes).
     #[arg(long, requires = "episode")]
     episodes: Option<PathBuf>,
+    /// Where the mesh scenes (.obj) that --episodes' `scene_id`s name are (default: beside the
+    /// episode file, else the working directory).
+    #[arg(long, requires = "episodes")]
+    scenes: Option<PathBuf>,
     /// Serve the control line protocol (pause, resume, step N, status, `set_speed X`; JSON
     /// replies) on this loopback TCP address, e.g. tcp:127.0.0.1:7600 (port 0: any free port,
     /// printed at start). See the `gta_sim::control` docs.
@@ -449,7 +466,17 @@ fn metrics(
     distance: DistanceArg,
     vehicle: VehicleArg,
 ) -> Result<()> {
-    let episodes: EpisodeFile = episode::load(episodes).context("reading the episodes")?;
+    let episodes_path = episodes;
+    let mut episodes: EpisodeFile = episode::load(episodes).context("reading the episodes")?;
+    // A mesh scene_id is found beside the episode file (else from the working directory).
+    for e in &mut episodes.episodes {
+        if gta_sim::world::mesh_scene::is_mesh_scene_id(&e.scene_id) {
+            e.scene_id =
+                gta_sim::world::mesh_scene::resolve(&e.scene_id, Some(episodes_path), None)
+                    .display()
+                    .to_string();
+        }
+    }
     let gt: Option<GroundTruthFile> = gt
         .map(|path| episode::load(path).context("reading the gt file"))
         .transpose()?;
@@ -498,18 +525,34 @@ fn main() -> Result<()> {
         } => metrics(&episodes, gt.as_deref(), &trajectories, distance, vehicle),
         Command::Episodes {
             seed,
+            mesh,
             count,
             vehicle,
             out,
             gt,
             stairs,
-        } => {
-            if stairs {
-                stair_episodes(seed, count, out.as_deref(), gt.as_deref())
-            } else {
-                episodes(seed, count, vehicle, out.as_deref(), gt.as_deref())
+            episode_seed,
+        } => match (seed, mesh) {
+            (_, Some(mesh)) => mesh_episodes(
+                &mesh,
+                count,
+                vehicle.unwrap_or(VehicleArg::Rover),
+                episode_seed,
+                out.as_deref(),
+                gt.as_deref(),
+            ),
+            (Some(seed), None) if stairs => {
+                stair_episodes(seed, count, vehicle, out.as_deref(), gt.as_deref())
             }
-        }
+            (Some(seed), None) => episodes(
+                seed,
+                count,
+                vehicle.unwrap_or(VehicleArg::Rover),
+                out.as_deref(),
+                gt.as_deref(),
+            ),
+            (None, None) => anyhow::bail!("give --seed or --mesh"),
+        },
         Command::Benchmark { out, check } => benchmark(&out, check),
         Command::Serve(args) => serve(&args),
         Command::Run(args) => mission(&args),
@@ -654,18 +697,118 @@ fn episodes(
     Ok(())
 }
 
-fn stair_episodes(seed: u64, count: usize, out: Option<&Path>, gt: Option<&Path>) -> Result<()> {
+fn stair_episodes(
+    seed: u64,
+    count: usize,
+    vehicle: Option<VehicleArg>,
+    out: Option<&Path>,
+    gt: Option<&Path>,
+) -> Result<()> {
     use gta_sim::episode::generate;
     use gta_sim::world::storey::generate_two_storey_house;
 
     let house = generate_two_storey_house(seed)
         .with_context(|| format!("seed {seed}'s house has no room for a stair"))?;
-    let specs = episode::stairs::stair_episodes(&house, count, seed * 100);
+    let specs = match vehicle {
+        // The rover cannot climb: its episodes stay on the ground floor.
+        Some(VehicleArg::Rover) => {
+            episode::stairs::one_storey_episodes(&house, Vehicle::Rover, count, seed * 100)
+        }
+        Some(VehicleArg::Drone) | None => {
+            episode::stairs::stair_episodes(&house, count, seed * 100)
+        }
+    };
     anyhow::ensure!(
         !specs.is_empty(),
-        "no stair episode in {}",
-        house.scene.scene_id
+        "no episode in {} for the {}",
+        house.scene.scene_id,
+        if matches!(vehicle, Some(VehicleArg::Rover)) {
+            "rover"
+        } else {
+            "drone"
+        }
     );
+    if specs.len() < count {
+        eprintln!(
+            "gta-sim episodes: only {} of {count} episodes could be generated in {}",
+            specs.len(),
+            house.scene.scene_id
+        );
+    }
+    let file = generate::to_file(&specs);
+    match out {
+        Some(path) => episode::save(path, &file).context("writing the episodes")?,
+        None => write_stdout(
+            &(serde_json::to_string_pretty(&file).context("encoding the episodes")? + "\n"),
+        )?,
+    }
+    if let Some(path) = gt {
+        episode::save(path, &generate::gt_file(&specs)).context("writing the gt file")?;
+    }
+    Ok(())
+}
+
+/// The `scene_id` episodes of the mesh scene at `mesh` get when written to `out`: its path
+/// relative to `out`'s folder when it lies under it, else its absolute path (as given without
+/// `out`), so [`gta_sim::world::mesh_scene::resolve`] finds it again.
+fn mesh_scene_id(mesh: &Path, out: Option<&Path>) -> Result<String> {
+    let Some(out) = out else {
+        return Ok(mesh.display().to_string());
+    };
+    let abs =
+        std::fs::canonicalize(mesh).with_context(|| format!("cannot read {}", mesh.display()))?;
+    let dir = out
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let dir = std::fs::canonicalize(dir)
+        .with_context(|| format!("the folder of {} does not exist", out.display()))?;
+    Ok(abs
+        .strip_prefix(&dir)
+        .map_or_else(|_| abs.display().to_string(), |r| r.display().to_string()))
+}
+
+/// `gta-sim episodes --mesh FILE.obj`: VLN episodes of a mesh scene.
+fn mesh_episodes(
+    mesh: &Path,
+    count: usize,
+    vehicle: VehicleArg,
+    seed: u64,
+    out: Option<&Path>,
+    gt: Option<&Path>,
+) -> Result<()> {
+    use gta_sim::episode::generate;
+    use gta_sim::episode::mesh::{MeshEpisodeParams, mesh_episodes};
+    use gta_sim::world::mesh_scene;
+
+    let vehicle = match vehicle {
+        VehicleArg::Rover => Vehicle::Rover,
+        VehicleArg::Drone => Vehicle::Drone,
+    };
+    let mut scene = mesh_scene::load(mesh)?;
+    scene.scene_id = mesh_scene_id(mesh, out)?;
+    let grid = mesh_scene::nav_grid(&scene, vehicle, gta_sim::truth::CELL_M);
+    let params = MeshEpisodeParams {
+        count,
+        vehicle,
+        first_id: 0,
+        seed,
+    };
+    let specs = mesh_episodes(&scene, &grid, &params);
+    anyhow::ensure!(
+        !specs.is_empty(),
+        "no episode in {}: the {} finds no two points at least {} m apart (geodesic) on its grid",
+        mesh.display(),
+        vehicle.name(),
+        generate::MIN_GEODESIC_M
+    );
+    if specs.len() < count {
+        eprintln!(
+            "gta-sim episodes: only {} of {count} episodes could be generated in {}",
+            specs.len(),
+            mesh.display()
+        );
+    }
     let file = generate::to_file(&specs);
     match out {
         Some(path) => episode::save(path, &file).context("writing the episodes")?,
@@ -757,16 +900,26 @@ fn scene_and_start(args: &ServeArgs) -> Result<(String, Option<Start>)> {
                 .with_context(|| format!("the shipped benchmark has no episode {id}"))?
         };
         let (p, yaw) = episode.start_world();
+        let episode_scene = if gta_sim::world::mesh_scene::is_mesh_scene_id(&episode.scene_id) {
+            gta_sim::world::mesh_scene::resolve(
+                &episode.scene_id,
+                args.episodes.as_deref(),
+                args.scenes.as_deref(),
+            )
+            .display()
+            .to_string()
+        } else {
+            episode.scene_id.clone()
+        };
         if let Some(s) = &scene {
             let a: gta_sim::serve::SceneSpec = s.parse()?;
-            let b: gta_sim::serve::SceneSpec = episode.scene_id.parse()?;
+            let b: gta_sim::serve::SceneSpec = episode_scene.parse()?;
             anyhow::ensure!(
                 a == b,
-                "--scene {s} is not episode {id_text}'s scene {}",
-                episode.scene_id
+                "--scene {s} is not episode {id_text}'s scene {episode_scene}"
             );
         }
-        scene = Some(episode.scene_id);
+        scene = Some(episode_scene);
         // Drone episodes are at flight height: the vehicle starts on the floor under it.
         start = Some(([p[0], p[1], yaw], gta_sim::world::storey::floor_under(p[2])));
     }
@@ -994,15 +1147,38 @@ fn serve_rover(args: &ServeArgs) -> Result<()> {
     use gta_sim::serve::SceneSpec;
 
     let (scene_text, start) = scene_and_start(args)?;
-    let SceneSpec::Seed(seed) = scene_text.parse::<SceneSpec>()? else {
-        anyhow::bail!("the rover drives in a house: give --scene SEED");
-    };
+    let spec: SceneSpec = scene_text.parse()?;
     if let Some((_, z)) = start {
         anyhow::ensure!(
             z.abs() < 1e-9,
-            "the rover drives on the ground floor (--start-z 0)"
+            "the rover drives on the ground floor (--start-z 0): it cannot climb stairs"
         );
     }
+    let world = spec
+        .world(Vehicle::Rover)
+        .context("building the rover's world")?;
+    let grid = world.grid.with_context(|| {
+        format!(
+            "the rover plans on ground truth, which scene {} has none of: give a seed, SEED:2f or a mesh scene FILE.obj",
+            spec.id()
+        )
+    })?;
+    let [x, y, yaw] = match start {
+        Some(([x, y, yaw], _)) => {
+            anyhow::ensure!(
+                grid.is_navigable([x, y]),
+                "scene {}: the start ({x:.3}, {y:.3}) is not navigable for the rover{}",
+                spec.id(),
+                if matches!(spec, SceneSpec::TwoStorey(_)) {
+                    " on the ground floor (it cannot climb the stairs)"
+                } else {
+                    ""
+                }
+            );
+            [x, y, yaw]
+        }
+        None => [world.start[0], world.start[1], 0.0],
+    };
     let domain = match args.ros_domain {
         Some(d) => d,
         None => domain_id_from_env()?.unwrap_or(0),
@@ -1018,8 +1194,13 @@ fn serve_rover(args: &ServeArgs) -> Result<()> {
         ..RoverOptions::default()
     };
     let context = loopback_context(domain).context("making the DDS participant")?;
-    let mut server = RoverServer::for_seed_at(seed, start.map(|(s, _)| s), &context, &options)
-        .context("building the rover's world")?;
+    let sim = gta_sim::vehicle::rover::RoverSim::from_mjcf(
+        &world.mjcf,
+        gta_sim::vehicle::rover::start_on_ground(x, y, 0.0, yaw),
+    )
+    .context("building the rover's world")?;
+    let mut server =
+        RoverServer::new(sim, grid, spec.id(), &context, &options).context("starting the rover")?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     {
         let stop = std::sync::Arc::clone(&stop);

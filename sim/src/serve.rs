@@ -49,7 +49,7 @@ use crate::world::{self, generate_house, mjcf};
 pub enum Error {
     /// The scene name is not one this simulator knows.
     #[error(
-        "unknown scene {0:?}: use a seed (3, gta:seed:3), a two-storey house (3:2f, gta:seed:3:2f), \"empty\" or an MJCF file.xml"
+        "unknown scene {0:?}: use a seed (3, gta:seed:3), a two-storey house (3:2f, gta:seed:3:2f), \"empty\", an MJCF file.xml or a mesh scene file.obj"
     )]
     UnknownScene(String),
     /// The scene file could not be read.
@@ -58,6 +58,12 @@ pub enum Error {
     /// The scene has no place to start the drone.
     #[error("scene {0} has no navigable start point for the drone")]
     NoStart(String),
+    /// A mesh scene (OBJ) could not be loaded; the message names the file and line.
+    #[error("mesh scene: {0}")]
+    Mesh(#[from] world::mesh_scene::Error),
+    /// The scene has no ground truth for a vehicle that needs it (the rover plans on its grid).
+    #[error("scene {0} has no ground-truth grid (the rover needs a seeded house or a mesh scene)")]
+    NoGrid(String),
     /// Building the drone into the scene failed.
     #[error(transparent)]
     Drone(#[from] drone::Error),
@@ -85,6 +91,10 @@ pub enum SceneSpec {
     TwoStorey(u64),
     /// An MJCF file (any `MuJoCo` world with a `<worldbody>`); the drone starts at the origin.
     File(std::path::PathBuf),
+    /// A mesh scene: an OBJ file with its `.mtl` and `FILE.gta.json` sidecar
+    /// ([`world::mesh_scene`]); the vehicle starts at the navigable point nearest the middle of
+    /// the first annotated room (without rooms: of the whole mesh).
+    Mesh(std::path::PathBuf),
 }
 
 impl std::str::FromStr for SceneSpec {
@@ -99,6 +109,9 @@ impl std::str::FromStr for SceneSpec {
             .is_some_and(|e| e.eq_ignore_ascii_case("xml"))
         {
             return Ok(Self::File(s.into()));
+        }
+        if world::mesh_scene::is_mesh_scene_id(s) {
+            return Ok(Self::Mesh(s.into()));
         }
         let digits = s.strip_prefix(world::SEED_SCENE_PREFIX).unwrap_or(s);
         if let Some(seed) = digits.strip_suffix(":2f") {
@@ -122,34 +135,40 @@ impl SceneSpec {
             Self::Seed(n) => format!("{}{n}", world::SEED_SCENE_PREFIX),
             Self::TwoStorey(n) => world::storey::scene_id(*n),
             Self::File(path) => format!("file:{}", path.display()),
+            Self::Mesh(path) => path.display().to_string(),
         }
     }
 
-    /// The scene's MJCF (without the drone) and where the drone starts.
-    pub fn build(&self) -> Result<(String, StartPose), Error> {
+    /// The scene's MJCF (without a vehicle), `vehicle`'s ground-floor navigability grid (`None`
+    /// for `empty` and MJCF files, which have no ground truth) and the default start `[x, y]`
+    /// on the floor at z 0. In a two-storey house the rover's grid is its ground floor's, where
+    /// the stair's steps are obstacles (it cannot climb them).
+    pub fn world(&self, vehicle: Vehicle) -> Result<SceneWorld, Error> {
         match self {
-            Self::Empty => Ok((
-                EMPTY_MJCF.to_owned(),
-                StartPose::on_ground(0.0, 0.0, 0.0, 0.0),
-            )),
+            Self::Empty => Ok(SceneWorld {
+                mjcf: EMPTY_MJCF.to_owned(),
+                grid: None,
+                start: [0.0, 0.0],
+            }),
             Self::Seed(seed) => {
                 let scene = generate_house(*seed);
-                let grid = NavGrid::new(&scene, Vehicle::Drone);
+                let grid = NavGrid::new(&scene, vehicle);
                 let start = scene
                     .rooms
                     .iter()
                     .find_map(|room| grid.navigable_point_in(&room.interior))
                     .ok_or_else(|| Error::NoStart(scene.scene_id.clone()))?;
-                Ok((
-                    mjcf::write_mjcf(&scene),
-                    StartPose::on_ground(start[0], start[1], 0.0, 0.0),
-                ))
+                Ok(SceneWorld {
+                    mjcf: mjcf::write_mjcf(&scene),
+                    grid: Some(grid),
+                    start,
+                })
             }
             Self::TwoStorey(seed) => {
                 let house = world::storey::generate_two_storey_house(*seed)
                     .ok_or_else(|| Error::NoStart(world::storey::scene_id(*seed)))?;
                 let truth = world::storey::StoreyTruth::new(&house);
-                let grid = truth.grid(Vehicle::Drone, 0);
+                let grid = truth.grid(vehicle, 0).clone();
                 let start = house
                     .scene
                     .rooms
@@ -157,17 +176,52 @@ impl SceneSpec {
                     .filter(|r| r.level == 0)
                     .find_map(|room| grid.navigable_point_in(&room.interior))
                     .ok_or_else(|| Error::NoStart(house.scene.scene_id.clone()))?;
-                Ok((
-                    mjcf::write_mjcf(&house.scene),
-                    StartPose::on_ground(start[0], start[1], 0.0, 0.0),
-                ))
+                Ok(SceneWorld {
+                    mjcf: mjcf::write_mjcf(&house.scene),
+                    grid: Some(grid),
+                    start,
+                })
             }
-            Self::File(path) => Ok((
-                std::fs::read_to_string(path).map_err(|e| Error::SceneFile(path.clone(), e))?,
-                StartPose::on_ground(0.0, 0.0, 0.0, 0.0),
-            )),
+            Self::File(path) => Ok(SceneWorld {
+                mjcf: std::fs::read_to_string(path)
+                    .map_err(|e| Error::SceneFile(path.clone(), e))?,
+                grid: None,
+                start: [0.0, 0.0],
+            }),
+            Self::Mesh(path) => {
+                let scene = world::mesh_scene::load(path)?;
+                let grid = world::mesh_scene::nav_grid(&scene, vehicle, crate::truth::CELL_M);
+                let start = scene
+                    .start_point(&grid)
+                    .ok_or_else(|| Error::NoStart(scene.scene_id.clone()))?;
+                Ok(SceneWorld {
+                    mjcf: world::mesh_scene::write_mjcf(&scene, ""),
+                    grid: Some(grid),
+                    start,
+                })
+            }
         }
     }
+
+    /// The scene's MJCF (without the drone) and where the drone starts.
+    pub fn build(&self) -> Result<(String, StartPose), Error> {
+        let w = self.world(Vehicle::Drone)?;
+        Ok((
+            w.mjcf,
+            StartPose::on_ground(w.start[0], w.start[1], 0.0, 0.0),
+        ))
+    }
+}
+
+/// A scene ready for a vehicle: see [`SceneSpec::world`].
+#[derive(Debug, Clone)]
+pub struct SceneWorld {
+    /// The scene's MJCF, without a vehicle.
+    pub mjcf: String,
+    /// The vehicle's navigability grid on the ground floor, when the scene has ground truth.
+    pub grid: Option<NavGrid>,
+    /// The default start `[x, y]` (on the floor, z 0).
+    pub start: [f64; 2],
 }
 
 /// The empty scene: a floor plane and a light.
@@ -1026,7 +1080,17 @@ mod tests {
             "gta:seed:12".parse::<SceneSpec>().unwrap(),
             SceneSpec::Seed(12)
         );
-        assert!("kitchen.obj".parse::<SceneSpec>().is_err());
+        assert_eq!(
+            "scans/kitchen.OBJ".parse::<SceneSpec>().unwrap(),
+            SceneSpec::Mesh("scans/kitchen.OBJ".into())
+        );
+        assert!(matches!(
+            DroneSim::new(
+                &SceneSpec::Mesh("/nonexistent/k.obj".into()),
+                Autopilot::Px4
+            ),
+            Err(Error::Mesh(..))
+        ));
         assert_eq!(
             "gta:seed:4:2f".parse::<SceneSpec>().unwrap(),
             SceneSpec::TwoStorey(4)

@@ -19,6 +19,7 @@
 pub mod benchmark;
 pub mod generate;
 pub mod instruction;
+pub mod mesh;
 pub mod stairs;
 
 use std::collections::BTreeMap;

@@ -344,6 +344,78 @@ pub struct MeshScene {
     pub bounds: Rect,
 }
 
+/// Whether `p` lies inside a polygon (any simple polygon; even-odd rule).
+pub fn polygon_contains(poly: &[[f64; 2]], p: [f64; 2]) -> bool {
+    let mut inside = false;
+    for i in 0..poly.len() {
+        let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
+        if (a[1] > p[1]) != (b[1] > p[1]) {
+            let x = a[0] + (p[1] - a[1]) / (b[1] - a[1]) * (b[0] - a[0]);
+            if p[0] < x {
+                inside = !inside;
+            }
+        }
+    }
+    inside
+}
+
+/// The bounding rectangle of a polygon.
+fn polygon_bounds(poly: &[[f64; 2]]) -> Rect {
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for p in poly {
+        for i in 0..2 {
+            lo[i] = lo[i].min(p[i]);
+            hi[i] = hi[i].max(p[i]);
+        }
+    }
+    Rect::new(lo, hi)
+}
+
+impl MeshScene {
+    /// The annotated room `p` is in (the first whose polygon contains it).
+    pub fn room_at(&self, p: [f64; 2]) -> Option<&SidecarRoom> {
+        self.sidecar
+            .rooms
+            .iter()
+            .find(|r| polygon_contains(&r.polygon, p))
+    }
+
+    /// The navigable cell of `grid` nearest the middle of the first annotated room that has
+    /// one (inside its polygon); without such a room, the navigable cell nearest the middle of
+    /// the whole mesh.
+    pub fn start_point(&self, grid: &NavGrid) -> Option<[f64; 2]> {
+        let nearest = |rect: &Rect, keep: &dyn Fn([f64; 2]) -> bool| {
+            let target = rect.centre();
+            let g = grid.grid();
+            let (x0, y0) = g.cell_of(rect.min);
+            let (x1, y1) = g.cell_of(rect.max);
+            let mut best: Option<([f64; 2], f64)> = None;
+            for iy in y0..=y1 {
+                for ix in x0..=x1 {
+                    let c = g.centre(ix, iy);
+                    if !g.is_free(ix, iy) || !keep(c) {
+                        continue;
+                    }
+                    let d = (c[0] - target[0]).hypot(c[1] - target[1]);
+                    if best.is_none_or(|(_, bd)| d < bd) {
+                        best = Some((c, d));
+                    }
+                }
+            }
+            best.map(|(c, _)| c)
+        };
+        self.sidecar
+            .rooms
+            .iter()
+            .find_map(|r| {
+                nearest(&polygon_bounds(&r.polygon), &|c| {
+                    polygon_contains(&r.polygon, c)
+                })
+            })
+            .or_else(|| nearest(&self.bounds, &|_| true))
+    }
+}
+
 /// The sidecar path of an OBJ: `FILE.gta.json` beside `FILE.obj`.
 pub fn sidecar_path(obj: &Path) -> PathBuf {
     obj.with_extension("gta.json")
@@ -361,6 +433,27 @@ pub fn is_mesh_scene_id(scene_id: &str) -> bool {
     Path::new(scene_id)
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("obj"))
+}
+
+/// The file a mesh `scene_id` of an episode file names: an absolute path as it is; a relative
+/// one under `scenes_dir` when given, else beside the episode file when it exists there, else as
+/// given (from the working directory).
+pub fn resolve(scene_id: &str, episode_file: Option<&Path>, scenes_dir: Option<&Path>) -> PathBuf {
+    let id = Path::new(scene_id);
+    if id.is_absolute() {
+        return id.to_owned();
+    }
+    if let Some(dir) = scenes_dir {
+        return dir.join(id);
+    }
+    if let Some(beside) = episode_file
+        .and_then(Path::parent)
+        .map(|dir| dir.join(id))
+        .filter(|p| p.exists())
+    {
+        return beside;
+    }
+    id.to_owned()
 }
 
 /// Loads `path` (its `.mtl` files and its sidecar, when present).
@@ -806,6 +899,22 @@ mod tests {
         let m = parse_mtl("newmtl red\nKd 1 0 0\nnewmtl plain\nNs 10\n", "a.mtl").unwrap();
         assert_eq!(m["red"], [1.0, 0.0, 0.0]);
         assert_eq!(m["plain"], [0.7, 0.7, 0.7]);
+    }
+
+    #[test]
+    fn polygons_contain_their_inside_only() {
+        let l = [
+            [0.0, 0.0],
+            [2.0, 0.0],
+            [2.0, 1.0],
+            [1.0, 1.0],
+            [1.0, 2.0],
+            [0.0, 2.0],
+        ];
+        assert!(polygon_contains(&l, [0.5, 1.5]));
+        assert!(polygon_contains(&l, [1.5, 0.5]));
+        assert!(!polygon_contains(&l, [1.5, 1.5]), "the L's notch");
+        assert!(!polygon_contains(&l, [-0.1, 0.5]));
     }
 
     #[test]
