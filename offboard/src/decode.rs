@@ -4,15 +4,19 @@
 //! 1. Aim: for an ego view, the pixel at `(u, v)` gives a ray from the keyframe's camera
 //!    (`world_from_camera`, intrinsics) that is cast into the map; for the BEV, `(u, v)` gives
 //!    world `(x, y)` through the [`BevTransform`] and the column's surface height.
-//! 2. Snap to the nearest traversable floor cell within `snap_radius_m` ([`NavGrid`]). An ego
+//! 2. Snap to the nearest traversable floor cell within `snap_radius_m` ([`NavGrid`]; a
+//!    drone: the nearest cell whose flight band is observed free and clear,
+//!    [`NavGrid::nearest_goal`]). An ego
 //!    ray that hits a wall or an object's side first backs off along the ray by the robot's
 //!    radius, so the snap stays on the camera's side.
 //! 3. Validate: horizontal distance from the robot `≤ d_max`, inside the geofence if there is
-//!    one, and reachable by A* with clearance from the robot's own cell.
+//!    one, and reachable by A* with clearance from the robot's own cell (a drone: the robot's
+//!    own search, [`NavGrid::astar_from_robot`], so the robot accepts what is sent).
 //!
 //! Error texts are worded to be sent back to the model.
 
 use gta_proto::map::VoxelMap;
+use gta_proto::map::traverse::ColumnState;
 use gta_proto::wire;
 use nalgebra::{Isometry3, Point3};
 
@@ -73,6 +77,10 @@ pub struct DecodeConfig {
     pub target_height_m: f64,
     /// The geofence, if any.
     pub geofence: Option<Geofence>,
+    /// A drone: the world z it flies at (the onboard `motion.flight_height_m`), metres. The
+    /// step then plans on a drone-aware grid ([`NavGrid::from_flight`]) and the waypoint is at
+    /// this height. `None` for a ground robot.
+    pub flight_height_m: Option<f64>,
 }
 
 impl DecodeConfig {
@@ -86,6 +94,7 @@ impl DecodeConfig {
             backoff_m: 0.2,
             target_height_m: 0.0,
             geofence: None,
+            flight_height_m: None,
         }
     }
 
@@ -95,6 +104,7 @@ impl DecodeConfig {
             d_max_m: 5.0,
             // the onboard default flight height (`motion.flight_height_m`)
             target_height_m: 1.2,
+            flight_height_m: Some(1.2),
             ..Self::ground()
         }
     }
@@ -280,7 +290,12 @@ pub fn decode_move(
         ViewRef::Bev => {
             let [x, y] = inputs.bev.uv_to_world(u, v);
             let col = inputs.grid.columns().at(x, y);
-            if col.class == ColumnClass::Unknown {
+            // A drone may aim where the floor was not seen but its flight band was.
+            let band_seen = inputs
+                .grid
+                .flight_state_at(x, y)
+                .is_some_and(|st| st != ColumnState::Unknown);
+            if col.class == ColumnClass::Unknown && !band_seen {
                 return Err(DecodeError::UnknownSpace { u, v });
             }
             let z = if col.height_m.is_finite() {
@@ -322,7 +337,7 @@ pub fn decode_move(
     };
     let goal = inputs
         .grid
-        .nearest_traversable(snap_from[0], snap_from[1], config.snap_radius_m)
+        .nearest_goal(snap_from[0], snap_from[1], config.snap_radius_m)
         .ok_or_else(|| DecodeError::NoFloorNearby {
             view,
             u,
@@ -331,7 +346,10 @@ pub fn decode_move(
             what: describe(inputs.grid.columns().at(aimed[0], aimed[1]).class),
         })?;
     let floor = inputs.grid.point(goal);
-    let target = [floor[0], floor[1], floor[2] + config.target_height_m];
+    let target = match inputs.grid.flight_band() {
+        Some(band) => [floor[0], floor[1], band.flight_height_m],
+        None => [floor[0], floor[1], floor[2] + config.target_height_m],
+    };
     let r = inputs.robot;
     let distance_m = (target[0] - r.x).hypot(target[1] - r.y);
     if distance_m > config.d_max_m {
@@ -348,14 +366,25 @@ pub fn decode_move(
     {
         return Err(DecodeError::OutsideGeofence { view, u, v });
     }
-    let start: Cell = inputs
-        .grid
-        .nearest_traversable(r.x, r.y, config.start_snap_radius_m)
-        .ok_or(DecodeError::RobotOffGrid)?;
-    let cells = inputs
-        .grid
-        .astar(start, goal)
-        .ok_or(DecodeError::Unreachable { view, u, v })?;
+    let cells = if inputs.grid.flight_band().is_some() {
+        // The robot's own search: from its cell, within its box.
+        if inputs.grid.columns().cell_of(r.x, r.y).is_none() {
+            return Err(DecodeError::RobotOffGrid);
+        }
+        inputs
+            .grid
+            .astar_from_robot([r.x, r.y], goal, config.d_max_m)
+            .ok_or(DecodeError::Unreachable { view, u, v })?
+    } else {
+        let start: Cell = inputs
+            .grid
+            .nearest_traversable(r.x, r.y, config.start_snap_radius_m)
+            .ok_or(DecodeError::RobotOffGrid)?;
+        inputs
+            .grid
+            .astar(start, goal)
+            .ok_or(DecodeError::Unreachable { view, u, v })?
+    };
     Ok(Waypoint {
         target_m: target,
         view,

@@ -7,6 +7,15 @@
 //! frontier would be unreachable). A* is 8-connected with integer costs (10 straight, 14
 //! diagonal), never cuts a corner, and breaks ties in a fixed order, so paths are deterministic.
 //!
+//! A drone's grid ([`NavGrid::from_flight`]) is drone-aware instead: a cell is traversable iff
+//! the robot's own `GoTo` validation would pass through it, by the same rule
+//! ([`gta_proto::map::traverse`]): its column is free in the flight band (the flight height ±
+//! the clearance), no obstacle column in that band lies within the clearance, and unknown
+//! columns within the clearance of where the drone is count as free (the robot's start disk). A
+//! goal must moreover be observed free itself ([`NavGrid::goal_allowed`]), and the path search
+//! from the drone ([`NavGrid::astar_from_robot`]) starts in the drone's own cell whatever it
+//! holds and stays in the box the robot searches, as the robot's does.
+//!
 //! Build the grid once per reasoning step ([`NavGrid::from_map`]) and run every decode and
 //! rollout of that step on it.
 
@@ -14,6 +23,8 @@ use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 use gta_proto::map::VoxelMap;
+use gta_proto::map::traverse::{self, ColumnState, FlightBand};
+use rayon::prelude::*;
 
 use crate::columns::{ColumnClass, ColumnGrid, ColumnParams};
 
@@ -27,8 +38,9 @@ pub struct NavConfig {
     /// Largest step up or down that is still floor, metres.
     pub step_m: f64,
     /// Unobserved cells within this distance of where the robot is or has been count as
-    /// traversable ([`NavGrid::from_columns_occupied`]): a camera does not see the ground right under
-    /// the robot, and a drone's forward camera first sees the floor some way ahead.
+    /// traversable in a floor grid ([`NavGrid::from_columns_occupied`]): a camera does not see
+    /// the ground right under the robot. (A drone's grid, [`NavGrid::from_flight`], uses the
+    /// robot's own start disk instead: the clearance around where it is.)
     pub occupied_radius_m: f64,
 }
 
@@ -48,6 +60,16 @@ impl Default for NavConfig {
 pub struct NavGrid {
     columns: ColumnGrid,
     free: Vec<bool>,
+    /// A drone's grid: its band and the flight-band class of every cell.
+    flight: Option<Flight>,
+}
+
+/// What a drone-aware grid knows beyond the floor columns.
+#[derive(Debug, Clone)]
+struct Flight {
+    band: FlightBand,
+    /// The flight-band class of each cell, as the map has it (before the start disk).
+    states: Vec<ColumnState>,
 }
 
 /// A grid cell `(i, j)` (`i` along x).
@@ -141,7 +163,103 @@ impl NavGrid {
             }
         }
         free = inflated;
-        Self { columns, free }
+        Self {
+            columns,
+            free,
+            flight: None,
+        }
+    }
+
+    /// A drone's grid over `columns` (which give the cells and the floor the BEV shows): a cell
+    /// is traversable iff the robot at `position_xy` would pass through it in its `GoTo`
+    /// validation with `band` (see the module docs).
+    pub fn from_flight(
+        columns: ColumnGrid,
+        map: &VoxelMap,
+        band: FlightBand,
+        position_xy: [f64; 2],
+    ) -> Self {
+        let (nx, ny) = (columns.nx, columns.ny);
+        let states: Vec<ColumnState> = (0..ny)
+            .into_par_iter()
+            .flat_map_iter(|j| {
+                let columns = &columns;
+                (0..nx).map(move |i| {
+                    let [x, y] = columns.center(i, j);
+                    traverse::flight_column(map, x, y, &band)
+                })
+            })
+            .collect();
+        let mut free = vec![false; nx * ny];
+        for j in 0..ny {
+            for i in 0..nx {
+                let k = j * nx + i;
+                let [x, y] = columns.center(i, j);
+                free[k] = match states[k] {
+                    ColumnState::Free => true,
+                    ColumnState::Obstacle => false,
+                    // The robot is there; its camera does not see the space it is in.
+                    ColumnState::Unknown => {
+                        (x - position_xy[0]).hypot(y - position_xy[1]) <= band.clearance_m
+                    }
+                };
+            }
+        }
+        let disk = traverse::clearance_disk(band.clearance_m, columns.cell_m);
+        let mut inflated = free.clone();
+        for j in 0..ny {
+            for i in 0..nx {
+                if states[j * nx + i] != ColumnState::Obstacle {
+                    continue;
+                }
+                for &(di, dj) in &disk {
+                    let (a, b) = (i as isize + di, j as isize + dj);
+                    if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
+                        inflated[b as usize * nx + a as usize] = false;
+                    }
+                }
+            }
+        }
+        Self {
+            columns,
+            free: inflated,
+            flight: Some(Flight { band, states }),
+        }
+    }
+
+    /// The flight band of a drone's grid ([`NavGrid::from_flight`]); `None` for a floor grid.
+    pub fn flight_band(&self) -> Option<&FlightBand> {
+        self.flight.as_ref().map(|f| &f.band)
+    }
+
+    /// The flight-band class of the column under world `(x, y)` in a drone's grid, as the map
+    /// has it; `None` for a floor grid. Unknown outside the grid.
+    pub fn flight_state_at(&self, x: f64, y: f64) -> Option<ColumnState> {
+        let f = self.flight.as_ref()?;
+        Some(
+            self.columns
+                .cell_of(x, y)
+                .map_or(ColumnState::Unknown, |(i, j)| {
+                    f.states[j * self.columns.nx + i]
+                }),
+        )
+    }
+
+    /// Whether a goal may be on cell `c`: it is traversable and, in a drone's grid, its flight
+    /// band was observed free (the robot refuses a target whose flight height it has not seen,
+    /// even beside it).
+    pub fn goal_allowed(&self, c: Cell) -> bool {
+        self.traversable(c)
+            && self
+                .flight
+                .as_ref()
+                .is_none_or(|f| f.states[c.1 * self.columns.nx + c.0] == ColumnState::Free)
+    }
+
+    /// The cell a goal may be on ([`NavGrid::goal_allowed`]) nearest to world `(x, y)` within
+    /// `radius_m` (ties as [`NavGrid::nearest_traversable`]).
+    pub fn nearest_goal(&self, x: f64, y: f64, radius_m: f64) -> Option<Cell> {
+        self.nearest_where(x, y, radius_m, |c| self.goal_allowed(c))
     }
 
     /// The columns under the grid.
@@ -154,9 +272,13 @@ impl NavGrid {
         c.0 < self.columns.nx && c.1 < self.columns.ny && self.free[c.1 * self.columns.nx + c.0]
     }
 
-    /// World `(x, y, z)` of cell `c`: its centre on the column's surface.
+    /// World `(x, y, z)` of cell `c`: its centre on the column's surface (a drone's grid: at
+    /// the flight height).
     pub fn point(&self, c: Cell) -> [f64; 3] {
         let [x, y] = self.columns.center(c.0, c.1);
+        if let Some(f) = &self.flight {
+            return [x, y, f.band.flight_height_m];
+        }
         // A cell with no surface seen (traversable because the robot has been there) is at the
         // floor's height.
         let z = self
@@ -171,6 +293,16 @@ impl NavGrid {
     /// The traversable cell nearest to world `(x, y)` within `radius_m` (ties: lower `j`, then
     /// lower `i`).
     pub fn nearest_traversable(&self, x: f64, y: f64, radius_m: f64) -> Option<Cell> {
+        self.nearest_where(x, y, radius_m, |c| self.traversable(c))
+    }
+
+    fn nearest_where(
+        &self,
+        x: f64,
+        y: f64,
+        radius_m: f64,
+        ok: impl Fn(Cell) -> bool,
+    ) -> Option<Cell> {
         let s = self.columns.cell_m;
         let ci = (x / s).floor() - f64::from(self.columns.ix0);
         let cj = (y / s).floor() - f64::from(self.columns.iy0);
@@ -183,7 +315,7 @@ impl NavGrid {
         for j in (cj - r).max(0)..=(cj + r).min(self.columns.ny as i64 - 1) {
             for i in (ci - r).max(0)..=(ci + r).min(self.columns.nx as i64 - 1) {
                 let c = (i as usize, j as usize);
-                if !self.traversable(c) {
+                if !ok(c) {
                     continue;
                 }
                 let [px, py] = self.columns.center(c.0, c.1);
@@ -201,8 +333,47 @@ impl NavGrid {
         if !(self.traversable(start) && self.traversable(goal)) {
             return None;
         }
+        self.search(start, goal, None)
+    }
+
+    /// The robot's own search, as its `GoTo` validation runs it: from the cell of world
+    /// `robot_xy`, which counts as passable whatever it holds (the robot is there, possibly
+    /// inside the clearance band), to `goal`, over the cells of the box around both grown by
+    /// `margin_m` on every side (the robot's `d_max`, at least 1 m). `None` when the robot is
+    /// off the grid, `goal` is not traversable or no path exists.
+    pub fn astar_from_robot(
+        &self,
+        robot_xy: [f64; 2],
+        goal: Cell,
+        margin_m: f64,
+    ) -> Option<Vec<Cell>> {
+        let start = self.columns.cell_of(robot_xy[0], robot_xy[1])?;
+        if !self.traversable(goal) {
+            return None;
+        }
+        // The robot's box, in global voxel columns, as cells of this grid.
+        let s = self.columns.cell_m;
+        let margin = margin_m.max(1.0);
+        let [gx, gy] = self.columns.center(goal.0, goal.1);
+        let lo = |a: f64, b: f64| ((a.min(b) - margin) / s).floor();
+        let (x0, y0) = (lo(robot_xy[0], gx), lo(robot_xy[1], gy));
+        let n = |a: f64, b: f64, o: f64| (((a.max(b) + margin) - o * s) / s).ceil() + 1.0;
+        let (nx, ny) = (n(robot_xy[0], gx, x0), n(robot_xy[1], gy, y0));
+        let i0 = x0 - f64::from(self.columns.ix0);
+        let j0 = y0 - f64::from(self.columns.iy0);
+        let bounds = [i0, j0, i0 + nx - 1.0, j0 + ny - 1.0].map(|v| v as i64);
+        self.search(start, goal, Some(bounds))
+    }
+
+    /// A* from `start` (passable by definition) to `goal` over traversable cells, inside
+    /// `bounds` (`[i_min, j_min, i_max, j_max]`, inclusive) when given.
+    fn search(&self, start: Cell, goal: Cell, bounds: Option<[i64; 4]>) -> Option<Vec<Cell>> {
         let nx = self.columns.nx;
         let idx = |c: Cell| c.1 * nx + c.0;
+        let inside = |a: i64, b: i64| {
+            bounds.is_none_or(|[i0, j0, i1, j1]| (i0..=i1).contains(&a) && (j0..=j1).contains(&b))
+        };
+        let passable = |c: Cell| c == start || self.traversable(c);
         let h = |c: Cell| -> u32 {
             let dx = c.0.abs_diff(goal.0) as u32;
             let dy = c.1.abs_diff(goal.1) as u32;
@@ -242,17 +413,15 @@ impl NavGrid {
                 (-1, -1),
             ] {
                 let (a, b) = (c.0 as i64 + di, c.1 as i64 + dj);
-                if a < 0 || b < 0 {
+                if a < 0 || b < 0 || !inside(a, b) {
                     continue;
                 }
                 let nb = (a as usize, b as usize);
-                if !self.traversable(nb) {
+                if !passable(nb) {
                     continue;
                 }
                 let diagonal = di != 0 && dj != 0;
-                if diagonal
-                    && !(self.traversable((a as usize, c.1)) && self.traversable((c.0, b as usize)))
-                {
+                if diagonal && !(passable((a as usize, c.1)) && passable((c.0, b as usize))) {
                     continue;
                 }
                 let ng = gc + if diagonal { 14 } else { 10 };

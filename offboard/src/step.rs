@@ -5,6 +5,7 @@
 //! this, the bench times it.
 
 use gta_proto::map::VoxelMap;
+use gta_proto::map::traverse::FlightBand;
 use gta_proto::wire;
 use nalgebra::{Point3, Vector3};
 
@@ -204,15 +205,27 @@ pub fn prepare_cached(
             camera: k.info.camera,
         });
     }
-    // Where the robot is and has been is free, seen or not.
+    // Where the robot is and has been is free, seen or not (a ground robot's floor grid).
     let mut occupied: Vec<[f64; 2]> = world.trajectory.to_vec();
     occupied.push([world.position.x, world.position.y]);
-    let grid = NavGrid::from_columns_occupied(
-        columns,
-        config.nav.robot_radius_m,
-        &occupied,
-        config.nav.occupied_radius_m,
-    );
+    let grid = match config.decode.flight_height_m {
+        // A drone: the robot's own flight-band rule, with its clearance.
+        Some(h) => NavGrid::from_flight(
+            columns,
+            world.map,
+            FlightBand {
+                flight_height_m: h,
+                clearance_m: config.nav.robot_radius_m,
+            },
+            [world.position.x, world.position.y],
+        ),
+        None => NavGrid::from_columns_occupied(
+            columns,
+            config.nav.robot_radius_m,
+            &occupied,
+            config.nav.occupied_radius_m,
+        ),
+    };
     let empty = wire::TopoGraph::default();
     let topo = TopoState::from_graph(world.graph.unwrap_or(&empty), world.height_change_m);
     let alerts = Alerts::collect(&topo, config.tau_loop, world.alerts);
