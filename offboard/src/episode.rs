@@ -45,6 +45,7 @@ use crate::decode::{DecodeConfig, Waypoint};
 use crate::link::{Event, Hub, Mirror};
 use crate::prompt::{self, HistoryEntry};
 use crate::render::{ImaginedConfig, PinholeCamera};
+use crate::sim_pause::{Paused, SimPause};
 use crate::step::{self, PreparedStep, StepConfig, World};
 use crate::views::KeyframeInfo;
 
@@ -57,6 +58,12 @@ pub struct EpisodeSpec {
     /// For the oracle brain only (simulation): the reference path and goal, world metres.
     #[serde(default)]
     pub oracle: Option<OracleSpec>,
+    /// Evaluation only: the simulator's control port (`gta-sim serve --control`, loopback
+    /// only). The world is paused while the brain thinks (from the step's mirror copy to its
+    /// decision, and for the checklist call) and resumed for the robot to act; without it the
+    /// robot holds in real time while the brain thinks, as on hardware ([`crate::sim_pause`]).
+    #[serde(default)]
+    pub sim_control: Option<std::net::SocketAddr>,
 }
 
 /// The privileged part of a simulated episode, read by the oracle brain only.
@@ -404,6 +411,12 @@ impl EpisodeManager {
                 ))
             }
         };
+        let sim_pause = match spec.sim_control {
+            None => None,
+            Some(addr) => Some(Arc::new(
+                SimPause::connect(addr).map_err(|e| EpisodeError::BadRequest(e.to_string()))?,
+            )),
+        };
         let mut episodes = lock(&self.inner.episodes);
         if let Some(h) = episodes.get(robot_id)
             && !lock(&h.shared).report.status.is_finished()
@@ -451,6 +464,7 @@ impl EpisodeManager {
             start_z: None,
             cache: None,
             unusable_streak: 0,
+            sim_pause,
         };
         tokio::spawn(runner.run());
         episodes.insert(
@@ -502,6 +516,79 @@ impl EpisodeManager {
         let episodes = lock(&self.inner.episodes);
         let h = episodes.get(robot_id)?;
         lock(&h.shared).bev_png.clone()
+    }
+
+    /// The trajectory picture of `robot_id`'s latest episode (PNG,
+    /// [`crate::render::trajectory`]): the whole mirrored map, the path the episode recorded,
+    /// its waypoints and where the robot is now, with an evaluation's `reference` path and
+    /// `goal` (robot frame, metres; success ring of `success_radius_m`). For people only.
+    pub fn trajectory_png(
+        &self,
+        robot_id: &str,
+        reference: &[[f64; 3]],
+        goal: Option<[f64; 3]>,
+        success_radius_m: f64,
+    ) -> Result<Vec<u8>, EpisodeError> {
+        let finite = |p: &[f64; 3]| p.iter().all(|v| v.is_finite());
+        let valid = reference.iter().all(finite)
+            && goal.as_ref().is_none_or(finite)
+            && success_radius_m.is_finite()
+            && success_radius_m >= 0.0;
+        if !valid {
+            return Err(EpisodeError::BadRequest(
+                "reference_path, goal and success_radius_m must be finite (the radius ≥ 0)".into(),
+            ));
+        }
+        let report = self
+            .report(robot_id)
+            .ok_or_else(|| EpisodeError::NoEpisode(robot_id.to_owned()))?;
+        let mirror = self
+            .inner
+            .hub
+            .mirror_snapshot(robot_id)
+            .ok_or_else(|| EpisodeError::NotConnected(robot_id.to_owned()))?;
+        let vehicle = mirror.hello().vehicle_kind();
+        let config = step_config(vehicle, &self.inner.settings.step);
+        let (position, yaw) = mirror
+            .state()
+            .and_then(pose_of)
+            .or_else(|| report.trajectory_m.last().map(|p| (*p, 0.0)))
+            .ok_or_else(|| {
+                EpisodeError::BadRequest(format!("robot {robot_id:?} has reported no pose"))
+            })?;
+        let floor_z_m = mirror
+            .map()
+            .top_surface_height(position[0], position[1], position[2] + 0.2)
+            .unwrap_or(position[2] - config.decode.target_height_m);
+        let params = crate::columns::ColumnParams {
+            step_m: config.nav.step_m,
+            ..crate::columns::ColumnParams::for_robot(floor_z_m, config.nav.robot_height_m)
+        };
+        let columns = ColumnGrid::from_map(mirror.map(), params);
+        let xy = |p: &[f64; 3]| [p[0], p[1]];
+        let path: Vec<[f64; 2]> = report.trajectory_m.iter().map(xy).collect();
+        let waypoints: Vec<[f64; 2]> = report
+            .steps
+            .iter()
+            .filter_map(|s| s.waypoint_m.as_ref().map(xy))
+            .collect();
+        let reference: Vec<[f64; 2]> = reference.iter().map(xy).collect();
+        let pic = crate::render::trajectory::TrajectoryPicture {
+            agent: crate::render::Pose2 {
+                x_m: position[0],
+                y_m: position[1],
+                yaw_rad: yaw,
+            },
+            path: &path,
+            waypoints: &waypoints,
+            reference: &reference,
+            goal: goal.as_ref().map(xy),
+            success_radius_m,
+        };
+        let bev = crate::render::trajectory::render_trajectory(&columns, &pic, &config.bev);
+        bev.image
+            .to_png()
+            .map_err(|e| EpisodeError::BadRequest(format!("encoding the picture: {e}")))
     }
 
     /// Waits until `robot_id`'s episode has ended (or `timeout` passed); its report.
@@ -575,6 +662,8 @@ struct Runner {
     cache: Option<ColumnGrid>,
     /// Steps in a row that ended with no usable answer.
     unusable_streak: u32,
+    /// Evaluation: the simulator to hold still while thinking.
+    sim_pause: Option<Arc<SimPause>>,
 }
 
 /// Steps in a row with no usable answer after which the episode fails; before that the robot
@@ -1025,7 +1114,36 @@ impl Runner {
         }
     }
 
+    /// Evaluation: stops the simulated world until the guard is dropped or resumed.
+    fn hold_world(&self) -> Result<Option<Paused>, (EpisodeStatus, String)> {
+        self.sim_pause
+            .as_ref()
+            .map(SimPause::hold)
+            .transpose()
+            .map_err(|e| (EpisodeStatus::Failed, format!("pausing the simulator: {e}")))
+    }
+
+    /// Lets the world go on after [`Self::hold_world`].
+    fn release_world(held: Option<Paused>) -> Result<(), (EpisodeStatus, String)> {
+        match held {
+            Some(p) => p.resume().map(drop).map_err(|e| {
+                (
+                    EpisodeStatus::Failed,
+                    format!("resuming the simulator: {e}"),
+                )
+            }),
+            None => Ok(()),
+        }
+    }
+
     async fn checklist(&mut self) -> Result<(), (EpisodeStatus, String)> {
+        let held = self.hold_world()?;
+        let r = self.checklist_inner().await;
+        Self::release_world(held)?;
+        r
+    }
+
+    async fn checklist_inner(&mut self) -> Result<(), (EpisodeStatus, String)> {
         self.update(|sh| sh.report.reason = Some("decomposing the instruction".into()));
         let text = prompt::checklist_prompt(&self.instruction)
             .map_err(|e| (EpisodeStatus::Failed, format!("checklist prompt: {e}")))?;
@@ -1148,6 +1266,9 @@ impl Runner {
         let waypoints = self.waypoints.clone();
         let config = self.config.clone();
         let cache = self.cache.take();
+        // From the mirror copy to the decision the world stands still in an evaluation (the
+        // guard resumes it on every early return).
+        let held = self.hold_world()?;
         let step_start = self.clock().now();
         let joined = tokio::task::spawn_blocking(move || {
             let mut cache = cache;
@@ -1226,6 +1347,7 @@ impl Runner {
         let decided = self
             .decide(&prepared, &mirror, robot, context, bev_png, &mut record)
             .await;
+        Self::release_world(held)?;
         let total_ms = duration_between(step_start, self.clock().now()).as_secs_f64() * 1e3;
         record.brain_ms = record.exchanges.iter().map(|x| x.latency_ms).sum();
         record.overhead_ms = (total_ms - record.brain_ms).max(0.0);

@@ -9,6 +9,7 @@
 //! - [`episode`]: the episode loop per robot (checklist, steps, retries, `GoTo`/`Hold`).
 //! - [`operator`]: the token-protected operator HTTP API on 127.0.0.1.
 //! - [`config`]: the server's TOML configuration and credentials folder.
+//! - [`sim_pause`]: holding a simulated world still while the brain thinks (evaluation).
 //!
 //! The reasoning interface, as a library:
 //! - [`brain`]: the chat-completion interface every model (and the oracle, and replay) answers
@@ -39,6 +40,7 @@ pub mod operator;
 pub mod prompt;
 pub mod raster;
 pub mod render;
+pub mod sim_pause;
 pub mod step;
 pub mod synth;
 pub mod views;

@@ -9,11 +9,12 @@
 //! |---|---|
 //! | `GET /api/robots` | `{"robots": [{"robot_id", "vehicle_kind", "connected", "map_version", "hash_matches", "uplink_bytes", "episode_status"}]}` |
 //! | `GET /api/robots/{id}/state` | the live state, below |
-//! | `POST /api/robots/{id}/episode` | body `{"instruction": "...", "oracle": {"reference_path": [[x,y,z], ...], "goal": [x,y,z]}}` (`oracle` only for the oracle brain, simulation); `200` the new episode (as `GET .../episode`), `400` bad body or missing oracle block, `409` not connected or already running |
+//! | `POST /api/robots/{id}/episode` | body `{"instruction": "...", "oracle": {"reference_path": [[x,y,z], ...], "goal": [x,y,z]}, "sim_control": "127.0.0.1:PORT"}` (`oracle` only for the oracle brain, simulation; `sim_control`: evaluation only, the simulator paused while the brain thinks, loopback only, `400` when it does not answer); `200` the new episode (as `GET .../episode`), `400` bad body or missing oracle block, `409` not connected or already running |
 //! | `POST /api/robots/{id}/episode/pause`, `/resume`, `/stop` | `200` the episode; `404` none; `409` it has ended |
 //! | `POST /api/robots/{id}/hold`, `/land`, `/estop` | sent as downlink commands: `200 {"command_id", "ack": {"accepted", "reason", "reason_text"}}`, `504 {"error", "command_id"}` when no `CommandAck` came in time, `409` not connected. `hold` also pauses the episode, `land` and `estop` stop it |
 //! | `GET /api/robots/{id}/episode` | the episode: `{"episode_id", "robot_id", "instruction", "brain", "status", "reason", "step", "checklist", "checklist_exchanges", "steps": [{"step", "position_m", "yaw_rad", "exchanges": [{"purpose", "prompt", "images", "reply", "model", "latency_ms", "error"}], "thought", "checklist", "action", "view", "waypoint_m", "command_id", "outcome", "brain_ms", "overhead_ms"}], "trajectory_m": [[x,y,z]...], "usage": {"prompt_tokens", "completion_tokens"}, "started_ns", "ended_ns"}`; `status` is `starting`, `running`, `paused`, `stopped` (the brain said stop), `failed`, `aborted` or `limit_reached` |
 //! | `GET /api/robots/{id}/bev.png` | the last BEV the model saw (`image/png`) |
+//! | `POST /api/robots/{id}/episode/trajectory.png` | the episode's trajectory picture for people (`image/png`): the whole map, the path travelled, waypoints, the robot; body `{"reference_path": [[x,y,z], ...], "goal": [x,y,z], "success_radius_m": 3.0}` (each optional; robot frame) adds an evaluation's reference and goal; `404` no episode, `400` bad body |
 //! | `GET /api/robots/{id}/episode/steps/{n}/{image}.png` | an image step `n` showed the model, by its label with `_` for spaces (the `images` of its exchanges): `bev`, `view_0`..`view_3`, `imagined_1`..; all steps' images are kept up to 256 MiB per episode, the oldest dropped first (then 404) |
 //!
 //! The live state:
@@ -132,6 +133,10 @@ pub fn router(manager: EpisodeManager, token: &str, ack_timeout: Duration) -> Ro
         )
         .route("/api/robots/{id}/episode/{control}", post(control_episode))
         .route("/api/robots/{id}/bev.png", get(bev_png))
+        .route(
+            "/api/robots/{id}/episode/trajectory.png",
+            post(trajectory_png),
+        )
         .route(
             "/api/robots/{id}/episode/steps/{step}/{image}",
             get(step_image),
@@ -409,6 +414,55 @@ async fn bev_png(
         )
     })?;
     Ok(([(header::CONTENT_TYPE, "image/png")], png.to_vec()).into_response())
+}
+
+/// The body of `POST .../episode/trajectory.png`.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrajectoryRequest {
+    #[serde(default)]
+    reference_path: Vec<[f64; 3]>,
+    #[serde(default)]
+    goal: Option<[f64; 3]>,
+    #[serde(default = "default_success_radius")]
+    success_radius_m: f64,
+}
+
+fn default_success_radius() -> f64 {
+    3.0
+}
+
+async fn trajectory_png(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path(id): Path<String>,
+    body: Bytes,
+) -> Result<Response, ApiError> {
+    known(&state, &id)?;
+    let req: TrajectoryRequest = if body.iter().all(u8::is_ascii_whitespace) {
+        TrajectoryRequest {
+            reference_path: Vec::new(),
+            goal: None,
+            success_radius_m: default_success_radius(),
+        }
+    } else {
+        serde_json::from_slice(&body).map_err(|e| {
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                format!(
+                    "the body is not {{\"reference_path\"?, \"goal\"?, \"success_radius_m\"?}}: {e}"
+                ),
+            )
+        })?
+    };
+    let manager = state.manager.clone();
+    let png = tokio::task::spawn_blocking(move || {
+        manager.trajectory_png(&id, &req.reference_path, req.goal, req.success_radius_m)
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+    .map_err(|e| episode_error(&e))?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png).into_response())
 }
 
 async fn step_image(

@@ -64,6 +64,7 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
             reference_path: vec![[1.0, 1.0, 0.0], [3.0, 1.0, 0.0], [3.0, 3.2, 0.0], goal],
             goal,
         }),
+        sim_control: None,
     };
     manager.start("r1", &spec).expect("started");
     // A second start while it runs is refused.
@@ -191,6 +192,7 @@ async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held(
             &EpisodeSpec {
                 instruction: "Go into the closet.".into(),
                 oracle: None,
+                sim_control: None,
             },
         )
         .expect("started");
@@ -265,6 +267,7 @@ fn oracle_spec(goal: [f64; 3]) -> EpisodeSpec {
             reference_path: vec![[1.0, 1.0, 0.0], [3.0, 1.0, 0.0], [3.0, 3.2, 0.0], goal],
             goal,
         }),
+        sim_control: None,
     }
 }
 
@@ -505,6 +508,7 @@ async fn two_robots_run_their_own_episodes_at_once() {
                         reference_path: vec![*start, goal],
                         goal,
                     }),
+                    sim_control: None,
                 },
             )
             .expect("started");
@@ -544,4 +548,118 @@ async fn two_robots_run_their_own_episodes_at_once() {
     s.link.shutdown().await.expect("shutdown");
     let _ = tokio::time::timeout(Duration::from_secs(5), r1).await;
     let _ = tokio::time::timeout(Duration::from_secs(5), r2).await;
+}
+
+/// A simulator's control port stand-in on 127.0.0.1 speaking `gta_sim::control`'s line
+/// protocol: it logs each request and whether the world is paused.
+fn control_port() -> (std::net::SocketAddr, Arc<Mutex<Vec<String>>>) {
+    use std::io::{BufRead as _, BufReader, Write as _};
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let addr = l.local_addr().expect("addr");
+    let log = Arc::new(Mutex::new(Vec::new()));
+    let log2 = log.clone();
+    std::thread::spawn(move || {
+        let mut paused = false;
+        for s in l.incoming() {
+            let Ok(s) = s else { return };
+            let mut r = BufReader::new(s.try_clone().expect("clone"));
+            let mut w = s;
+            let mut line = String::new();
+            while r.read_line(&mut line).unwrap_or(0) > 0 {
+                let req = line.trim().to_owned();
+                line.clear();
+                match req.as_str() {
+                    "pause" => paused = true,
+                    "resume" => paused = false,
+                    _ => {}
+                }
+                log2.lock().expect("log").push(req);
+                let _ = writeln!(w, "{{\"ok\":true,\"sim_time_s\":2.0,\"paused\":{paused}}}");
+            }
+        }
+    });
+    (addr, log)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_evaluation_episode_holds_the_simulator_still_while_the_brain_thinks() {
+    let s = server().await;
+    let map = Room::with_table().build(default_params()).expect("room");
+    let log = Arc::new(Mutex::new(Log::default()));
+    let robot = tokio::spawn(robot_stand_in(
+        s.link.addr,
+        s.creds.cert_pem.clone(),
+        hello("r1", &s.token),
+        map,
+        [1.0, 1.0, 0.0],
+        log.clone(),
+    ));
+    let hub = s.link.hub.clone();
+    wait_connected(&hub).await;
+    let manager = EpisodeManager::new(
+        hub.clone(),
+        Arc::new(SystemClock::new()),
+        settings(2),
+        BrainSource::Oracle(OracleSection::default()),
+    );
+    // A control port that is not there: the start is refused, naming it.
+    let gone = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+        l.local_addr().expect("addr")
+    };
+    let mut spec = oracle_spec([4.8, 3.2, 0.0]);
+    spec.sim_control = Some(gone);
+    let e = manager.start("r1", &spec).expect_err("no simulator there");
+    assert!(e.to_string().contains(&gone.to_string()), "{e}");
+    // A simulator that answers: paused for the checklist call and for each step's thinking,
+    // resumed for the robot to act, and left running at the end.
+    let (addr, control) = control_port();
+    spec.sim_control = Some(addr);
+    manager.start("r1", &spec).expect("started");
+    let report = manager
+        .wait_finished("r1", Duration::from_mins(1))
+        .await
+        .expect("the episode ends");
+    assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
+    let lines = control.lock().expect("log").clone();
+    assert_eq!(
+        lines.first().map(String::as_str),
+        Some("status"),
+        "{lines:?}"
+    );
+    let thinking: Vec<&[String]> = lines[1..].chunks(2).collect();
+    assert_eq!(
+        thinking.len(),
+        1 + report.steps.len(),
+        "checklist + one pause per step: {lines:?}"
+    );
+    assert!(
+        thinking.iter().all(|c| c == &["pause", "resume"]),
+        "{lines:?}"
+    );
+    // The trajectory picture with the reference and the goal.
+    let goal = [4.8, 3.2, 0.0];
+    let png = manager
+        .trajectory_png(
+            "r1",
+            &[[1.0, 1.0, 0.0], [3.0, 1.0, 0.0], goal],
+            Some(goal),
+            3.0,
+        )
+        .expect("picture");
+    let img = gta_offboard::raster::Image::from_png(&png).expect("png");
+    let green = img
+        .data()
+        .chunks(3)
+        .filter(|p| *p == gta_offboard::render::trajectory::GOAL)
+        .count();
+    assert!(green > 50, "{green} reference/goal pixels");
+    assert!(
+        manager
+            .trajectory_png("r1", &[[f64::NAN, 0.0, 0.0]], None, 3.0)
+            .is_err()
+    );
+    assert!(manager.trajectory_png("nobody", &[], None, 3.0).is_err());
+    s.link.shutdown().await.expect("shutdown");
+    let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
 }

@@ -181,7 +181,18 @@ fn scale(a: [u8; 3], f: f64) -> [u8; 3] {
 
 /// Renders the BEV of `columns` around the explored area and the agent.
 pub fn render_bev(columns: &ColumnGrid, overlay: &BevOverlay<'_>, config: &BevConfig) -> BevRender {
-    let transform = layout(columns, overlay, config);
+    render_bev_including(columns, overlay, &[], config)
+}
+
+/// [`render_bev`] with the frame grown to show the world points `include` as well (the
+/// trajectory picture's reference path and goal, which the map may not reach).
+pub fn render_bev_including(
+    columns: &ColumnGrid,
+    overlay: &BevOverlay<'_>,
+    include: &[[f64; 2]],
+    config: &BevConfig,
+) -> BevRender {
+    let transform = layout(columns, overlay, include, config);
     let (lw, lh) = text_size("1000", config.label_scale);
     let width = transform.left_px + transform.side_px + (lw / 2 + 6) as u32;
     let height = transform.top_px + transform.side_px + (lh / 2 + 6) as u32;
@@ -292,17 +303,26 @@ pub fn render_bev(columns: &ColumnGrid, overlay: &BevOverlay<'_>, config: &BevCo
 }
 
 /// The square map area: the known columns and the agent, plus the margin.
-fn layout(columns: &ColumnGrid, overlay: &BevOverlay<'_>, config: &BevConfig) -> BevTransform {
+fn layout(
+    columns: &ColumnGrid,
+    overlay: &BevOverlay<'_>,
+    include: &[[f64; 2]],
+    config: &BevConfig,
+) -> BevTransform {
     let a = overlay.agent;
     let mut b = columns
         .known_bounds()
         .unwrap_or([a.x_m, a.y_m, a.x_m, a.y_m]);
-    b = [
-        b[0].min(a.x_m),
-        b[1].min(a.y_m),
-        b[2].max(a.x_m),
-        b[3].max(a.y_m),
-    ];
+    for p in std::iter::once([a.x_m, a.y_m]).chain(include.iter().copied()) {
+        if p[0].is_finite() && p[1].is_finite() {
+            b = [
+                b[0].min(p[0]),
+                b[1].min(p[1]),
+                b[2].max(p[0]),
+                b[3].max(p[1]),
+            ];
+        }
+    }
     let side_m = ((b[2] - b[0]).max(b[3] - b[1]) + 2.0 * config.margin_m).max(1.0);
     let cx = f64::midpoint(b[0], b[2]);
     let cy = f64::midpoint(b[1], b[3]);
