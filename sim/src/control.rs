@@ -8,8 +8,9 @@
 //!
 //! Requests:
 //! - `pause`: stop advancing. While paused nothing the simulator emits advances: no physics
-//!   step, no `/clock`, no telemetry, no camera frame; the `MAVLink` link still answers commands
-//!   (stamped with the frozen time).
+//!   step, no telemetry, no camera frame; the `MAVLink` link still answers commands (stamped
+//!   with the frozen time), and `/clock` is republished at the frozen time every [`KEEPALIVE`]
+//!   so that a follower of the simulation clock can tell a paused simulator from a gone one.
 //! - `resume`: advance again at the set speed (the wall-clock pacing re-anchors, so there is no
 //!   burst to catch up the paused time).
 //! - `step N`: while paused, run exactly N physics steps back to back (with everything due at
@@ -234,6 +235,12 @@ pub trait Steppable {
     fn step(&mut self) -> Result<(), Self::Error>;
     /// While paused: answer the links without advancing time.
     fn idle(&mut self) -> Result<(), Self::Error>;
+    /// While paused, every [`KEEPALIVE`] of wall time: tell followers of the simulation clock
+    /// that the simulator is alive (republish `/clock` at the frozen time), so that a robot
+    /// runtime on simulation time can tell "paused" from "gone".
+    fn keepalive(&mut self) -> Result<(), Self::Error> {
+        Ok(())
+    }
     /// The simulation time (ns).
     fn now_ns(&self) -> i64;
     /// Physics steps taken.
@@ -349,6 +356,7 @@ pub fn run<S: Steppable>(
     stop: &AtomicBool,
     until_ns: Option<i64>,
 ) -> Result<(), S::Error> {
+    let mut last_keepalive = std::time::Instant::now();
     while !stop.load(Ordering::Relaxed) {
         controller.poll(sim);
         if until_ns.is_some_and(|u| sim.now_ns() >= u) {
@@ -365,6 +373,10 @@ pub fn run<S: Steppable>(
         }
         if controller.paused {
             sim.idle()?;
+            if last_keepalive.elapsed() >= KEEPALIVE {
+                sim.keepalive()?;
+                last_keepalive = std::time::Instant::now();
+            }
             std::thread::sleep(Duration::from_millis(1));
             continue;
         }
@@ -373,6 +385,9 @@ pub fn run<S: Steppable>(
     }
     Ok(())
 }
+
+/// How often a paused simulator republishes its frozen clock ([`Steppable::keepalive`]).
+pub const KEEPALIVE: Duration = Duration::from_millis(500);
 
 /// How often the TCP threads look at their stop flag.
 const POLL: Duration = Duration::from_millis(50);

@@ -634,6 +634,13 @@ impl Steppable for Server {
         self.link.poll(&mut self.sim)
     }
 
+    fn keepalive(&mut self) -> io::Result<()> {
+        if let Some(ros) = self.ros.as_ref() {
+            ros.publish_clock(self.sim.clock().now_ns());
+        }
+        Ok(())
+    }
+
     fn now_ns(&self) -> i64 {
         self.sim.clock().now_ns()
     }

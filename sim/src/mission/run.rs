@@ -517,6 +517,18 @@ pub fn run(
     if config.brain == Brain::Oracle {
         body["oracle"] = json!({ "reference_path": reference_robot, "goal": goal_robot });
     }
+    if config.realtime_reasoning {
+        progress(Progress::Note(
+            "time: the world runs on while the brain thinks (--realtime-reasoning)".into(),
+        ));
+    } else {
+        // the server holds the world still while the brain thinks
+        body["sim_control"] = json!(control_addr);
+        progress(Progress::Note(
+            "time: the world is paused while the brain thinks (--realtime-reasoning: it runs on)"
+                .into(),
+        ));
+    }
     if config.operator_only {
         let path = out.join("oracle.json");
         write(&path, &body["oracle"].to_string())?;
@@ -635,6 +647,30 @@ pub fn run(
             }
         }
     }
+    // The trajectory picture: the server's final map with the path, the reference and the goal
+    // (robot frame, as the server sees the world).
+    let picture = out.join("trajectory.png");
+    let has_picture = match api.post(
+        &format!("/api/robots/{robot}/episode/trajectory.png"),
+        &json!({ "reference_path": reference_robot, "goal": goal_robot, "success_radius_m": crate::metrics::SUCCESS_DISTANCE_M }),
+    ) {
+        Ok(r) if r.status == 200 => {
+            write_bytes(&picture, &r.body)?;
+            true
+        }
+        Ok(r) => {
+            progress(Progress::Note(format!(
+                "no trajectory picture: the server answered {}: {}",
+                r.status,
+                r.text()
+            )));
+            false
+        }
+        Err(e) => {
+            progress(Progress::Note(format!("no trajectory picture: {e}")));
+            false
+        }
+    };
     let ep_path = out.join("episode.json");
     write(
         &ep_path,
@@ -665,7 +701,7 @@ pub fn run(
     )?;
     write(
         &out.join("transcript.html"),
-        &transcript(&episode_json, &instruction),
+        &transcript(&episode_json, &instruction, has_picture),
     )?;
     Ok(MissionResult {
         status,
@@ -838,7 +874,7 @@ fn escape(s: &str) -> String {
 }
 
 /// A readable page of every prompt and answer of the episode.
-fn transcript(ep: &Value, instruction: &str) -> String {
+fn transcript(ep: &Value, instruction: &str, has_picture: bool) -> String {
     let mut h = String::from(
         "<!doctype html><meta charset=utf-8><title>gta episode transcript</title>\
          <style>body{font:14px sans-serif;max-width:60em;margin:2em auto}\
@@ -853,6 +889,12 @@ fn transcript(ep: &Value, instruction: &str) -> String {
         escape(ep["status"].as_str().unwrap_or("?")),
         ep["steps"].as_array().map_or(0, Vec::len)
     );
+    if has_picture {
+        h.push_str(
+            "<p><img src=\"trajectory.png\" alt=\"trajectory: travelled (yellow), reference \
+             (green), goal with its success radius\" style=\"max-width:100%\"></p>",
+        );
+    }
     let exchanges = |h: &mut String, xs: &Value| {
         for x in xs.as_array().into_iter().flatten() {
             let _ = write!(

@@ -119,6 +119,11 @@ impl DroneRos {
         Ok(())
     }
 
+    /// Publishes `/clock` at `now_ns` (while paused: the frozen time, to say it is alive).
+    pub fn publish_clock(&self, now_ns: i64) {
+        self.node.publish_clock(now_ns);
+    }
+
     /// After a physics step: `/clock` and `/tf` when due at the new time.
     pub fn after_step(&mut self, sim: &DroneSim) {
         let now_ns = sim.clock().now_ns();

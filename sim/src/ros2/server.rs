@@ -517,6 +517,11 @@ impl Steppable for RoverServer {
         Ok(())
     }
 
+    fn keepalive(&mut self) -> Result<(), Error> {
+        self.node.publish_clock(self.sim.clock().now_ns());
+        Ok(())
+    }
+
     fn now_ns(&self) -> i64 {
         self.sim.clock().now_ns()
     }
