@@ -184,7 +184,6 @@ mod tests {
                 }
             }
         }
-        drop(edit);
         map
     }
 
