@@ -17,6 +17,7 @@
     reason = "test helpers: a failure there is the test failing"
 )]
 
+use std::fmt::Write as _;
 use std::io::{BufRead as _, BufReader, Write as _};
 use std::net::{SocketAddr, TcpStream, UdpSocket};
 use std::path::{Path, PathBuf};
@@ -28,12 +29,12 @@ use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage, MavResult
 
 /// An axis-aligned box as OBJ text: 8 vertices after `base` earlier ones, 6 outward faces.
 fn obj_box(out: &mut String, name: &str, lo: [f64; 3], hi: [f64; 3], base: usize) -> usize {
-    out.push_str(&format!("o {name}\n"));
+    let _ = writeln!(out, "o {name}");
     for k in 0..8 {
         let x = if k & 1 == 0 { lo[0] } else { hi[0] };
         let y = if k & 2 == 0 { lo[1] } else { hi[1] };
         let z = if k & 4 == 0 { lo[2] } else { hi[2] };
-        out.push_str(&format!("v {x} {y} {z}\n"));
+        let _ = writeln!(out, "v {x} {y} {z}");
     }
     // Counter-clockwise seen from outside.
     for f in [
@@ -45,7 +46,7 @@ fn obj_box(out: &mut String, name: &str, lo: [f64; 3], hi: [f64; 3], base: usize
         [1, 3, 7, 5],
     ] {
         let idx: Vec<String> = f.iter().map(|i| (base + i + 1).to_string()).collect();
-        out.push_str(&format!("f {}\n", idx.join(" ")));
+        let _ = writeln!(out, "f {}", idx.join(" "));
     }
     base + 8
 }
@@ -360,7 +361,7 @@ fn the_rover_is_served_in_a_mesh_scene_over_the_control_port() {
         "--vehicle",
         "rover",
         "--start",
-        "1.5,1,1.5708",
+        "1.5,1,1.5",
         "--ros-domain",
         "228",
         "--camera",
@@ -378,10 +379,7 @@ fn the_rover_is_served_in_a_mesh_scene_over_the_control_port() {
         "{s}"
     );
     assert!(p[2].abs() < 0.2, "{s}");
-    assert!(
-        (s["yaw_rad"].as_f64().unwrap() - 1.5708).abs() < 0.02,
-        "{s}"
-    );
+    assert!((s["yaw_rad"].as_f64().unwrap() - 1.5).abs() < 0.02, "{s}");
 }
 
 /// `gta-sim metrics` (the drone's grid) of each episode's reference path, stopped at its end.
