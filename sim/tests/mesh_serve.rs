@@ -64,12 +64,28 @@ fn room_obj() -> String {
     s
 }
 
-/// A fresh folder for one test.
-fn folder(name: &str) -> PathBuf {
+/// A fresh folder for one test, removed when dropped.
+struct Folder(PathBuf);
+
+impl std::ops::Deref for Folder {
+    type Target = Path;
+
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Folder {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn folder(name: &str) -> Folder {
     let dir = std::env::temp_dir().join(format!("gta-mesh-serve-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    dir
+    Folder(dir)
 }
 
 /// The room written to `dir/room.obj`, with a sidecar naming the box when `annotated`.

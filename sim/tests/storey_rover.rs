@@ -182,6 +182,7 @@ fn the_rover_is_served_on_the_ground_floor_of_a_two_storey_house() {
     let s = ask(&mut writer, &mut reader, "step 300");
     let _ = child.kill();
     let _ = child.wait();
+    let _ = std::fs::remove_dir_all(&dir);
     assert!(
         printed.contains(&format!("gta:seed:{seed}:2f")),
         "{printed}"
