@@ -914,8 +914,17 @@ fn scene_and_start(args: &ServeArgs) -> Result<(String, Option<Start>)> {
         if let Some(s) = &scene {
             let a: gta_sim::serve::SceneSpec = s.parse()?;
             let b: gta_sim::serve::SceneSpec = episode_scene.parse()?;
+            // Two spellings of one mesh file are the same scene.
+            let same_file = match (&a, &b) {
+                (gta_sim::serve::SceneSpec::Mesh(x), gta_sim::serve::SceneSpec::Mesh(y)) => {
+                    std::fs::canonicalize(x)
+                        .ok()
+                        .is_some_and(|x| std::fs::canonicalize(y).ok().is_some_and(|y| x == y))
+                }
+                _ => false,
+            };
             anyhow::ensure!(
-                a == b,
+                a == b || same_file,
                 "--scene {s} is not episode {id_text}'s scene {episode_scene}"
             );
         }

@@ -502,6 +502,9 @@ fn mesh_episodes_have_geodesic_references_that_score_and_serve() {
         &first.episode_id.to_string(),
         "--episodes",
         episodes.to_str().unwrap(),
+        // The episode's scene spelt another way is accepted.
+        "--scene",
+        dir.join(".").join("room.obj").to_str().unwrap(),
         "--vehicle",
         "drone",
         "--mavlink-listen",
