@@ -169,7 +169,7 @@ impl Pacer {
     clippy::disallowed_methods,
     reason = "pacing simulation time against real time is the OS-clock boundary"
 )]
-fn wall_now() -> Instant {
+pub(crate) fn wall_now() -> Instant {
     Instant::now()
 }
 

@@ -356,7 +356,7 @@ pub fn run<S: Steppable>(
     stop: &AtomicBool,
     until_ns: Option<i64>,
 ) -> Result<(), S::Error> {
-    let mut last_keepalive = std::time::Instant::now();
+    let mut last_keepalive = crate::clock::wall_now();
     while !stop.load(Ordering::Relaxed) {
         controller.poll(sim);
         if until_ns.is_some_and(|u| sim.now_ns() >= u) {
@@ -375,7 +375,7 @@ pub fn run<S: Steppable>(
             sim.idle()?;
             if last_keepalive.elapsed() >= KEEPALIVE {
                 sim.keepalive()?;
-                last_keepalive = std::time::Instant::now();
+                last_keepalive = crate::clock::wall_now();
             }
             std::thread::sleep(Duration::from_millis(1));
             continue;

@@ -262,7 +262,13 @@ fn a_spawned_simulator_with_ros_holds_its_clock_while_paused() {
     seen.clear();
     std::thread::sleep(Duration::from_millis(500));
     take(&mut seen);
-    assert!(seen.is_empty(), "/clock moved while paused: {seen:?}");
+    // Only the frozen time, republished so that followers know the simulator is alive.
+    assert!(
+        !seen.is_empty() && seen.iter().all(|&t| t == frozen.sim_time_ns),
+        "/clock moved (or fell silent) while paused: {seen:?} (frozen at {})",
+        frozen.sim_time_ns
+    );
+    seen.clear();
     assert_eq!(running.status().unwrap().sim_time_ns, frozen.sim_time_ns);
     // 100 steps (0.2 s): /clock's 100 Hz ticks over exactly that span.
     let stepped = running.step(100).unwrap();
@@ -270,10 +276,13 @@ fn a_spawned_simulator_with_ros_holds_its_clock_while_paused() {
     let first_tick = (frozen.sim_time_ns / 10_000_000 + 1) * 10_000_000;
     let last_tick = stepped.sim_time_ns / 10_000_000 * 10_000_000;
     let t1 = now();
-    while seen.last() != Some(&last_tick) && t1.elapsed() < Duration::from_secs(10) {
+    while !seen.contains(&last_tick) && t1.elapsed() < Duration::from_secs(10) {
         take(&mut seen);
         std::thread::sleep(Duration::from_millis(5));
     }
+    // the 100 Hz ticks of the stepped span (the keepalives repeat the paused times)
+    seen.retain(|&t| t > frozen.sim_time_ns && t % 10_000_000 == 0);
+    seen.dedup();
     assert_eq!(seen.first(), Some(&first_tick), "{frozen:?}");
     assert_eq!(seen.last(), Some(&last_tick), "{stepped:?}");
     assert_eq!(seen.len(), 20, "{seen:?}");
