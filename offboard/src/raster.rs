@@ -1,6 +1,6 @@
 //! A small RGB8 raster with the drawing the renders need (lines, dots, triangles, boxes, a
-//! built-in bitmap font for digits and a few capitals), PNG encode / decode and JPEG decode
-//! (keyframes).
+//! built-in 3×5 bitmap font: digits, capitals (lower case drawn as capitals) and `. / = - :`),
+//! PNG encode / decode and JPEG decode (keyframes).
 //!
 //! Everything is integer or plain `f64` arithmetic in a fixed order, so the same calls give
 //! the same bytes on every machine.
@@ -337,6 +337,29 @@ fn glyph(ch: char) -> [u8; 5] {
         'U' => [0b101, 0b101, 0b101, 0b101, 0b111],
         'I' => [0b111, 0b010, 0b010, 0b010, 0b111],
         'W' => [0b101, 0b101, 0b101, 0b111, 0b101],
+        'A' => [0b010, 0b101, 0b111, 0b101, 0b101],
+        'C' => [0b011, 0b100, 0b100, 0b100, 0b011],
+        'D' => [0b110, 0b101, 0b101, 0b101, 0b110],
+        'F' => [0b111, 0b100, 0b110, 0b100, 0b100],
+        'G' => [0b011, 0b100, 0b101, 0b101, 0b011],
+        'H' => [0b101, 0b101, 0b111, 0b101, 0b101],
+        'J' => [0b001, 0b001, 0b001, 0b101, 0b010],
+        'K' => [0b101, 0b101, 0b110, 0b101, 0b101],
+        'L' => [0b100, 0b100, 0b100, 0b100, 0b111],
+        'M' => [0b101, 0b111, 0b111, 0b101, 0b101],
+        'N' => [0b110, 0b101, 0b101, 0b101, 0b101],
+        'O' => [0b010, 0b101, 0b101, 0b101, 0b010],
+        'P' => [0b110, 0b101, 0b110, 0b100, 0b100],
+        'Q' => [0b010, 0b101, 0b101, 0b110, 0b011],
+        'R' => [0b110, 0b101, 0b110, 0b101, 0b101],
+        'S' => [0b011, 0b100, 0b010, 0b001, 0b110],
+        'T' => [0b111, 0b010, 0b010, 0b010, 0b010],
+        'X' => [0b101, 0b101, 0b010, 0b101, 0b101],
+        'Y' => [0b101, 0b101, 0b010, 0b010, 0b010],
+        'Z' => [0b111, 0b001, 0b010, 0b100, 0b111],
+        '.' => [0, 0, 0, 0, 0b010],
+        '/' => [0b001, 0b001, 0b010, 0b100, 0b100],
+        '=' => [0, 0b111, 0, 0b111, 0],
         ' ' => [0; 5],
         '-' => [0, 0, 0b111, 0, 0],
         ':' => [0, 0b010, 0, 0b010, 0],
@@ -360,6 +383,20 @@ mod tests {
         let back = Image::from_png(&a).unwrap();
         assert_eq!(back, img);
         assert_eq!(img.mean_abs_diff(&back), Some(0.0));
+    }
+
+    #[test]
+    fn letters_are_distinct_glyphs_and_lower_case_is_upper() {
+        let letters = "ABCDEFGHIJKLMNOPQRSTUVWXYZ";
+        let glyphs: Vec<_> = letters.chars().map(glyph).collect();
+        for i in 0..glyphs.len() {
+            for j in i + 1..glyphs.len() {
+                assert_ne!(glyphs[i], glyphs[j], "{i} and {j} look the same");
+            }
+            // none is the box drawn for a missing character ('0')
+            assert_ne!(glyphs[i], glyph('0'), "{} is missing", &letters[i..=i]);
+        }
+        assert_eq!(glyph('g'), glyph('G'));
     }
 
     #[test]
