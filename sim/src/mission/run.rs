@@ -577,7 +577,9 @@ pub fn run(
             .unwrap_or(Value::Null);
         while reported < steps.len() {
             let s = &steps[reported];
-            if s["outcome"].is_null() && !is_terminal(&ep["status"]) {
+            // a step is shown once its outcome is known (not while thinking or moving)
+            let pending = matches!(s["outcome"].as_str(), None | Some("thinking" | "running"));
+            if pending && !is_terminal(&ep["status"]) {
                 break;
             }
             let to_goal_m = state["pose"]["x_m"]
