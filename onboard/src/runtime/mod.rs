@@ -448,13 +448,8 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
 
     // The flight controller, or Nav2 and the odometry.
     let mut vehicle: Box<dyn Vehicle> = match config.robot.kind {
-        VehicleKind::Drone => Box::new(vehicle::Drone::start(config, clock.clone(), rec)?),
-        VehicleKind::Rover => Box::new(vehicle::Rover::start(
-            config,
-            &mut node,
-            clock.clone(),
-            rec,
-        )?),
+        VehicleKind::Drone => Box::new(vehicle::Drone::start(config, &clock, rec)?),
+        VehicleKind::Rover => Box::new(vehicle::Rover::start(config, &mut node, &clock, rec)?),
     };
 
     // The first frame gives the intrinsics for the Hello.

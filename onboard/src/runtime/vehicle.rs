@@ -68,7 +68,11 @@ impl std::fmt::Debug for Drone {
 
 impl Drone {
     /// Connects to the flight controller and waits for it.
-    pub fn start(config: &Config, clock: Arc<dyn Clock>, rec: &Recorder) -> Result<Self, RunError> {
+    pub fn start(
+        config: &Config,
+        clock: &Arc<dyn Clock>,
+        rec: &Recorder,
+    ) -> Result<Self, RunError> {
         let ap = Arc::new(
             MavlinkAutopilot::connect(&config.autopilot, clock.clone(), LinkParams::default())
                 .map_err(|e| start_err("the flight controller link")(e.to_string()))?,
@@ -223,7 +227,7 @@ impl Rover {
     pub fn start(
         config: &Config,
         node: &mut Node,
-        clock: Arc<dyn Clock>,
+        clock: &Arc<dyn Clock>,
         rec: &Recorder,
     ) -> Result<Self, RunError> {
         let servo_enabled = config.servo.enabled && config.servo.pwm.is_none();
