@@ -360,7 +360,7 @@ fn scenario(go_to: bool) {
     rt.block_on(async {
         let hub = &server.hub;
         // Hello, then the map: deltas until the mirror equals the robot.
-        let here = wait_for(hub, "the robot's state", Duration::from_secs(120), |m| {
+        let here = wait_for(hub, "the robot's state", Duration::from_mins(2), |m| {
             (m.version() > 5 && m.hash_matches())
                 .then(|| position(m))
                 .flatten()
@@ -510,7 +510,7 @@ fn scenario(go_to: bool) {
     });
 
     // Ctrl-C: a clean exit, the recording closed.
-    let status = robot.interrupt(Duration::from_secs(60));
+    let status = robot.interrupt(Duration::from_mins(1));
     assert!(status.success(), "gta-onboard run exited with {status}");
     let log = robot.log_text();
     assert!(log.contains("stopping"), "{log}");
