@@ -273,6 +273,16 @@ impl Drop for RunClock {
     }
 }
 
+/// The OS's monotonic clock, for the one question simulation time cannot answer: has the
+/// simulator stopped publishing it?
+#[expect(
+    clippy::disallowed_methods,
+    reason = "a silent /clock is measured in wall time by definition"
+)]
+fn wall_now() -> std::time::Instant {
+    std::time::Instant::now()
+}
+
 fn run_clock(ctx: &ros2_client::Context, sim_time: bool) -> Result<RunClock, RunError> {
     let stop = Arc::new(AtomicBool::new(false));
     if !sim_time {
@@ -293,7 +303,7 @@ fn run_clock(ctx: &ros2_client::Context, sim_time: bool) -> Result<RunClock, Run
     })?;
     let clock = sim.clock();
     let received = Arc::new(AtomicBool::new(false));
-    let last_message = Arc::new(Mutex::new(std::time::Instant::now()));
+    let last_message = Arc::new(Mutex::new(wall_now()));
     let (flag, got, last) = (stop.clone(), received.clone(), last_message.clone());
     let thread = std::thread::Builder::new()
         .name("gta-sim-clock".into())
@@ -302,8 +312,7 @@ fn run_clock(ctx: &ros2_client::Context, sim_time: bool) -> Result<RunClock, Run
             while !flag.load(Ordering::SeqCst) {
                 if sim.poll_count() > 0 {
                     got.store(true, Ordering::SeqCst);
-                    *last.lock().unwrap_or_else(PoisonError::into_inner) =
-                        std::time::Instant::now();
+                    *last.lock().unwrap_or_else(PoisonError::into_inner) = wall_now();
                 }
                 std::thread::sleep(Duration::from_millis(1));
             }

@@ -334,6 +334,27 @@ pub fn run(
             set(&mut server_cfg, "brain", "replay", toml::Value::Table(t));
         }
         Brain::OpenAi => {
+            // The model from the environment (the server applies GTA_MLLM_BASE_URL and
+            // GTA_MLLM_API_KEY itself; the key never lands in a file).
+            let env = |k: &str| std::env::var(k).ok().filter(|v| !v.trim().is_empty());
+            let model = env("GTA_MLLM_MODEL").ok_or_else(|| {
+                MissionError::Setup(
+                    "the openai brain needs GTA_MLLM_MODEL (with GTA_MLLM_BASE_URL and, where \
+                     the endpoint wants one, GTA_MLLM_API_KEY)"
+                        .into(),
+                )
+            })?;
+            let preset = env("GTA_MLLM_PRESET").unwrap_or_else(|| {
+                if env("GTA_MLLM_BASE_URL").is_some() {
+                    "vllm".into()
+                } else {
+                    "openai".into()
+                }
+            });
+            let mut t = toml::Table::new();
+            t.insert("preset".into(), preset.into());
+            t.insert("model".into(), model.into());
+            set(&mut server_cfg, "brain", "openai", toml::Value::Table(t));
             set(
                 &mut server_cfg,
                 "brain",

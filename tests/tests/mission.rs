@@ -1,0 +1,283 @@
+//! Closed-loop missions end to end (issue 6): `gta-sim run` starts the simulator, `gta-onboard`
+//! and `gta-offboard` as processes talking over the real transports on 127.0.0.1 (MAVLink/UDP,
+//! ROS 2 on a private loopback DDS domain, gRPC/TLS with per-run credentials), starts the
+//! benchmark episode through the operator API and scores it on the simulator's truth.
+//!
+//! - the oracle drone behind the PX4-like and the ArduPilot-like flight controller reaches the
+//!   goal of episode 101 (SR 1), with the world paused while the brain thinks;
+//! - the `openai` brain against the loopback OpenAI-compatible server (`gta_tests::openai_server`,
+//!   a stand-in for a paid model): a 429 with `Retry-After` is waited out, a malformed answer is
+//!   sent back with its error, and the episode ends on the model's `stop`.
+//!
+//! The missions run one at a time (they share the two cores); each takes about a minute with
+//! the debug binaries.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::{Mutex, MutexGuard, OnceLock, PoisonError};
+
+use gta_tests::openai_server::{OpenAiServer, Reply};
+use serde_json::Value;
+
+/// DDS domains of these missions. Every valid id (0–232) is used by some test; these are shared
+/// with tests in other binaries, which cargo runs one binary at a time.
+const DOMAIN_PX4: u16 = 211;
+const DOMAIN_ARDUPILOT: u16 = 212;
+const DOMAIN_OPENAI: u16 = 213;
+
+/// The missions' camera stream.
+const CAMERA: &str = "160x120@15";
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn target_dir() -> PathBuf {
+    std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| root().join("target"), PathBuf::from)
+}
+
+/// One mission at a time, and the three binaries built once (debug, same target directory).
+fn mission_lock() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    static BUILT: OnceLock<()> = OnceLock::new();
+    let guard = LOCK.lock().unwrap_or_else(PoisonError::into_inner);
+    BUILT.get_or_init(|| {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let status = Command::new(&cargo)
+            .args([
+                "build",
+                "-p",
+                "gta-sim",
+                "-p",
+                "gta-onboard",
+                "-p",
+                "gta-offboard",
+            ])
+            .current_dir(root())
+            .env("CARGO_TARGET_DIR", target_dir())
+            .status()
+            .unwrap_or_else(|e| panic!("cannot run {cargo}: {e}"));
+        assert!(
+            status.success(),
+            "`cargo build -p gta-sim -p gta-onboard -p gta-offboard` exited with {status}; these \
+             tests need the three binaries"
+        );
+    });
+    guard
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gta-mission-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// `gta-sim run ARGS --out DIR`; its stdout, stderr and exit status.
+fn run(args: &[&str], out: &Path, env: &[(&str, &str)]) -> (String, String, bool) {
+    let sim = target_dir().join("debug").join("gta-sim");
+    let mut c = Command::new(&sim);
+    // A quarter of the default camera's pixels: each frame is a quarter of the DDS fragments,
+    // so a loaded machine running the debug binaries still delivers whole frames.
+    c.arg("run")
+        .args(["--camera", CAMERA])
+        .args(args)
+        .arg("--out")
+        .arg(out);
+    // the model endpoint only where the test gives one
+    for k in [
+        "GTA_MLLM_BASE_URL",
+        "GTA_MLLM_MODEL",
+        "GTA_MLLM_API_KEY",
+        "GTA_MLLM_PRESET",
+    ] {
+        c.env_remove(k);
+    }
+    c.envs(env.iter().copied());
+    let o = c
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {}: {e}", sim.display()));
+    (
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+        o.status.success(),
+    )
+}
+
+fn read_json(path: &Path) -> Value {
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// What every finished run leaves in its folder.
+fn check_folder(out: &Path) {
+    for f in [
+        "episode.json",
+        "metrics.json",
+        "transcript.html",
+        "sim.log",
+        "onboard.log",
+        "offboard.log",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing in {}", out.display());
+    }
+    let png = std::fs::read(out.join("trajectory.png")).expect("trajectory.png");
+    assert!(png.starts_with(b"\x89PNG"), "trajectory.png is not a PNG");
+    let transcript = std::fs::read_to_string(out.join("transcript.html")).expect("transcript");
+    assert!(
+        transcript.contains("trajectory.png"),
+        "the transcript shows the picture"
+    );
+    // the robot's recording
+    let robot = out.join("recording");
+    let mcaps = std::fs::read_dir(&robot)
+        .unwrap_or_else(|e| panic!("{}: {e}", robot.display()))
+        .flatten()
+        .filter(|e| {
+            e.path()
+                .extension()
+                .is_some_and(|x| x.eq_ignore_ascii_case("mcap"))
+        })
+        .count();
+    assert!(mcaps >= 1, "no MCAP recording in {}", robot.display());
+}
+
+fn oracle_drone(autopilot: &str, domain: u16) {
+    let _one = mission_lock();
+    let out = scratch(&format!("drone-{autopilot}"));
+    let domain = domain.to_string();
+    let (stdout, stderr, ok) = run(
+        &[
+            "--episode",
+            "101",
+            "--autopilot",
+            autopilot,
+            "--brain",
+            "oracle",
+            "--ros-domain",
+            &domain,
+            "--max-time-s",
+            "240",
+        ],
+        &out,
+        &[],
+    );
+    assert!(
+        ok,
+        "gta-sim run failed\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    assert!(stdout.starts_with("brain: oracle"), "{stdout}");
+    assert!(
+        stdout.contains("the world is paused while the brain thinks"),
+        "{stdout}"
+    );
+    check_folder(&out);
+    let m = read_json(&out.join("metrics.json"));
+    assert_eq!(m["status"], "stopped", "{m:#}\n{stdout}");
+    let metrics = &m["metrics"];
+    assert_eq!(metrics["success"].as_f64(), Some(1.0), "{m:#}\n{stdout}");
+    assert!(metrics["spl"].as_f64().is_some_and(|s| s > 0.5), "{m:#}");
+    assert!(
+        metrics["distance_to_goal"]
+            .as_f64()
+            .is_some_and(|d| d < 3.0),
+        "{m:#}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn the_oracle_drone_reaches_the_goal_behind_px4() {
+    oracle_drone("px4", DOMAIN_PX4);
+}
+
+#[test]
+fn the_oracle_drone_reaches_the_goal_behind_ardupilot() {
+    oracle_drone("ardupilot", DOMAIN_ARDUPILOT);
+}
+
+#[test]
+fn the_openai_brain_waits_out_a_429_retries_a_malformed_answer_and_stops() {
+    let _one = mission_lock();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let server = rt
+        .block_on(OpenAiServer::start(Some("sk-loopback-test")))
+        .expect("loopback model server");
+    let checklist = r#"{"checklist": ["Leave the room", "Stop by the goal"]}"#;
+    let stop = r#"{"reasoning": "I am done.", "checklist": [{"done": true, "item": "Leave the room"}, {"done": true, "item": "Stop by the goal"}], "action": {"kind": "stop"}}"#;
+    server.push([
+        Reply::Text(checklist.into()),
+        // step 1: rate limited once, then an answer that is not the schema, then stop
+        Reply::Status(429, Some(1)),
+        Reply::Text("I think we should go left.".into()),
+        Reply::Text(stop.into()),
+    ]);
+    let out = scratch("openai");
+    let base = server.base_url();
+    let domain = DOMAIN_OPENAI.to_string();
+    let (stdout, stderr, ok) = run(
+        &[
+            "--episode",
+            "101",
+            "--ros-domain",
+            &domain,
+            "--max-time-s",
+            "180",
+        ],
+        &out,
+        &[
+            ("GTA_MLLM_BASE_URL", &base),
+            ("GTA_MLLM_MODEL", "loopback-test-model"),
+            ("GTA_MLLM_API_KEY", "sk-loopback-test"),
+        ],
+    );
+    assert!(
+        ok,
+        "gta-sim run failed\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    assert!(stdout.starts_with("brain: openai"), "{stdout}");
+    check_folder(&out);
+    // the server's record of every model request and answer (replayable)
+    assert!(out.join("model.mcap").is_file(), "model.mcap missing");
+    let m = read_json(&out.join("metrics.json"));
+    assert_eq!(m["status"], "stopped", "{m:#}\n{stdout}");
+    assert_eq!(m["steps"], 1, "{m:#}");
+    // it stopped where it started: not a success, and scored as such
+    assert_eq!(m["metrics"]["success"].as_f64(), Some(0.0), "{m:#}");
+    // the wire: checklist, the 429, its retry (the malformed answer), the retry with the error
+    let got = server.received();
+    assert_eq!(got.len(), 4, "{} requests", got.len());
+    for r in &got {
+        assert_eq!(r.body["model"], "loopback-test-model");
+        assert_eq!(r.authorization.as_deref(), Some("Bearer sk-loopback-test"));
+    }
+    assert!(
+        got[1].image_urls().len() >= 2,
+        "a step shows the BEV and ego views"
+    );
+    let waited_s = (got[2].at.ns - got[1].at.ns) as f64 / 1e9;
+    assert!(
+        waited_s >= 0.9,
+        "Retry-After 1 s honoured, waited {waited_s:.2} s"
+    );
+    let last = got[3].text();
+    assert!(
+        last.contains("go left") || last.to_lowercase().contains("json"),
+        "the retry carries the error of the malformed answer:\n{last}"
+    );
+    // the transcript keeps the malformed answer and its error
+    let ep = read_json(&out.join("episode.json"));
+    let exchanges = ep["steps"][0]["exchanges"].as_array().expect("exchanges");
+    assert!(
+        exchanges.iter().any(
+            |x| x["reply"].as_str().is_some_and(|r| r.contains("go left")) && !x["error"].is_null()
+        ),
+        "{exchanges:#?}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+    drop(server);
+}
