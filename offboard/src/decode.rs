@@ -4,14 +4,15 @@
 //! 1. Aim: for an ego view, the pixel at `(u, v)` gives a ray from the keyframe's camera
 //!    (`world_from_camera`, intrinsics) that is cast into the map; for the BEV, `(u, v)` gives
 //!    world `(x, y)` through the [`BevTransform`] and the column's surface height.
-//! 2. Snap to the nearest traversable floor cell within `snap_radius_m` ([`NavGrid`]; a
-//!    drone: the nearest cell whose flight band is observed free and clear,
-//!    [`NavGrid::nearest_goal`]). An ego
+//! 2. Snap to the nearest cell a goal may be on within `snap_radius_m`
+//!    ([`NavGrid::nearest_goal`]: traversable floor; a drone: its flight band observed free and
+//!    clear; a rover's floor grid: a navigable surface observed under it). An ego
 //!    ray that hits a wall or an object's side first backs off along the ray by the robot's
 //!    radius, so the snap stays on the camera's side.
 //! 3. Validate: horizontal distance from the robot `≤ d_max`, inside the geofence if there is
-//!    one, and reachable by A* with clearance from the robot's own cell (a drone: the robot's
-//!    own search, [`NavGrid::astar_from_robot`], so the robot accepts what is sent).
+//!    one, and reachable by A* with clearance from the robot's own cell (on a grid that follows
+//!    the robot's validation, a drone's or a rover's: the robot's own search,
+//!    [`NavGrid::astar_from_robot`], so the robot accepts what is sent).
 //!
 //! Error texts are worded to be sent back to the model.
 
@@ -366,7 +367,7 @@ pub fn decode_move(
     {
         return Err(DecodeError::OutsideGeofence { view, u, v });
     }
-    let cells = if inputs.grid.flight_band().is_some() {
+    let cells = if inputs.grid.follows_robot() {
         // The robot's own search: from its cell, within its box.
         if inputs.grid.columns().cell_of(r.x, r.y).is_none() {
             return Err(DecodeError::RobotOffGrid);

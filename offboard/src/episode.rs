@@ -619,6 +619,12 @@ pub fn step_config(vehicle: VehicleKind, s: &StepSection) -> StepConfig {
         // the onboard planner's clearance (robot radius 0.25 m + margin 0.15 m of the example
         // drone config): a waypoint closer to an obstacle would be refused there
         c.nav.robot_radius_m = 0.4;
+    } else {
+        // the onboard rover's shape (onboard/config/sim-rover.toml `[motion]`), which its `GoTo`
+        // validation plans with: clearance = robot radius 0.18 m + margin 0.1 m, body height
+        // 0.45 m (the step, 0.1 m, is the default); the floor grid follows that rule
+        c.nav.robot_radius_m = 0.28;
+        c.nav.robot_height_m = 0.45;
     }
     if let Some(d) = s.d_max_m {
         c.decode.d_max_m = d;

@@ -16,6 +16,14 @@
 //! from the drone ([`NavGrid::astar_from_robot`]) starts in the drone's own cell whatever it
 //! holds and stays in the box the robot searches, as the robot's does.
 //!
+//! A ground robot's grid ([`NavGrid::from_floor`]) follows the robot's validation the same way,
+//! with the floor rule of [`gta_proto::map::traverse::floor_column`]: the top surface under the
+//! body height is within a step of the robot's floor and the body band above it was observed
+//! free; obstacle columns (something in the body band, a step, a drop) block the clearance disk
+//! around them; unknown columns within the clearance of the robot count as free. A goal must have
+//! a navigable surface under it ([`NavGrid::goal_allowed`]), and paths are searched from the
+//! robot's cell ([`NavGrid::astar_from_robot`]).
+//!
 //! Build the grid once per reasoning step ([`NavGrid::from_map`]) and run every decode and
 //! rollout of that step on it.
 
@@ -23,7 +31,7 @@ use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 use gta_proto::map::VoxelMap;
-use gta_proto::map::traverse::{self, ColumnState, FlightBand};
+use gta_proto::map::traverse::{self, ColumnState, FlightBand, FloorBand};
 use rayon::prelude::*;
 
 use crate::columns::{ColumnClass, ColumnGrid, ColumnParams};
@@ -62,6 +70,17 @@ pub struct NavGrid {
     free: Vec<bool>,
     /// A drone's grid: its band and the flight-band class of every cell.
     flight: Option<Flight>,
+    /// A ground robot's grid following its validation: its floor band and where a goal may be.
+    floor: Option<Floor>,
+}
+
+/// What a ground robot's grid ([`NavGrid::from_floor`]) knows beyond the floor columns.
+#[derive(Debug, Clone)]
+struct Floor {
+    band: FloorBand,
+    /// Per cell: the robot's validation finds a navigable surface there (its column is free, or
+    /// unknown within the start disk over a surface within a step of the floor).
+    goal_ok: Vec<bool>,
 }
 
 /// What a drone-aware grid knows beyond the floor columns.
@@ -167,6 +186,7 @@ impl NavGrid {
             columns,
             free,
             flight: None,
+            floor: None,
         }
     }
 
@@ -224,7 +244,87 @@ impl NavGrid {
             columns,
             free: inflated,
             flight: Some(Flight { band, states }),
+            floor: None,
         }
+    }
+
+    /// A ground robot's grid over `columns` (which give the cells and the BEV's floor): a cell is
+    /// traversable iff the robot at `position_xy` would pass through it in its `GoTo` validation
+    /// with `band` (its own z as the floor) and `clearance_m` (robot radius + margin); see the
+    /// module docs.
+    pub fn from_floor(
+        columns: ColumnGrid,
+        map: &VoxelMap,
+        band: FloorBand,
+        clearance_m: f64,
+        position_xy: [f64; 2],
+    ) -> Self {
+        let (nx, ny) = (columns.nx, columns.ny);
+        let states: Vec<ColumnState> = (0..ny)
+            .into_par_iter()
+            .flat_map_iter(|j| {
+                let columns = &columns;
+                (0..nx).map(move |i| {
+                    let [x, y] = columns.center(i, j);
+                    traverse::floor_column(map, x, y, &band)
+                })
+            })
+            .collect();
+        let mut free = vec![false; nx * ny];
+        let mut goal_ok = vec![false; nx * ny];
+        for j in 0..ny {
+            for i in 0..nx {
+                let k = j * nx + i;
+                let [x, y] = columns.center(i, j);
+                (free[k], goal_ok[k]) = match states[k] {
+                    ColumnState::Free => (true, true),
+                    ColumnState::Obstacle => (false, false),
+                    // The robot is there; its camera does not see the ground it stands on. A
+                    // goal there still needs a surface (the robot checks the target's floor).
+                    ColumnState::Unknown => {
+                        let near = (x - position_xy[0]).hypot(y - position_xy[1]) <= clearance_m;
+                        let surface = near
+                            && map
+                                .top_surface_height(x, y, band.floor_z_m + band.body_height_m)
+                                .is_some_and(|h| (h - band.floor_z_m).abs() <= band.max_step_m);
+                        (near, surface)
+                    }
+                };
+            }
+        }
+        let disk = traverse::clearance_disk(clearance_m, columns.cell_m);
+        let mut inflated = free.clone();
+        for j in 0..ny {
+            for i in 0..nx {
+                if states[j * nx + i] != ColumnState::Obstacle {
+                    continue;
+                }
+                for &(di, dj) in &disk {
+                    let (a, b) = (i as isize + di, j as isize + dj);
+                    if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
+                        inflated[b as usize * nx + a as usize] = false;
+                    }
+                }
+            }
+        }
+        Self {
+            columns,
+            free: inflated,
+            flight: None,
+            floor: Some(Floor { band, goal_ok }),
+        }
+    }
+
+    /// The floor band of a ground robot's grid built by [`NavGrid::from_floor`]; `None`
+    /// otherwise.
+    pub fn floor_band(&self) -> Option<&FloorBand> {
+        self.floor.as_ref().map(|f| &f.band)
+    }
+
+    /// Whether this grid follows the robot's own `GoTo` validation ([`NavGrid::from_flight`],
+    /// [`NavGrid::from_floor`]): paths are then planned by [`NavGrid::astar_from_robot`].
+    pub fn follows_robot(&self) -> bool {
+        self.flight.is_some() || self.floor.is_some()
     }
 
     /// The flight band of a drone's grid ([`NavGrid::from_flight`]); `None` for a floor grid.
@@ -247,13 +347,16 @@ impl NavGrid {
 
     /// Whether a goal may be on cell `c`: it is traversable and, in a drone's grid, its flight
     /// band was observed free (the robot refuses a target whose flight height it has not seen,
-    /// even beside it).
+    /// even beside it); in a ground robot's [`NavGrid::from_floor`] grid, a surface within a
+    /// step of the floor was observed under it.
     pub fn goal_allowed(&self, c: Cell) -> bool {
+        let k = c.1 * self.columns.nx + c.0;
         self.traversable(c)
             && self
                 .flight
                 .as_ref()
-                .is_none_or(|f| f.states[c.1 * self.columns.nx + c.0] == ColumnState::Free)
+                .is_none_or(|f| f.states[k] == ColumnState::Free)
+            && self.floor.as_ref().is_none_or(|f| f.goal_ok[k])
     }
 
     /// The cell a goal may be on ([`NavGrid::goal_allowed`]) nearest to world `(x, y)` within

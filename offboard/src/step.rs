@@ -5,7 +5,7 @@
 //! this, the bench times it.
 
 use gta_proto::map::VoxelMap;
-use gta_proto::map::traverse::FlightBand;
+use gta_proto::map::traverse::{FlightBand, FloorBand};
 use gta_proto::wire;
 use nalgebra::{Point3, Vector3};
 
@@ -205,9 +205,6 @@ pub fn prepare_cached(
             camera: k.info.camera,
         });
     }
-    // Where the robot is and has been is free, seen or not (a ground robot's floor grid).
-    let mut occupied: Vec<[f64; 2]> = world.trajectory.to_vec();
-    occupied.push([world.position.x, world.position.y]);
     let grid = match config.decode.flight_height_m {
         // A drone: the robot's own flight-band rule, with its clearance.
         Some(h) => NavGrid::from_flight(
@@ -219,11 +216,18 @@ pub fn prepare_cached(
             },
             [world.position.x, world.position.y],
         ),
-        None => NavGrid::from_columns_occupied(
+        // A ground robot: the robot's own floor rule, its z the floor it stands on (as its
+        // validation takes it), its body height, step and clearance.
+        None => NavGrid::from_floor(
             columns,
+            world.map,
+            FloorBand {
+                floor_z_m: world.position.z,
+                max_step_m: config.nav.step_m,
+                body_height_m: config.nav.robot_height_m,
+            },
             config.nav.robot_radius_m,
-            &occupied,
-            config.nav.occupied_radius_m,
+            [world.position.x, world.position.y],
         ),
     };
     let empty = wire::TopoGraph::default();
@@ -322,7 +326,8 @@ mod tests {
         let world = World {
             map: &map,
             keyframes: &stored,
-            position: Point3::new(2.0, 1.0, 0.3),
+            // a ground robot's z is the floor it stands on (its validation takes it so)
+            position: Point3::new(2.0, 1.0, 0.0),
             yaw_rad: std::f64::consts::FRAC_PI_2,
             floor_z_m: 0.0,
             height_change_m: 0.0,

@@ -2,7 +2,9 @@
 //! the robot's own TSDF integrator builds from depth frames of a two-room scene with a doorway,
 //! every target the offboard grid calls reachable for the drone is accepted by onboard
 //! `validate_goto` with the same map, and every one it calls unreachable is refused; and every
-//! waypoint the offboard decoding makes of a random BEV move is accepted.
+//! waypoint the offboard decoding makes of a random BEV move is accepted. The same two hold for
+//! the rover's floor grid (`NavGrid::from_floor`) on the map its low, level camera leaves, with a
+//! bench the rover passes under.
 
 use gta_offboard::answer::{Move, ViewRef};
 use gta_offboard::columns::{ColumnGrid, ColumnParams};
@@ -15,7 +17,7 @@ use gta_onboard::mapping::{
     CameraIntrinsics, DepthFrame, DepthImage, IntegratorConfig, TsdfIntegrator,
 };
 use gta_onboard::validate::{Params, validate_goto};
-use gta_proto::map::traverse::FlightBand;
+use gta_proto::map::traverse::{FlightBand, FloorBand};
 use gta_proto::map::{MapParams, VoxelMap};
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
@@ -51,7 +53,11 @@ fn scene() -> Room {
 
 /// The drone camera of the simulator: 25° down, 87° × 58° field of view, here 96 × 64 pixels.
 fn intrinsics() -> CameraIntrinsics {
-    let (w, h) = (96u32, 64u32);
+    intrinsics_of(96, 64)
+}
+
+/// A camera of the same field of view, `w` × `h` pixels.
+fn intrinsics_of(w: u32, h: u32) -> CameraIntrinsics {
     let fx = f64::from(w) / 2.0 / (87f64.to_radians() / 2.0).tan();
     CameraIntrinsics {
         width: w,
@@ -63,8 +69,9 @@ fn intrinsics() -> CameraIntrinsics {
     }
 }
 
-fn camera_pose(at: [f64; 3], yaw: f64) -> Isometry3<f64> {
-    let tilt = 25f64.to_radians();
+/// A camera at `at` facing `yaw`, `tilt_deg` down.
+fn camera_pose(at: [f64; 3], yaw: f64, tilt_deg: f64) -> Isometry3<f64> {
+    let tilt = tilt_deg.to_radians();
     let f = Vector3::new(tilt.cos() * yaw.cos(), tilt.cos() * yaw.sin(), -tilt.sin());
     let r = Vector3::new(yaw.sin(), -yaw.cos(), 0.0);
     let d = f.cross(&r);
@@ -122,20 +129,32 @@ impl Rng {
 
 /// The map a drone's camera leaves after flying `route` (a 4-view scan at each point).
 fn mapped(room: &Room, route: &[[f64; 2]]) -> VoxelMap {
-    let mut map = VoxelMap::new(MapParams::new(0.05, 0.15).unwrap());
+    mapped_by(room, route, FLIGHT_HEIGHT_M, 25.0, intrinsics())
+}
+
+/// The map a camera `height_m` up and `tilt_deg` down leaves after a 4-view scan at each point
+/// of `route`.
+fn mapped_by(
+    room: &Room,
+    route: &[[f64; 2]],
+    height_m: f64,
+    tilt_deg: f64,
+    k: CameraIntrinsics,
+) -> VoxelMap {
+    let mut map = VoxelMap::new(MapParams::new(0.05, 0.15).expect("map parameters"));
     let mut integrator = TsdfIntegrator::new(IntegratorConfig {
         threads: 1,
         carve_free_space: true,
         integrate_color: false,
         ..IntegratorConfig::default()
     })
-    .unwrap();
-    let k = intrinsics();
+    .expect("integrator config");
     for p in route {
         for view in 0..4 {
             let pose = camera_pose(
-                [p[0], p[1], FLIGHT_HEIGHT_M],
+                [p[0], p[1], height_m],
                 f64::from(view) * std::f64::consts::FRAC_PI_2,
+                tilt_deg,
             );
             let depth = render_depth(room, &k, &pose);
             integrator
@@ -148,7 +167,7 @@ fn mapped(room: &Room, route: &[[f64; 2]]) -> VoxelMap {
                         color: None,
                     },
                 )
-                .unwrap();
+                .expect("integrating a depth frame");
         }
     }
     map
@@ -298,4 +317,167 @@ fn every_decoded_drone_waypoint_is_accepted_by_the_robot() {
         ok > 20 && through_door > 0,
         "{ok} decoded, {through_door} through the door"
     );
+}
+
+/// The rover of `onboard/config/sim-rover.toml`: robot radius 0.18 m + margin 0.1 m, body
+/// height 0.45 m, step 0.1 m, `d_max` 3 m.
+const ROVER_CLEARANCE_M: f64 = 0.28;
+const ROVER_BODY_M: f64 = 0.45;
+const ROVER_STEP_M: f64 = 0.1;
+const ROVER_D_MAX_M: f64 = 3.0;
+/// The mapping camera: 0.6 m up, 30° down. (The simulated rover's camera, 0.3 m up and level,
+/// leaves a map on which `top_surface_height` finds the floor in few columns, about 100 of the
+/// first room's 6400 here, too few targets to compare; the rule compared is the same.)
+const ROVER_CAMERA_M: f64 = 0.6;
+const ROVER_TILT_DEG: f64 = 30.0;
+
+/// [`scene`] with a bench top at z ∈ [0.55, 0.8] the rover passes under.
+fn rover_scene() -> Room {
+    let mut room = scene();
+    room.boxes.push(SolidBox {
+        min: [0.3, 2.8, 0.55],
+        max: [1.1, 3.6, 0.8],
+        color: [100, 100, 100],
+    });
+    room
+}
+
+fn rover_params() -> Params {
+    Params {
+        kind: VehicleKind::Rover,
+        d_max_m: ROVER_D_MAX_M,
+        clearance_m: ROVER_CLEARANCE_M,
+        body_height_m: ROVER_BODY_M,
+        max_floor_step_m: ROVER_STEP_M,
+        flight_height_m: FLIGHT_HEIGHT_M,
+        max_expansions: 400_000,
+    }
+}
+
+fn rover_grid(map: &VoxelMap, robot: [f64; 2]) -> NavGrid {
+    let columns = ColumnGrid::from_map(map, ColumnParams::for_robot(0.0, ROVER_BODY_M));
+    NavGrid::from_floor(
+        columns,
+        map,
+        FloorBand {
+            floor_z_m: 0.0,
+            max_step_m: ROVER_STEP_M,
+            body_height_m: ROVER_BODY_M,
+        },
+        ROVER_CLEARANCE_M,
+        robot,
+    )
+}
+
+#[test]
+fn every_target_the_rover_grid_reaches_the_robot_accepts_and_no_other() {
+    let room = rover_scene();
+    let routes: [&[[f64; 2]]; 3] = [
+        &[[1.5, 2.5]],
+        &[[1.5, 2.5], [3.2, 2.0]],
+        &[[1.5, 2.5], [3.2, 2.0], [5.0, 2.0]],
+    ];
+    let params = rover_params();
+    let mut rng = Rng(0x5eed_0e0e);
+    let (mut accepted, mut refused, mut beyond_door, mut under_bench) = (0, 0, 0, 0);
+    for route in routes {
+        let map = mapped_by(&room, route, ROVER_CAMERA_M, ROVER_TILT_DEG, intrinsics());
+        let robot = *route.last().unwrap();
+        let grid = rover_grid(&map, robot);
+        let cols = grid.columns();
+        for _ in 0..200 {
+            let (x, y) = (rng.uniform(-0.5, 8.5), rng.uniform(-0.5, 4.5));
+            let Some(cell) = cols.cell_of(x, y) else {
+                continue;
+            };
+            let [cx, cy] = cols.center(cell.0, cell.1);
+            if (cx - robot[0]).hypot(cy - robot[1]) > ROVER_D_MAX_M {
+                continue;
+            }
+            let offboard = grid.goal_allowed(cell)
+                && grid.astar_from_robot(robot, cell, ROVER_D_MAX_M).is_some();
+            let onboard = validate_goto(
+                &map,
+                None,
+                &params,
+                [robot[0], robot[1], 0.0],
+                [cx, cy, 0.0],
+            );
+            assert_eq!(
+                offboard,
+                onboard.is_ok(),
+                "robot at {robot:?}, target ({cx:.3}, {cy:.3}): offboard says {}, onboard {onboard:?}",
+                if offboard { "reachable" } else { "unreachable" }
+            );
+            if offboard {
+                accepted += 1;
+                if (cx - 4.0) * (robot[0] - 4.0) < 0.0 {
+                    beyond_door += 1;
+                }
+                if (0.3..1.1).contains(&cx) && (2.8..3.6).contains(&cy) {
+                    under_bench += 1;
+                }
+            } else {
+                refused += 1;
+            }
+        }
+    }
+    assert!(
+        accepted > 30 && refused > 30 && beyond_door > 0 && under_bench > 0,
+        "{accepted} accepted, {refused} refused, {beyond_door} through the doorway, \
+         {under_bench} under the bench"
+    );
+}
+
+#[test]
+fn every_decoded_rover_waypoint_is_accepted_by_the_robot() {
+    let room = rover_scene();
+    let route = [[1.5, 2.5], [3.3, 2.0]];
+    let map = mapped_by(&room, &route, ROVER_CAMERA_M, ROVER_TILT_DEG, intrinsics());
+    let robot = [3.3, 2.0];
+    let grid = rover_grid(&map, robot);
+    let overlay = BevOverlay {
+        agent: Pose2 {
+            x_m: robot[0],
+            y_m: robot[1],
+            yaw_rad: 0.0,
+        },
+        trajectory: &route,
+        waypoints: &[],
+    };
+    let bev = render_bev(grid.columns(), &overlay, &BevConfig::default());
+    let decode = DecodeConfig::ground();
+    assert_eq!(decode.d_max_m, ROVER_D_MAX_M);
+    let inputs = DecodeInputs {
+        map: &map,
+        grid: &grid,
+        bev: &bev.transform,
+        ego: &[],
+        robot: Point3::new(robot[0], robot[1], 0.0),
+    };
+    let params = rover_params();
+    let mut rng = Rng(11);
+    let (mut ok, mut through_door) = (0, 0);
+    for _ in 0..300 {
+        let mv = Move {
+            view: ViewRef::Bev,
+            u: rng.uniform(0.0, 1000.0),
+            v: rng.uniform(0.0, 1000.0),
+        };
+        let Ok(w) = decode_move(&inputs, &mv, &decode) else {
+            continue;
+        };
+        let r = validate_goto(&map, None, &params, [robot[0], robot[1], 0.0], w.target_m);
+        assert!(
+            r.is_ok(),
+            "decoded {mv:?} to {:?}, which the robot refuses: {}",
+            w.target_m,
+            r.unwrap_err()
+        );
+        ok += 1;
+        if w.target_m[0] > 4.1 {
+            through_door += 1;
+        }
+    }
+    assert!(ok > 10, "{ok} decoded, {through_door} through the door");
 }
