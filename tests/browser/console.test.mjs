@@ -29,7 +29,9 @@ function say(...a) { console.log('[browser-test]', ...a); }
 
 function startRun() {
   const args = ['run', '--operator-only', '--vehicle', process.env.GTA_VEHICLE || 'drone', '--brain', 'oracle', '--out', out,
-    '--bin-dir', binDir, '--ros-domain', process.env.GTA_ROS_DOMAIN || '229', '--max-steps', '40'];
+    '--bin-dir', binDir, '--ros-domain', process.env.GTA_ROS_DOMAIN || '229', '--max-steps', '40',
+    // a quarter of the default camera's pixels: whole frames arrive on a loaded machine
+    '--camera', '160x120@15'];
   say('starting', sim, args.join(' '));
   child = spawn(sim, args, { env: { ...process.env, GTA_OPERATOR_TOKEN: TOKEN }, detached: true, stdio: ['ignore', 'pipe', 'pipe'] });
   const exited = new Promise((res) => child.on('exit', (code, signal) => res({ code, signal })));

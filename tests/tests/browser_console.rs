@@ -55,7 +55,6 @@ fn missing(browser_dir: &Path) -> Vec<String> {
 }
 
 #[test]
-#[ignore = "the drone's oracle episode currently fails at step 1 in gta-sim run (no floor near the oracle's BEV point, robot held), so the run ends before the E-STOP; up to there the script passes: the wrong token refused, login, Start, the BEV, ego views and checklist of step 1 (run with --ignored)"]
 fn the_console_drives_an_episode_and_estops_it_in_headless_chromium() {
     let browser_dir = root().join("tests").join("browser");
     let missing = missing(&browser_dir);
