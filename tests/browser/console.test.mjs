@@ -126,6 +126,11 @@ async function main() {
   // The past-episodes page shows it.
   await page.click('#nav-episodes');
   await page.waitForFunction(() => document.querySelectorAll('#episode-list tbody tr').length > 0, null, { timeout: 10_000 });
+  // with the server's trajectory picture of it
+  await page.waitForFunction(() => {
+    const img = document.getElementById('trajectory-picture');
+    return !img.hidden && img.complete && img.naturalWidth > 0;
+  }, null, { timeout: 10_000 });
   await shot(page, '06-episodes');
 
   // The episode ended, so gta-sim run finishes by itself.

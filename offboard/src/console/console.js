@@ -298,6 +298,24 @@ async function loadEpisodes() {
   showEpisode(ep);
 }
 
+// The server's trajectory picture (the final map, the path, the waypoints); the canvas sketch
+// stays when there is none (no map yet, or the robot has gone).
+async function showTrajectoryPicture() {
+  const img = $('trajectory-picture');
+  try {
+    const r = await fetch('/api/robots/' + encodeURIComponent(robot) + '/episode/trajectory.png', {
+      method: 'POST', headers: { Authorization: 'Bearer ' + token, 'Content-Type': 'application/json' }, body: '{}',
+    });
+    if (!r.ok) { img.hidden = true; return; }
+    if (img.src) URL.revokeObjectURL(img.src);
+    img.src = URL.createObjectURL(await r.blob());
+    img.hidden = false;
+    $('trajectory').hidden = true;
+  } catch (e) {
+    img.hidden = true;
+  }
+}
+
 function showEpisode(ep) {
   $('ed-id').textContent = '#' + ep.episode_id + ': ' + ep.instruction;
   const c = $('trajectory');
@@ -320,6 +338,7 @@ function showEpisode(ep) {
     });
     g.stroke();
   }
+  showTrajectoryPicture();
   const t = $('transcript');
   t.innerHTML = '';
   for (const s of ep.steps || []) {

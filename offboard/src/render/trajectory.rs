@@ -74,12 +74,16 @@ pub fn render_trajectory(
     let scale = config.label_scale;
     let (_, h) = text_size("A", scale);
     let x = i64::from(t.left_px) + 4;
-    let mut y = i64::from(t.top_px + t.side_px) - 4 - 3 * (h + 4);
-    for (text, colour) in [
-        ("travelled", super::bev::palette::TRAJECTORY),
-        ("reference", REFERENCE),
-        ("goal", GOAL),
-    ] {
+    let mut legend = vec![("travelled", super::bev::palette::TRAJECTORY)];
+    if !pic.reference.is_empty() {
+        legend.push(("reference", REFERENCE));
+    }
+    if pic.goal.is_some() {
+        legend.push(("goal", GOAL));
+    }
+    let rows = i64::try_from(legend.len()).unwrap_or(3);
+    let mut y = i64::from(t.top_px + t.side_px) - 4 - rows * (h + 4);
+    for (text, colour) in legend {
         img.label(x, y, text, scale, colour, [20, 20, 20]);
         y += h + 4;
     }
