@@ -184,6 +184,9 @@ pub struct EpisodeReport {
     pub trajectory_m: Vec<[f64; 3]>,
     /// Tokens used.
     pub usage: Usage,
+    /// What those tokens cost, USD, at the model's configured price (`[brain.openai.price]`);
+    /// `None` without a price.
+    pub cost_usd: Option<f64>,
     /// Server clock at the start, nanoseconds.
     pub started_ns: i64,
     /// Server clock at the end, nanoseconds.
@@ -436,6 +439,7 @@ impl EpisodeManager {
             steps: Vec::new(),
             trajectory_m: Vec::new(),
             usage: Usage::default(),
+            cost_usd: None,
             started_ns: self.inner.clock.now().ns,
             ended_ns: None,
         };
@@ -1099,7 +1103,11 @@ impl Runner {
                     latency_ms: r.latency.as_secs_f64() * 1e3,
                     error: None,
                 });
-                self.update(|sh| sh.report.usage += r.usage);
+                let cost = |u| self.brain.cost_usd(u);
+                self.update(|sh| {
+                    sh.report.usage += r.usage;
+                    sh.report.cost_usd = cost(sh.report.usage);
+                });
                 Ok(r)
             }
             Err(e) => {

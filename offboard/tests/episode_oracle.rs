@@ -75,6 +75,7 @@ async fn an_oracle_episode_reaches_the_goal_and_stops() {
         .expect("the episode ends");
     assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
     assert_eq!(report.brain, "oracle (privileged)");
+    assert_eq!(report.cost_usd, None, "the oracle has no price");
     let overhead: Vec<f64> = report.steps.iter().map(|s| s.overhead_ms).collect();
     eprintln!("decision overhead per step (ms, debug-profile test build): {overhead:.1?}");
     assert_eq!(report.checklist_exchanges.len(), 1);
@@ -148,11 +149,19 @@ impl Brain for ScriptedBrain {
             Ok(ChatReply {
                 text,
                 model: "scripted".into(),
-                usage: Usage::default(),
+                usage: Usage {
+                    prompt_tokens: 1000,
+                    completion_tokens: 100,
+                },
                 latency: Duration::ZERO,
                 attempts: 1,
             })
         })
+    }
+
+    /// $1 per million prompt tokens, $10 per million completion tokens.
+    fn cost_usd(&self, usage: Usage) -> Option<f64> {
+        Some((usage.prompt_tokens as f64 + 10.0 * usage.completion_tokens as f64) / 1e6)
     }
 }
 
@@ -217,6 +226,11 @@ async fn an_unreachable_answer_is_retried_with_the_error_then_the_robot_is_held(
         .filter(|r| r.purpose == Purpose::Step)
         .collect();
     assert_eq!(steps.len(), 9, "3 steps of an answer and 2 retries");
+    // The tokens of every call (checklist + 9) and their cost at the brain's price.
+    assert_eq!(report.usage.prompt_tokens, 10 * 1000);
+    assert_eq!(report.usage.completion_tokens, 10 * 100);
+    let cost = report.cost_usd.expect("a priced brain has a cost");
+    assert!((cost - 0.02).abs() < 1e-12, "{cost}");
     let last = steps[2];
     assert_eq!(last.messages.len(), 5, "prompt, (answer, error) x 2");
     let Part::Text(feedback) = &last.messages[4].parts[0] else {

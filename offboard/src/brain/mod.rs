@@ -202,4 +202,11 @@ pub trait Brain: Send + Sync + fmt::Debug {
 
     /// Answers one request.
     fn complete<'a>(&'a self, request: &'a ChatRequest) -> BrainFuture<'a>;
+
+    /// What `usage` costs with this brain, USD; `None` when it has no price (the oracle, a
+    /// replay, a model configured without one).
+    fn cost_usd(&self, usage: Usage) -> Option<f64> {
+        let _ = usage;
+        None
+    }
 }

@@ -757,6 +757,10 @@ impl Brain for OpenAiClient {
         format!("{}:{}", self.config.preset.as_str(), self.config.model)
     }
 
+    fn cost_usd(&self, usage: Usage) -> Option<f64> {
+        self.config.price.map(|p| p.cost_usd(usage))
+    }
+
     fn complete<'a>(&'a self, request: &'a ChatRequest) -> BrainFuture<'a> {
         Box::pin(self.run(request))
     }

@@ -20,7 +20,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use base64::Engine as _;
 use serde_json::{Value, json};
 
-use super::{Brain, BrainError, BrainFuture, ChatReply, ChatRequest, Part};
+use super::{Brain, BrainError, BrainFuture, ChatReply, ChatRequest, Part, Usage};
 use crate::link::Clock;
 
 /// The exchange channel's topic.
@@ -402,6 +402,10 @@ impl<B> Drop for RecordingBrain<B> {
 impl<B: Brain> Brain for RecordingBrain<B> {
     fn name(&self) -> String {
         self.inner.name()
+    }
+
+    fn cost_usd(&self, usage: Usage) -> Option<f64> {
+        self.inner.cost_usd(usage)
     }
 
     fn complete<'a>(&'a self, request: &'a ChatRequest) -> BrainFuture<'a> {

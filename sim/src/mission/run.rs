@@ -718,6 +718,7 @@ pub fn run(
             "reason": episode_json["reason"],
             "steps": episode_json["steps"].as_array().map_or(0, Vec::len),
             "usage": episode_json["usage"],
+            "cost_usd": episode_json["cost_usd"],
             "metrics": metrics,
         }))
         .unwrap_or_default(),
