@@ -226,20 +226,7 @@ impl NavGrid {
             }
         }
         let disk = traverse::clearance_disk(band.clearance_m, columns.cell_m);
-        let mut inflated = free.clone();
-        for j in 0..ny {
-            for i in 0..nx {
-                if states[j * nx + i] != ColumnState::Obstacle {
-                    continue;
-                }
-                for &(di, dj) in &disk {
-                    let (a, b) = (i as isize + di, j as isize + dj);
-                    if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
-                        inflated[b as usize * nx + a as usize] = false;
-                    }
-                }
-            }
-        }
+        let inflated = inflate(&free, &states, nx, ny, &disk);
         Self {
             columns,
             free: inflated,
@@ -293,20 +280,7 @@ impl NavGrid {
             }
         }
         let disk = traverse::clearance_disk(clearance_m, columns.cell_m);
-        let mut inflated = free.clone();
-        for j in 0..ny {
-            for i in 0..nx {
-                if states[j * nx + i] != ColumnState::Obstacle {
-                    continue;
-                }
-                for &(di, dj) in &disk {
-                    let (a, b) = (i as isize + di, j as isize + dj);
-                    if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
-                        inflated[b as usize * nx + a as usize] = false;
-                    }
-                }
-            }
-        }
+        let inflated = inflate(&free, &states, nx, ny, &disk);
         Self {
             columns,
             free: inflated,
@@ -656,6 +630,32 @@ pub fn rollout_on_map(
 }
 
 /// Drops the cells where the path goes straight on.
+/// `free` with every cell within `disk` of an obstacle column cleared (the clearance rule both
+/// robot-following grids share).
+fn inflate(
+    free: &[bool],
+    states: &[ColumnState],
+    nx: usize,
+    ny: usize,
+    disk: &[(isize, isize)],
+) -> Vec<bool> {
+    let mut inflated = free.to_vec();
+    for j in 0..ny {
+        for i in 0..nx {
+            if states[j * nx + i] != ColumnState::Obstacle {
+                continue;
+            }
+            for &(di, dj) in disk {
+                let (a, b) = (i as isize + di, j as isize + dj);
+                if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
+                    inflated[b as usize * nx + a as usize] = false;
+                }
+            }
+        }
+    }
+    inflated
+}
+
 fn simplify(cells: &[Cell]) -> Vec<Cell> {
     if cells.len() <= 2 {
         return cells.to_vec();
