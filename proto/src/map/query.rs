@@ -240,7 +240,9 @@ impl VoxelMap {
     /// surface whose distance field the map holds (a crossing is always bracketed by two
     /// samples at most one voxel apart near the surface, and no step exceeds
     /// `0.8·truncation`); in unknown space (unobserved voxels) it is one voxel, and unallocated
-    /// blocks are skipped whole (nothing in them is known). Crossings from negative to positive
+    /// blocks are skipped whole (nothing in them is known). A long step from free space that
+    /// lands in unknown space is walked again in half voxels, so a surface observed only as a
+    /// thin band (floor at grazing incidence) is not stepped over. Crossings from negative to positive
     /// (leaving an object, e.g. when the origin is inside one) are not hits; neither is a
     /// positive sample followed by unknown space.
     ///
@@ -286,8 +288,13 @@ impl VoxelMap {
         }
 
         let min_advance = 1e-3 * s;
+        let fine = 0.5 * s;
         let mut t = t_enter;
         let mut prev: Option<(f64, f64)> = None;
+        // After a long step from free space landed in unknown space, the stretch up to there is
+        // walked again in half voxels: a thin band of observed surface (floor seen at grazing
+        // incidence: the clamped distance right above it, nothing observed below) lies between.
+        let mut fine_until = f64::NEG_INFINITY;
         loop {
             let p = at(t);
             let step = if let Some(d) = self.sdf_at(p) {
@@ -299,8 +306,20 @@ impl VoxelMap {
                     return Some(self.refine_hit(origin, dir, (tp, dp), (t, d)));
                 }
                 prev = Some((t, d));
-                s.max(SAFE_STEP_FRACTION * d.abs())
+                if t < fine_until {
+                    fine
+                } else {
+                    s.max(SAFE_STEP_FRACTION * d.abs())
+                }
             } else {
+                if let Some((tp, dp)) = prev
+                    && dp > 0.0
+                    && t - tp > fine + min_advance
+                {
+                    fine_until = t;
+                    t = tp + fine;
+                    continue;
+                }
                 prev = None;
                 self.unallocated_exit(origin, dir, t).unwrap_or(s)
             };
@@ -637,5 +656,40 @@ mod tests {
         assert_eq!(h(0.4, 0.4, -0.1), None);
         assert_eq!(h(5.0, 0.4, 1.0), None);
         assert_eq!(h(f64::NAN, 0.4, 1.0), None);
+    }
+
+    #[test]
+    fn a_floor_seen_at_grazing_incidence_is_found_from_any_height() {
+        // A camera 0.3 m up sees floor 1.5 m away at sin θ = 0.2: the projective distance is
+        // z / sin θ, clamped above, and observed only 3 cm below the surface (the band behind it
+        // is the truncation along the ray). One layer of voxels on each side of z = 0 holds the
+        // zero crossing; long steps through the clamped free space used to jump over it.
+        let map = map_from_fn(
+            params(),
+            [-1, -1, -1],
+            [0, 0, 1],
+            |p| p[2] / 0.2,
+            |c| c[2] > -0.03,
+        );
+        let mut z = 0.2;
+        while z < 1.6 {
+            for (x, y) in [(0.01, 0.02), (-0.33, 0.17), (0.29, -0.35)] {
+                let h = map.top_surface_height(x, y, z);
+                assert!(
+                    h.is_some_and(|h| h.abs() < 5e-3),
+                    "from z = {z:.3} at ({x}, {y}): {h:?}"
+                );
+            }
+            z += 0.0137;
+        }
+        // A positive sample followed only by unknown space is still no surface.
+        let no_floor = map_from_fn(
+            params(),
+            [-1, -1, -1],
+            [0, 0, 1],
+            |p| p[2] / 0.2,
+            |c| c[2] > 0.0,
+        );
+        assert_eq!(no_floor.top_surface_height(0.01, 0.02, 1.0), None);
     }
 }
