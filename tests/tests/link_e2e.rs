@@ -353,8 +353,24 @@ async fn the_byte_budget_bounds_the_uplink_and_the_flush_matches() {
     let (up, _c) = uplink::start(c, map.clone(), Arc::new(SystemClock::new())).expect("uplink");
     // Grow much faster than the budget: ~40 new blocks (≈ 80 kB of poorly compressible
     // payload) every 100 ms for 1.5 s.
+    // Keyframes queued meanwhile (every third a scan view) take turns with the deltas rather
+    // than wait for the map to stop changing.
+    let keyframe = |id: u64| wire::Keyframe {
+        keyframe_id: id,
+        world_from_camera: Some(wire::Pose::from_isometry(
+            &nalgebra::Isometry3::translation(0.5, 0.5, 1.0),
+        )),
+        color_jpeg: (0..3000u32)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8)
+            .collect(),
+        scan_angle_index: id.is_multiple_of(3).then_some((id / 3 % 4) as u32),
+        ..Default::default()
+    };
     let mut worst = 0.0f64;
     for k in 0..15 {
+        if k < 5 {
+            up.push_keyframe(keyframe(k as u64 + 1));
+        }
         grow(&map, k, 40, 100 + k as u32);
         tokio::time::sleep(Duration::from_millis(100)).await;
         let received = server.hub.robots().first().map_or(0, |r| r.uplink_bytes) as f64;
@@ -370,6 +386,18 @@ async fn the_byte_budget_bounds_the_uplink_and_the_flush_matches() {
     assert!(
         during.deltas_sent < 15,
         "coalesced into fewer deltas than edits: {during:?}"
+    );
+    let arrived: Vec<(u64, Option<u32>)> = server
+        .hub
+        .with_mirror("drone1", |m| {
+            m.keyframes()
+                .map(|k| (k.keyframe.keyframe_id, k.keyframe.scan_angle_index))
+                .collect()
+        })
+        .expect("mirror");
+    assert!(
+        arrived.iter().any(|&(id, _)| id == 3) && arrived.len() as u64 + 1 >= during.deltas_sent,
+        "keyframes while the map outran the budget: {arrived:?}, {during:?}"
     );
     synced(&server.hub, &map).await;
     let stats = up.stats();

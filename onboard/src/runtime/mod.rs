@@ -569,7 +569,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
                 now,
                 Level::Info,
                 &format!(
-                    "status: {:?}, {} frames integrated ({:.0} Hz), {} dropped, map v{}, {} keyframes; uplink {} sessions, {} deltas, {} B",
+                    "status: {:?}, {} frames integrated ({:.0} Hz), {} dropped, map v{}, {} keyframes; uplink {} sessions, {} deltas, {} B, {} keyframes dropped",
                     rt.phase(),
                     stats.integrated,
                     stats.rate_hz,
@@ -578,7 +578,8 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
                     stats.keyframes,
                     u.sessions,
                     u.deltas_sent,
-                    u.bytes_sent
+                    u.bytes_sent,
+                    u.keyframes_dropped
                 ),
             );
         }

@@ -296,6 +296,22 @@ fn push_bounded<T>(q: &mut VecDeque<T>, cap: usize, item: T) -> bool {
     dropped
 }
 
+/// Queues a keyframe in a queue of at most `cap`, dropping the oldest that is not a scan view
+/// (a scan's marked views are what the server's ego views are built from) or, when every queued
+/// one is, the oldest; returns whether one was dropped.
+fn push_keyframe_bounded(q: &mut VecDeque<Keyframe>, cap: usize, kf: Keyframe) -> bool {
+    let mut dropped = false;
+    while q.len() >= cap.max(1) {
+        match q.iter().position(|k| k.scan_angle_index.is_none()) {
+            Some(i) => q.remove(i),
+            None => q.pop_front(),
+        };
+        dropped = true;
+    }
+    q.push_back(kf);
+    dropped
+}
+
 /// The robot's side of the uplink: give it what to send; never blocks.
 #[derive(Debug)]
 pub struct UplinkHandle {
@@ -314,7 +330,8 @@ impl std::fmt::Debug for Shared {
 impl UplinkHandle {
     /// Queues a keyframe (the oldest waiting one goes when the queue is full).
     pub fn push_keyframe(&self, kf: Keyframe) {
-        let dropped = push_bounded(&mut lock(&self.shared.queues).keyframes, self.caps.0, kf);
+        let dropped =
+            push_keyframe_bounded(&mut lock(&self.shared.queues).keyframes, self.caps.0, kf);
         if dropped {
             lock(&self.shared.stats).keyframes_dropped += 1;
         }
@@ -530,6 +547,8 @@ struct MapLink {
     /// Bytes sent and received over the last second: (stamp ns, bytes).
     up: VecDeque<(i64, u64)>,
     down: VecDeque<(i64, u64)>,
+    /// A delta went since the last keyframe: a queued keyframe goes before the next delta.
+    keyframe_owed: bool,
 }
 
 /// Bytes per second over the last second of `q` (older entries are dropped).
@@ -861,7 +880,9 @@ impl Runner {
         }))
     }
 
-    /// Sends what is due while the budget allows: acks, alerts, state, graph, map, keyframes.
+    /// Sends what is due while the budget allows: acks, alerts, state, graph, then map deltas and
+    /// keyframes taking turns (a scan view first), so neither starves the other when the map
+    /// changes faster than the budget carries it (its changes wait in the map, nothing is lost).
     async fn pump(
         &self,
         link: &mut MapLink,
@@ -899,8 +920,22 @@ impl Runner {
                         st.link = Some(stats);
                         uplink::Body::State(st)
                     })
+                } else if let Some(g) = q.topo.take() {
+                    Some(uplink::Body::TopoGraph(g))
+                } else if link.keyframe_owed
+                    || q.keyframes.iter().any(|k| k.scan_angle_index.is_some())
+                {
+                    let first = q
+                        .keyframes
+                        .iter()
+                        .position(|k| k.scan_angle_index.is_some())
+                        .unwrap_or(0);
+                    q.keyframes.remove(first).map(|k| {
+                        link.keyframe_owed = false;
+                        uplink::Body::Keyframe(k)
+                    })
                 } else {
-                    q.topo.take().map(uplink::Body::TopoGraph)
+                    None
                 }
             };
             let body = match body {
@@ -911,6 +946,7 @@ impl Runner {
                         link.sent_at = Some(now);
                         link.next_seq += 1;
                         link.base = Some(d.version);
+                        link.keyframe_owed = true;
                         let mut s = lock(&self.shared.stats);
                         s.deltas_sent += 1;
                         if d.full {
@@ -921,7 +957,10 @@ impl Runner {
                         uplink::Body::MapDelta(d)
                     }
                     None => match lock(&self.shared.queues).keyframes.pop_front() {
-                        Some(k) => uplink::Body::Keyframe(k),
+                        Some(k) => {
+                            link.keyframe_owed = false;
+                            uplink::Body::Keyframe(k)
+                        }
                         None => return Ok(()),
                     },
                 },
@@ -1003,6 +1042,27 @@ mod tests {
         assert!(!push_bounded(&mut q, 2, 2));
         assert!(push_bounded(&mut q, 2, 3));
         assert_eq!(q, [2, 3]);
+    }
+
+    #[test]
+    fn a_full_keyframe_queue_drops_the_oldest_that_is_not_a_scan_view() {
+        let kf = |id: u64, scan: Option<u32>| Keyframe {
+            keyframe_id: id,
+            scan_angle_index: scan,
+            ..Keyframe::default()
+        };
+        let ids = |q: &VecDeque<Keyframe>| q.iter().map(|k| k.keyframe_id).collect::<Vec<_>>();
+        let mut q = VecDeque::new();
+        assert!(!push_keyframe_bounded(&mut q, 3, kf(1, Some(0))));
+        assert!(!push_keyframe_bounded(&mut q, 3, kf(2, None)));
+        assert!(!push_keyframe_bounded(&mut q, 3, kf(3, Some(1))));
+        assert!(push_keyframe_bounded(&mut q, 3, kf(4, None)));
+        assert_eq!(ids(&q), [1, 3, 4]);
+        assert!(push_keyframe_bounded(&mut q, 3, kf(5, Some(2))));
+        assert_eq!(ids(&q), [1, 3, 5]);
+        // All scan views: the oldest goes.
+        assert!(push_keyframe_bounded(&mut q, 3, kf(6, Some(3))));
+        assert_eq!(ids(&q), [3, 5, 6]);
     }
 
     #[test]
