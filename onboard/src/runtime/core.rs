@@ -38,6 +38,9 @@ const SCAN_YAW_TOLERANCE_RAD: f64 = 0.06;
 const SCAN_SETTLE_S: f64 = 0.5;
 /// A scan fails when no frame arrives at an angle within this, seconds.
 const SCAN_VIEW_TIMEOUT_S: f64 = 5.0;
+/// A scan fails when a view's angle is not reached (and held) within this of turning toward
+/// it, seconds: a quarter turn takes a few seconds, so this is a stuck actuator.
+const SCAN_TURN_TIMEOUT_S: f64 = 30.0;
 /// The drone counts as at the takeoff height within this, metres.
 const TAKEOFF_TOLERANCE_M: f64 = 0.15;
 /// A rover turning its base for a scan view counts as at the angle within this (Nav2's own
@@ -173,6 +176,8 @@ struct ScanState {
     index: u32,
     commanded_yaw: f64,
     stage: ScanStage,
+    /// When turning toward this view began (again, after a hold).
+    view_since: Timestamp,
 }
 
 /// The goal a rover's Nav2 has (or will have once a hold clears).
@@ -687,7 +692,7 @@ impl Runtime {
                 self.cancel_pending(now, &text);
                 self.accept(id);
                 if !drone || self.phase == Phase::Airborne {
-                    self.start_scan(id, pose);
+                    self.start_scan(now, id, pose);
                 } else {
                     self.pending = Some(Pending::Scan(id));
                 }
@@ -761,7 +766,7 @@ impl Runtime {
         }
     }
 
-    fn start_scan(&mut self, command_id: u64, pose: &Isometry3<f64>) {
+    fn start_scan(&mut self, now: Timestamp, command_id: u64, pose: &Isometry3<f64>) {
         let yaw = yaw_of(pose);
         let mut position_m = position_of(pose);
         if self.kind == VehicleKind::Drone {
@@ -777,6 +782,7 @@ impl Runtime {
             index: 0,
             commanded_yaw: if servo { 0.0 } else { yaw },
             stage: ScanStage::Turning,
+            view_since: now,
         });
     }
 
@@ -851,12 +857,27 @@ impl Runtime {
                 .is_some_and(|y| angle_difference(target, y).abs() < axis.tolerance_rad);
         let commanded = s.commanded_yaw;
         if !proceed {
-            // A hold interrupts the view: settle again (and the timeout starts again) after it.
+            // A hold interrupts the view: settle again (and the timeouts start again) after it.
             s.stage = ScanStage::Turning;
+            s.view_since = now;
             return Some(commanded);
         }
         let secs = |a: Timestamp| (now.ns - a.ns) as f64 * 1e-9;
         match s.stage {
+            ScanStage::Turning | ScanStage::Settling(_)
+                if secs(s.view_since) > SCAN_TURN_TIMEOUT_S =>
+            {
+                let actual = axis.actual.map_or_else(
+                    || "unknown".to_owned(),
+                    |a| format!("{:.0}°", a.to_degrees()),
+                );
+                let text = format!(
+                    "scan angle {}° not reached within {SCAN_TURN_TIMEOUT_S:.0} s (wanted {:.0}°, at {actual})",
+                    s.index * 90,
+                    target.to_degrees()
+                );
+                self.cancel_scan(now, Failure::Timeout, &text);
+            }
             ScanStage::Turning => {
                 if at_angle {
                     s.stage = ScanStage::Settling(now);
@@ -873,6 +894,7 @@ impl Runtime {
                 if taken == Some((s.command_id, s.index)) {
                     s.index += 1;
                     s.stage = ScanStage::Turning;
+                    s.view_since = now;
                     if s.index == 4 {
                         let outcome = Outcome::Reached {
                             command_id: s.command_id,
@@ -1014,7 +1036,7 @@ impl Runtime {
                         self.phase = Phase::Airborne;
                         match self.pending.take() {
                             Some(Pending::GoTo(g)) if proceed => self.start_goto(now, g, p, map),
-                            Some(Pending::Scan(id)) if proceed => self.start_scan(id, p),
+                            Some(Pending::Scan(id)) if proceed => self.start_scan(now, id, p),
                             other => self.pending = other,
                         }
                     }
@@ -1030,7 +1052,7 @@ impl Runtime {
                         }
                         Some(Pending::Scan(id)) => {
                             if let Some(p) = pose {
-                                self.start_scan(id, p);
+                                self.start_scan(now, id, p);
                             }
                         }
                         None => {}

@@ -203,6 +203,47 @@ fn a_scan_turns_through_four_angles_and_waits_for_each_view() {
 }
 
 #[test]
+fn a_scan_whose_heading_never_reaches_a_view_fails_with_the_angles_instead_of_hanging() {
+    let map = open_map();
+    let (mut rt, mut now) = airborne(&map);
+    // The drone stays at its heading whatever it is told (a yaw that does not follow).
+    let p = pose(0.5, 0.0, H, 0.3);
+    rt.command(
+        t(now),
+        &downlink::Body::Scan(Scan { command_id: 2 }),
+        Some(&p),
+        &map,
+    );
+    let started = now;
+    let mut alerts = Vec::new();
+    while now - started < 40.0 {
+        let fx = rt.tick(t(now), &inputs(t(now), p, true, true), &map);
+        alerts.extend(fx.alerts);
+        if let Some(w) = rt.scan_want() {
+            rt.scan_view_taken(2, w.index);
+        }
+        now += 0.05;
+        if rt.action() != Some((2, ActionStatus::Running)) {
+            break;
+        }
+    }
+    assert_eq!(rt.action(), Some((2, ActionStatus::Failed)));
+    let failed_after = now - started;
+    assert!(
+        (30.0..31.0).contains(&failed_after),
+        "failed after {failed_after} s"
+    );
+    assert!(
+        alerts
+            .iter()
+            .any(|a| a.text.contains("scan angle 90° not reached") && a.text.contains("at 17°")),
+        "{alerts:?}"
+    );
+    // The drone holds where it is and takes the next command.
+    assert_eq!(rt.phase(), Phase::Airborne);
+}
+
+#[test]
 fn losing_the_server_holds_within_a_second_then_lands() {
     let map = open_map();
     let (mut rt, mut now) = airborne(&map);
