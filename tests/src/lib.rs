@@ -3,3 +3,4 @@
 //! This crate may depend on every other crate. Its tests live in `tests/tests/`.
 
 pub mod openai_server;
+pub mod workspace;

@@ -7,33 +7,10 @@
 //! Needs `node`, `/usr/bin/chromium` and `npm ci --prefix tests/browser` (all installed by
 //! `.ci/run`); without them it fails under `CI=true` and skips with a message elsewhere.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn target_dir() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| root().join("target"), PathBuf::from)
-}
-
-/// Builds `bin` of `package` with cargo (same target directory), as the other end-to-end tests.
-fn binary(package: &str, bin: &str) -> PathBuf {
-    let path = target_dir().join("debug").join(bin);
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let status = Command::new(&cargo)
-        .args(["build", "-p", package, "--bin", bin])
-        .current_dir(root())
-        .env("CARGO_TARGET_DIR", target_dir())
-        .status()
-        .unwrap_or_else(|e| panic!("cannot run {cargo} to build {bin}: {e}"));
-    assert!(
-        status.success() && path.exists(),
-        "`cargo build -p {package} --bin {bin}` exited with {status}; this test needs it"
-    );
-    path
-}
+use gta_tests::workspace::{binary, root, target_dir};
 
 /// What is missing for the browser test, if anything.
 fn missing(browser_dir: &Path) -> Vec<String> {

@@ -14,9 +14,10 @@
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::{Mutex, MutexGuard, OnceLock, PoisonError};
+use std::sync::{Mutex, MutexGuard, PoisonError};
 
 use gta_tests::openai_server::{OpenAiServer, Reply};
+use gta_tests::workspace;
 use serde_json::Value;
 
 /// DDS domains of these missions. Every valid id (0–232) is used by some test; these are shared
@@ -28,41 +29,11 @@ const DOMAIN_OPENAI: u16 = 213;
 /// The missions' camera stream.
 const CAMERA: &str = "160x120@15";
 
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn target_dir() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| root().join("target"), PathBuf::from)
-}
-
 /// One mission at a time, and the three binaries built once (debug, same target directory).
 fn mission_lock() -> MutexGuard<'static, ()> {
     static LOCK: Mutex<()> = Mutex::new(());
-    static BUILT: OnceLock<()> = OnceLock::new();
     let guard = LOCK.lock().unwrap_or_else(PoisonError::into_inner);
-    BUILT.get_or_init(|| {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let status = Command::new(&cargo)
-            .args([
-                "build",
-                "-p",
-                "gta-sim",
-                "-p",
-                "gta-onboard",
-                "-p",
-                "gta-offboard",
-            ])
-            .current_dir(root())
-            .env("CARGO_TARGET_DIR", target_dir())
-            .status()
-            .unwrap_or_else(|e| panic!("cannot run {cargo}: {e}"));
-        assert!(
-            status.success(),
-            "`cargo build -p gta-sim -p gta-onboard -p gta-offboard` exited with {status}; these \
-             tests need the three binaries"
-        );
-    });
+    workspace::build(&["gta-sim", "gta-onboard", "gta-offboard"]);
     guard
 }
 
@@ -74,7 +45,7 @@ fn scratch(name: &str) -> PathBuf {
 
 /// `gta-sim run ARGS --out DIR`; its stdout, stderr and exit status.
 fn run(args: &[&str], out: &Path, env: &[(&str, &str)]) -> (String, String, bool) {
-    let sim = target_dir().join("debug").join("gta-sim");
+    let sim = workspace::debug_path("gta-sim");
     let mut c = Command::new(&sim);
     // A quarter of the default camera's pixels: each frame is a quarter of the DDS fragments,
     // so a loaded machine running the debug binaries still delivers whole frames.

@@ -20,7 +20,6 @@
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::OnceLock;
 use std::time::Duration;
 
 use gta_offboard::link::{self, Mirror, ServerConfig, ServerCredentials, TokenStore};
@@ -28,6 +27,7 @@ use gta_onboard::config::{Config, MavlinkFlavor};
 use gta_proto::wire::{
     AckReason, ActionStatus, AlertKind, ControlMode, GoTo, Scan, Vec3, downlink,
 };
+use gta_tests::workspace::{binary, root};
 
 const ROBOT: &str = "sim-drone";
 /// DDS domains of these tests. (The range given for it, 240–249, is past the last valid DDS
@@ -37,38 +37,6 @@ const DOMAIN: u16 = 231;
 /// The ArduPilot test's domain (shared the same way).
 const DOMAIN_ARDUPILOT: u16 = 230;
 const FLIGHT_HEIGHT_M: f64 = 1.2;
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn target_dir() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| root().join("target"), PathBuf::from)
-}
-
-/// Builds `bin` of `package` with cargo (same target directory) once per test process.
-fn binary(package: &'static str, bin: &'static str) -> PathBuf {
-    static BUILT: OnceLock<std::sync::Mutex<Vec<(String, PathBuf)>>> = OnceLock::new();
-    let built = BUILT.get_or_init(Default::default);
-    let mut built = built.lock().unwrap();
-    if let Some((_, p)) = built.iter().find(|(b, _)| b == bin) {
-        return p.clone();
-    }
-    let path = target_dir().join("debug").join(bin);
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let status = Command::new(&cargo)
-        .args(["build", "-p", package, "--bin", bin])
-        .current_dir(root())
-        .env("CARGO_TARGET_DIR", target_dir())
-        .status()
-        .unwrap_or_else(|e| panic!("cannot run {cargo} to build {bin}: {e}"));
-    assert!(
-        status.success() && path.exists(),
-        "`cargo build -p {package} --bin {bin}` exited with {status}; this test needs it"
-    );
-    built.push((bin.to_owned(), path.clone()));
-    path
-}
 
 fn free_udp_port() -> u16 {
     UdpSocket::bind("127.0.0.1:0")
@@ -188,9 +156,19 @@ async fn wait_for<T>(
         }
         assert!(
             waited < limit,
-            "{what}: not within {} s (robots: {:?})",
+            "{what}: not within {} s (robots: {:?}; the robot's state and last alerts: {})",
             limit.as_secs(),
-            hub.robots()
+            hub.robots(),
+            hub.with_mirror(ROBOT, |m| {
+                let n = m.alerts().len();
+                let alerts: Vec<_> = m
+                    .alerts()
+                    .skip(n.saturating_sub(5))
+                    .map(|a| a.text.clone())
+                    .collect();
+                format!("{:?}; {alerts:?}", m.state())
+            })
+            .unwrap_or_default()
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
         waited += Duration::from_millis(50);

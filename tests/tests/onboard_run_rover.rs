@@ -31,35 +31,11 @@ use std::time::Duration;
 use gta_offboard::link::{self, Mirror, ServerConfig, ServerCredentials, TokenStore};
 use gta_onboard::config::Config;
 use gta_proto::wire::{AckReason, ActionStatus, GoTo, Scan, Vec3, downlink};
+use gta_tests::workspace::{binary, root};
 
 const ROBOT: &str = "sim-rover";
 const DOMAIN: u16 = 228;
 const SEED: &str = "3";
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn target_dir() -> PathBuf {
-    std::env::var_os("CARGO_TARGET_DIR").map_or_else(|| root().join("target"), PathBuf::from)
-}
-
-/// Builds `bin` of `package` with cargo (same target directory).
-fn binary(package: &str, bin: &str) -> PathBuf {
-    let path = target_dir().join("debug").join(bin);
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let status = Command::new(&cargo)
-        .args(["build", "-p", package, "--bin", bin])
-        .current_dir(root())
-        .env("CARGO_TARGET_DIR", target_dir())
-        .status()
-        .unwrap_or_else(|e| panic!("cannot run {cargo} to build {bin}: {e}"));
-    assert!(
-        status.success() && path.exists(),
-        "`cargo build -p {package} --bin {bin}` exited with {status}; this test needs it"
-    );
-    path
-}
 
 /// A child process killed on drop (its log's tail printed when the test fails).
 struct Proc {
