@@ -629,6 +629,10 @@ pub fn step_config(vehicle: VehicleKind, s: &StepSection) -> StepConfig {
         // 0.45 m (the step, 0.1 m, is the default); the floor grid follows that rule
         c.nav.robot_radius_m = 0.28;
         c.nav.robot_height_m = 0.45;
+        // and `blind_radius_m` 0.6: its level camera 0.3 m up (vertical field of view 64°)
+        // first sees the floor about 0.5 m from its centre; unobserved floor within that counts
+        // as free on both sides
+        c.nav.occupied_radius_m = 0.6;
     }
     if let Some(d) = s.d_max_m {
         c.decode.d_max_m = d;

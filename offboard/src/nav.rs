@@ -237,15 +237,18 @@ impl NavGrid {
 
     /// A ground robot's grid over `columns` (which give the cells and the BEV's floor): a cell is
     /// traversable iff the robot at `position_xy` would pass through it in its `GoTo` validation
-    /// with `band` (its own z as the floor) and `clearance_m` (robot radius + margin); see the
-    /// module docs.
+    /// with `band` (its own z as the floor), `clearance_m` (robot radius + margin) and
+    /// `start_free_radius_m` (unobserved floor within this of the robot counts as free: the
+    /// camera's blind zone, at least the clearance); see the module docs.
     pub fn from_floor(
         columns: ColumnGrid,
         map: &VoxelMap,
         band: FloorBand,
         clearance_m: f64,
+        start_free_radius_m: f64,
         position_xy: [f64; 2],
     ) -> Self {
+        let start_free_radius_m = start_free_radius_m.max(clearance_m);
         let (nx, ny) = (columns.nx, columns.ny);
         let states: Vec<ColumnState> = (0..ny)
             .into_par_iter()
@@ -269,7 +272,8 @@ impl NavGrid {
                     // The robot is there; its camera does not see the ground it stands on. A
                     // goal there still needs a surface (the robot checks the target's floor).
                     ColumnState::Unknown => {
-                        let near = (x - position_xy[0]).hypot(y - position_xy[1]) <= clearance_m;
+                        let near =
+                            (x - position_xy[0]).hypot(y - position_xy[1]) <= start_free_radius_m;
                         let surface = near
                             && map
                                 .top_surface_height(x, y, band.floor_z_m + band.body_height_m)

@@ -227,6 +227,7 @@ pub fn prepare_cached(
                 body_height_m: config.nav.robot_height_m,
             },
             config.nav.robot_radius_m,
+            config.nav.occupied_radius_m,
             [world.position.x, world.position.y],
         ),
     };

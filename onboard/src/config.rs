@@ -694,6 +694,11 @@ pub struct Motion {
     /// Rover: the robot's height, camera included; this band above the floor must be free,
     /// metres.
     pub robot_height_m: f64,
+    /// Rover: the camera does not see the floor closer than this to the robot's centre (its
+    /// lowest ray meets the floor there), metres. Floor the map has not observed within this of
+    /// the robot counts as free for planning (the robot stands on it; an obstacle seen there
+    /// still blocks). Absent: the clearance.
+    pub blind_radius_m: Option<f64>,
 }
 
 impl Default for Motion {
@@ -707,6 +712,7 @@ impl Default for Motion {
             flight_height_m: 1.2,
             max_floor_step_m: 0.1,
             robot_height_m: 0.5,
+            blind_radius_m: None,
         }
     }
 }
@@ -723,6 +729,14 @@ impl Motion {
     /// Radius plus margin: the clearance paths keep from obstacles, metres.
     pub fn clearance_m(&self) -> f64 {
         self.robot_radius_m + self.clearance_margin_m
+    }
+
+    /// How far around the robot unobserved space counts as free for planning: the rover's
+    /// [`Motion::blind_radius_m`], else the clearance (the space the robot itself fills).
+    pub fn start_free_radius_m(&self) -> f64 {
+        self.blind_radius_m
+            .unwrap_or_else(|| self.clearance_m())
+            .max(self.clearance_m())
     }
 }
 

@@ -140,6 +140,9 @@ pub struct Params {
     pub flight_height_m: f64,
     /// Most cells the path search expands.
     pub max_expansions: usize,
+    /// Unobserved columns within this of the robot count as free (at least the clearance: the
+    /// robot fills that space; a rover's camera may not see the floor farther out either).
+    pub start_free_radius_m: f64,
 }
 
 impl Params {
@@ -153,6 +156,7 @@ impl Params {
             max_floor_step_m: config.motion.max_floor_step_m,
             flight_height_m: config.motion.flight_height_m,
             max_expansions: 400_000,
+            start_free_radius_m: config.motion.start_free_radius_m(),
         }
     }
 }
@@ -387,8 +391,9 @@ struct Grid<'a> {
     near_obstacle: Vec<Option<bool>>,
     /// Cell offsets within the clearance (a disk).
     disk: Vec<(isize, isize)>,
-    /// Where the robot is: unseen columns within the clearance of it are free (the robot is
-    /// there; its camera does not see the space it occupies).
+    /// Where the robot is: unseen columns within the start-free radius of it are free (the
+    /// robot is there; its camera does not see the space it occupies, nor a rover's floor
+    /// right around it).
     start_xy: [f64; 2],
 }
 
@@ -430,7 +435,8 @@ impl<'a> Grid<'a> {
         let (x, y) = self.center(c);
         let mut col = self.probe.column(x, y);
         if col == Column::Unknown
-            && (x - self.start_xy[0]).hypot(y - self.start_xy[1]) <= self.probe.params.clearance_m
+            && (x - self.start_xy[0]).hypot(y - self.start_xy[1])
+                <= self.probe.params.start_free_radius_m
         {
             col = Column::Free;
         }

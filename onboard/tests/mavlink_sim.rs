@@ -221,6 +221,7 @@ fn executor() -> Executor {
             max_floor_step_m: 0.1,
             flight_height_m: HEIGHT_M,
             max_expansions: 400_000,
+            start_free_radius_m: 0.3,
         },
     })
 }

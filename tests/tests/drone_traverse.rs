@@ -182,6 +182,7 @@ fn onboard_params() -> Params {
         max_floor_step_m: 0.1,
         flight_height_m: FLIGHT_HEIGHT_M,
         max_expansions: 400_000,
+        start_free_radius_m: CLEARANCE_M,
     }
 }
 
@@ -325,11 +326,11 @@ const ROVER_CLEARANCE_M: f64 = 0.28;
 const ROVER_BODY_M: f64 = 0.45;
 const ROVER_STEP_M: f64 = 0.1;
 const ROVER_D_MAX_M: f64 = 3.0;
-/// The mapping camera: 0.6 m up, 30° down. (The simulated rover's camera, 0.3 m up and level,
-/// leaves a map on which `top_surface_height` finds the floor in few columns, about 100 of the
-/// first room's 6400 here, too few targets to compare; the rule compared is the same.)
-const ROVER_CAMERA_M: f64 = 0.6;
-const ROVER_TILT_DEG: f64 = 30.0;
+/// The rover's blind zone: unobserved floor within this of it counts as free (both sides).
+const ROVER_BLIND_M: f64 = 0.6;
+/// The mapping camera: the simulated rover's, 0.3 m up and level (floor at grazing incidence).
+const ROVER_CAMERA_M: f64 = 0.3;
+const ROVER_TILT_DEG: f64 = 0.0;
 
 /// [`scene`] with a bench top at z ∈ [0.55, 0.8] the rover passes under.
 fn rover_scene() -> Room {
@@ -351,6 +352,7 @@ fn rover_params() -> Params {
         max_floor_step_m: ROVER_STEP_M,
         flight_height_m: FLIGHT_HEIGHT_M,
         max_expansions: 400_000,
+        start_free_radius_m: ROVER_BLIND_M,
     }
 }
 
@@ -365,6 +367,7 @@ fn rover_grid(map: &VoxelMap, robot: [f64; 2]) -> NavGrid {
             body_height_m: ROVER_BODY_M,
         },
         ROVER_CLEARANCE_M,
+        ROVER_BLIND_M,
         robot,
     )
 }

@@ -74,6 +74,7 @@ fn params() -> ExecutorParams {
             max_floor_step_m: 0.1,
             flight_height_m: 1.5,
             max_expansions: 400_000,
+            start_free_radius_m: 0.3,
         },
     }
 }

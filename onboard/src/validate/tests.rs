@@ -84,6 +84,7 @@ fn rover() -> Params {
         max_floor_step_m: 0.1,
         flight_height_m: 1.2,
         max_expansions: 400_000,
+        start_free_radius_m: 0.28,
     }
 }
 
