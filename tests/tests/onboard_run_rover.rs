@@ -9,8 +9,7 @@
 //! `GoTo` into a wall the map saw is refused with its reason; Ctrl-C ends the robot cleanly
 //! with its recording closed; the simulator saw no collision. The same scenario with a `GoTo`
 //! to a point of floor the robot's own validation accepts on the mirror, reached through Nav2
-//! per the simulator's truth within 0.3 m, is `rover_goes_to_an_observed_point_through_nav2`,
-//! ignored for now (see its comment).
+//! per the simulator's truth within 0.3 m, is `rover_goes_to_an_observed_point_through_nav2`.
 //!
 //! DDS domain 228: inside the range gta-sim's own unit tests pick from (220..=231), which run
 //! in another test binary (cargo runs test binaries one after another).
@@ -226,13 +225,10 @@ fn rover_maps_scans_with_its_servo_refuses_a_wall_and_stops_on_ctrl_c() {
     scenario(false);
 }
 
-/// Ignored for now: on the rover's map, floor seen from the camera's 0.3 m at 1–2 m (grazing
-/// incidence, 8–17°) holds only a thin band of voxels at the surface: the projective TSDF puts
-/// the clamped truncation value (0.15 m) just above it, and `VoxelMap::top_surface_height`'s
-/// ray cast steps 0.12 m from there straight into the unobserved voxels below, so the column
-/// has "no floor" and every `GoTo` there is refused ("the local map has not observed a floor").
+/// A `GoTo` to floor the map observed 1–2 m away (seen at grazing incidence from the camera's
+/// 0.3 m), which the robot validates (unobserved floor within its 0.6 m blind radius counts as
+/// free), reached through Nav2.
 #[test]
-#[ignore = "GoTo validation finds no floor on the rover's map at 1-2 m (grazing incidence); see the doc comment"]
 fn rover_goes_to_an_observed_point_through_nav2() {
     scenario(true);
 }
