@@ -5,6 +5,7 @@
 //!
 //! - the oracle drone behind the PX4-like and the ArduPilot-like flight controller reaches the
 //!   goal of episode 101 (SR 1), with the world paused while the brain thinks;
+//! - the oracle rover behind the emulated Nav2 (ROS 2) reaches the same goal (SR 1, SPL > 0.8);
 //! - the `openai` brain against the loopback OpenAI-compatible server (`gta_tests::openai_server`,
 //!   a stand-in for a paid model): a 429 with `Retry-After` is waited out, a malformed answer is
 //!   sent back with its error, and the episode ends on the model's `stop`.
@@ -25,6 +26,7 @@ use serde_json::Value;
 const DOMAIN_PX4: u16 = 211;
 const DOMAIN_ARDUPILOT: u16 = 212;
 const DOMAIN_OPENAI: u16 = 213;
+const DOMAIN_ROVER: u16 = 214;
 
 /// The missions' camera stream.
 const CAMERA: &str = "160x120@15";
@@ -113,26 +115,24 @@ fn check_folder(out: &Path) {
     assert!(mcaps >= 1, "no MCAP recording in {}", robot.display());
 }
 
-fn oracle_drone(autopilot: &str, domain: u16) {
+/// The oracle brain on episode 101 with `vehicle` (`args` pick it), scored on the truth: SR 1,
+/// SPL above `min_spl`, NE under 3 m.
+fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) {
     let _one = mission_lock();
-    let out = scratch(&format!("drone-{autopilot}"));
+    let out = scratch(name);
     let domain = domain.to_string();
-    let (stdout, stderr, ok) = run(
-        &[
-            "--episode",
-            "101",
-            "--autopilot",
-            autopilot,
-            "--brain",
-            "oracle",
-            "--ros-domain",
-            &domain,
-            "--max-time-s",
-            "240",
-        ],
-        &out,
-        &[],
-    );
+    let mut all = vec![
+        "--episode",
+        "101",
+        "--brain",
+        "oracle",
+        "--ros-domain",
+        &domain,
+        "--max-time-s",
+        "240",
+    ];
+    all.extend_from_slice(args);
+    let (stdout, stderr, ok) = run(&all, &out, &[]);
     assert!(
         ok,
         "gta-sim run failed\nstdout:\n{stdout}\nstderr:\n{stderr}"
@@ -147,7 +147,10 @@ fn oracle_drone(autopilot: &str, domain: u16) {
     assert_eq!(m["status"], "stopped", "{m:#}\n{stdout}");
     let metrics = &m["metrics"];
     assert_eq!(metrics["success"].as_f64(), Some(1.0), "{m:#}\n{stdout}");
-    assert!(metrics["spl"].as_f64().is_some_and(|s| s > 0.5), "{m:#}");
+    assert!(
+        metrics["spl"].as_f64().is_some_and(|s| s > min_spl),
+        "{m:#}\n{stdout}"
+    );
     assert!(
         metrics["distance_to_goal"]
             .as_f64()
@@ -159,12 +162,24 @@ fn oracle_drone(autopilot: &str, domain: u16) {
 
 #[test]
 fn the_oracle_drone_reaches_the_goal_behind_px4() {
-    oracle_drone("px4", DOMAIN_PX4);
+    oracle("drone-px4", &["--autopilot", "px4"], DOMAIN_PX4, 0.5);
 }
 
 #[test]
 fn the_oracle_drone_reaches_the_goal_behind_ardupilot() {
-    oracle_drone("ardupilot", DOMAIN_ARDUPILOT);
+    oracle(
+        "drone-ardupilot",
+        &["--autopilot", "ardupilot"],
+        DOMAIN_ARDUPILOT,
+        0.5,
+    );
+}
+
+/// The rover behind the emulated Nav2 over ROS 2: the floor its level camera sees at grazing
+/// incidence is enough for the server's waypoints and the robot's validation alike.
+#[test]
+fn the_oracle_rover_reaches_the_goal_through_nav2() {
+    oracle("rover", &["--vehicle", "rover"], DOMAIN_ROVER, 0.8);
 }
 
 #[test]
