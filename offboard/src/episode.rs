@@ -22,7 +22,7 @@
 //! [`EpisodeReport`] (prompt text, image labels, reply, parsed action, waypoint, outcome) for
 //! the operator API and the transcript.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
@@ -191,6 +191,85 @@ pub struct EpisodeReport {
     pub started_ns: i64,
     /// Server clock at the end, nanoseconds.
     pub ended_ns: Option<i64>,
+    /// What an evaluator attached after the end ([`EpisodeManager::attach_metrics`]: NE, SR,
+    /// SPL, nDTW, …, by name); `None` until then. The server has no ground truth of its own.
+    pub metrics: Option<BTreeMap<String, f64>>,
+}
+
+impl EpisodeReport {
+    /// The length of [`Self::trajectory_m`], metres.
+    pub fn path_length_m(&self) -> f64 {
+        self.trajectory_m
+            .windows(2)
+            .map(|w| {
+                let d = [w[1][0] - w[0][0], w[1][1] - w[0][1], w[1][2] - w[0][2]];
+                (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+            })
+            .sum()
+    }
+
+    /// From the start to the end (or to `now_ns` while it runs), seconds.
+    pub fn duration_s(&self, now_ns: i64) -> f64 {
+        let end = self.ended_ns.unwrap_or(now_ns);
+        end.saturating_sub(self.started_ns) as f64 / 1e9
+    }
+
+    /// The list entry of this episode.
+    pub fn summary(&self, now_ns: i64) -> EpisodeSummary {
+        EpisodeSummary {
+            episode_id: self.episode_id,
+            robot_id: self.robot_id.clone(),
+            instruction: self.instruction.clone(),
+            brain: self.brain.clone(),
+            status: self.status,
+            reason: self.reason.clone(),
+            steps: self.step,
+            started_ns: self.started_ns,
+            ended_ns: self.ended_ns,
+            duration_s: self.duration_s(now_ns),
+            path_length_m: self.path_length_m(),
+            usage: self.usage,
+            tokens: self.usage.prompt_tokens + self.usage.completion_tokens,
+            cost_usd: self.cost_usd,
+            metrics: self.metrics.clone(),
+        }
+    }
+}
+
+/// One entry of the episode history (`GET /api/episodes`): what the server itself knows, and
+/// the metrics an evaluator attached.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeSummary {
+    /// Episode number on this server.
+    pub episode_id: u64,
+    /// The robot.
+    pub robot_id: String,
+    /// The instruction.
+    pub instruction: String,
+    /// The brain's name.
+    pub brain: String,
+    /// Where it is (its outcome once ended).
+    pub status: EpisodeStatus,
+    /// Why it ended.
+    pub reason: Option<String>,
+    /// Steps begun.
+    pub steps: u32,
+    /// Server clock at the start, nanoseconds.
+    pub started_ns: i64,
+    /// Server clock at the end, nanoseconds.
+    pub ended_ns: Option<i64>,
+    /// From the start to the end (or now, while it runs), seconds.
+    pub duration_s: f64,
+    /// The length of the path the server recorded, metres.
+    pub path_length_m: f64,
+    /// Tokens used.
+    pub usage: Usage,
+    /// Prompt and completion tokens together.
+    pub tokens: u64,
+    /// What they cost, USD (`None` without a price).
+    pub cost_usd: Option<f64>,
+    /// The evaluator's metrics, when attached.
+    pub metrics: Option<BTreeMap<String, f64>>,
 }
 
 /// What the operator asks of a running episode.
@@ -259,14 +338,89 @@ pub enum EpisodeError {
     /// The request cannot be served as given.
     #[error("{0}")]
     BadRequest(String),
+    /// No episode with this id is kept.
+    #[error(
+        "no episode {0} on this server (never started, or dropped: the last \
+         {MAX_EPISODES_PER_ROBOT} per robot are kept)"
+    )]
+    UnknownEpisode(u64),
+    /// The episode has not ended yet.
+    #[error("episode {0} has not ended yet")]
+    NotEnded(u64),
 }
 
 /// Images kept for the transcript, all steps together, bytes (the oldest go first).
 pub const MAX_IMAGE_BYTES: usize = 256 << 20;
 
+/// Episodes kept per robot (the oldest is dropped first, counted in
+/// [`EpisodeManager::dropped_episodes`]). Only a robot's latest episode keeps its step images;
+/// older ones keep their report and the trajectory picture rendered when they ended.
+pub const MAX_EPISODES_PER_ROBOT: usize = 32;
+
+/// The most metrics one episode takes.
+pub const MAX_METRICS: usize = 64;
+
+/// The longest metric name, bytes.
+pub const MAX_METRIC_NAME: usize = 64;
+
+/// Checks an evaluator's metrics: a JSON object of at most [`MAX_METRICS`] finite numbers,
+/// named with `A-Z a-z 0-9 _ - .` (at most [`MAX_METRIC_NAME`] bytes). The error names what
+/// was wrong.
+pub fn validate_metrics(value: &serde_json::Value) -> Result<BTreeMap<String, f64>, String> {
+    let serde_json::Value::Object(obj) = value else {
+        return Err(format!(
+            "the metrics must be a JSON object of numbers, e.g. {{\"spl\": 0.8}}, not {}",
+            json_kind(value)
+        ));
+    };
+    if obj.is_empty() {
+        return Err("the metrics object is empty".into());
+    }
+    if obj.len() > MAX_METRICS {
+        return Err(format!(
+            "{} metrics; at most {MAX_METRICS} are taken",
+            obj.len()
+        ));
+    }
+    let mut out = BTreeMap::new();
+    for (name, v) in obj {
+        let name_ok = !name.is_empty()
+            && name.len() <= MAX_METRIC_NAME
+            && name
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'));
+        if !name_ok {
+            return Err(format!(
+                "metric name {name:?} is not 1 to {MAX_METRIC_NAME} of A-Z a-z 0-9 _ - ."
+            ));
+        }
+        let x = v
+            .as_f64()
+            .ok_or_else(|| format!("metric {name:?} is {}, not a number", json_kind(v)))?;
+        if !x.is_finite() {
+            return Err(format!("metric {name:?} is not finite"));
+        }
+        out.insert(name.clone(), x);
+    }
+    Ok(out)
+}
+
+fn json_kind(v: &serde_json::Value) -> &'static str {
+    match v {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "an array",
+        serde_json::Value::Object(_) => "an object",
+    }
+}
+
 struct Shared {
     report: EpisodeReport,
     bev_png: Option<Arc<[u8]>>,
+    /// The trajectory picture rendered when the episode ended (no reference or goal).
+    final_picture: Option<Arc<[u8]>>,
     /// `(step, label, PNG)` of every image shown to the brain, oldest first.
     images: std::collections::VecDeque<(u32, String, Arc<[u8]>)>,
     image_bytes: usize,
@@ -306,7 +460,25 @@ struct ManagerInner {
     settings: EpisodeSettings,
     brain: BrainSource,
     episodes: Mutex<HashMap<String, Handle>>,
+    history: Mutex<History>,
     next_episode: AtomicU64,
+}
+
+/// Every kept episode, oldest first.
+#[derive(Default)]
+struct History {
+    kept: VecDeque<(u64, String, Arc<Mutex<Shared>>)>,
+    dropped: u64,
+}
+
+/// A trajectory picture and whether it is the one rendered at the episode's end (`true`) or
+/// rendered now on the robot's current map (`false`).
+#[derive(Debug, Clone)]
+pub struct Picture {
+    /// The PNG.
+    pub png: Arc<[u8]>,
+    /// Rendered when the episode ended.
+    pub at_end: bool,
 }
 
 /// Every robot's episode on one server. Cheap to clone.
@@ -340,6 +512,7 @@ impl EpisodeManager {
                 settings,
                 brain,
                 episodes: Mutex::new(HashMap::new()),
+                history: Mutex::new(History::default()),
                 next_episode: AtomicU64::new(1),
             }),
         }
@@ -348,6 +521,11 @@ impl EpisodeManager {
     /// The hub.
     pub fn hub(&self) -> &Hub {
         &self.inner.hub
+    }
+
+    /// The server clock now, nanoseconds.
+    pub fn now_ns(&self) -> i64 {
+        self.inner.clock.now().ns
     }
 
     /// A fresh command id (for operator commands too).
@@ -442,10 +620,12 @@ impl EpisodeManager {
             cost_usd: None,
             started_ns: self.inner.clock.now().ns,
             ended_ns: None,
+            metrics: None,
         };
         let shared = Arc::new(Mutex::new(Shared {
             report: report.clone(),
             bev_png: None,
+            final_picture: None,
             images: std::collections::VecDeque::new(),
             image_bytes: 0,
         }));
@@ -471,14 +651,134 @@ impl EpisodeManager {
             sim_pause,
         };
         tokio::spawn(runner.run());
-        episodes.insert(
+        {
+            let mut history = lock(&self.inner.history);
+            history
+                .kept
+                .push_back((report.episode_id, robot_id.to_owned(), shared.clone()));
+            let mine = history.kept.iter().filter(|e| e.1 == robot_id).count();
+            if mine > MAX_EPISODES_PER_ROBOT
+                && let Some(at) = history.kept.iter().position(|e| e.1 == robot_id)
+            {
+                history.kept.remove(at);
+                history.dropped += 1;
+            }
+        }
+        let previous = episodes.insert(
             robot_id.to_owned(),
             Handle {
                 shared,
                 control: control_tx,
             },
         );
+        // The previous episode stays in the history; its step images go (memory).
+        if let Some(p) = previous {
+            let mut sh = lock(&p.shared);
+            sh.images.clear();
+            sh.image_bytes = 0;
+            sh.bev_png = None;
+        }
         Ok(report)
+    }
+
+    /// The kept episode `episode_id`'s shared part.
+    fn kept(&self, episode_id: u64) -> Result<Arc<Mutex<Shared>>, EpisodeError> {
+        lock(&self.inner.history)
+            .kept
+            .iter()
+            .find(|e| e.0 == episode_id)
+            .map(|e| e.2.clone())
+            .ok_or(EpisodeError::UnknownEpisode(episode_id))
+    }
+
+    /// Every kept episode of every robot, newest first.
+    pub fn episodes(&self) -> Vec<EpisodeSummary> {
+        let now = self.inner.clock.now().ns;
+        let kept: Vec<_> = lock(&self.inner.history)
+            .kept
+            .iter()
+            .rev()
+            .map(|e| e.2.clone())
+            .collect();
+        kept.iter().map(|sh| lock(sh).report.summary(now)).collect()
+    }
+
+    /// Episodes dropped from the history so far (beyond [`MAX_EPISODES_PER_ROBOT`]).
+    pub fn dropped_episodes(&self) -> u64 {
+        lock(&self.inner.history).dropped
+    }
+
+    /// A copy of the kept episode `episode_id`.
+    pub fn episode(&self, episode_id: u64) -> Result<EpisodeReport, EpisodeError> {
+        let shared = self.kept(episode_id)?;
+        let report = lock(&shared).report.clone();
+        Ok(report)
+    }
+
+    /// An image step `step` of episode `episode_id` showed the brain ([`Self::step_image`]);
+    /// only a robot's latest episode keeps them.
+    pub fn episode_step_image(&self, episode_id: u64, step: u32, slug: &str) -> Option<Arc<[u8]>> {
+        let shared = self.kept(episode_id).ok()?;
+        let sh = lock(&shared);
+        sh.images
+            .iter()
+            .find(|(s, l, _)| *s == step && image_slug(l) == slug)
+            .map(|(_, _, png)| png.clone())
+    }
+
+    /// Whether episode `episode_id` still has the image (`step`, `label`).
+    pub fn has_step_image(&self, episode_id: u64, step: u32, label: &str) -> bool {
+        self.kept(episode_id).is_ok_and(|shared| {
+            lock(&shared)
+                .images
+                .iter()
+                .any(|(s, l, _)| *s == step && l == label)
+        })
+    }
+
+    /// Attaches an evaluator's metrics ([`validate_metrics`]) to the ended episode
+    /// `episode_id`, replacing any attached before; the updated report.
+    pub fn attach_metrics(
+        &self,
+        episode_id: u64,
+        metrics: &serde_json::Value,
+    ) -> Result<EpisodeReport, EpisodeError> {
+        let shared = self.kept(episode_id)?;
+        let metrics = validate_metrics(metrics).map_err(EpisodeError::BadRequest)?;
+        let mut sh = lock(&shared);
+        if !sh.report.status.is_finished() {
+            return Err(EpisodeError::NotEnded(episode_id));
+        }
+        sh.report.metrics = Some(metrics);
+        Ok(sh.report.clone())
+    }
+
+    /// Episode `episode_id`'s trajectory picture: with no `reference` or `goal`, the one
+    /// rendered when it ended; otherwise (or while it runs, or when that render failed)
+    /// rendered now on its robot's current map ([`Self::trajectory_png`]).
+    pub fn episode_trajectory_png(
+        &self,
+        episode_id: u64,
+        reference: &[[f64; 3]],
+        goal: Option<[f64; 3]>,
+        success_radius_m: f64,
+    ) -> Result<Picture, EpisodeError> {
+        let shared = self.kept(episode_id)?;
+        let (report, stored) = {
+            let sh = lock(&shared);
+            (sh.report.clone(), sh.final_picture.clone())
+        };
+        if let Some(png) = stored
+            && reference.is_empty()
+            && goal.is_none()
+        {
+            return Ok(Picture { png, at_end: true });
+        }
+        let png = self.render_picture(&report, reference, goal, success_radius_m)?;
+        Ok(Picture {
+            png: Arc::from(png),
+            at_end: false,
+        })
     }
 
     /// Pauses, resumes or stops `robot_id`'s episode.
@@ -546,6 +846,28 @@ impl EpisodeManager {
         let report = self
             .report(robot_id)
             .ok_or_else(|| EpisodeError::NoEpisode(robot_id.to_owned()))?;
+        self.render_picture(&report, reference, goal, success_radius_m)
+    }
+
+    /// The trajectory picture of `report` on its robot's current map.
+    fn render_picture(
+        &self,
+        report: &EpisodeReport,
+        reference: &[[f64; 3]],
+        goal: Option<[f64; 3]>,
+        success_radius_m: f64,
+    ) -> Result<Vec<u8>, EpisodeError> {
+        let finite = |p: &[f64; 3]| p.iter().all(|v| v.is_finite());
+        let valid = reference.iter().all(finite)
+            && goal.as_ref().is_none_or(finite)
+            && success_radius_m.is_finite()
+            && success_radius_m >= 0.0;
+        if !valid {
+            return Err(EpisodeError::BadRequest(
+                "reference_path, goal and success_radius_m must be finite (the radius ≥ 0)".into(),
+            ));
+        }
+        let robot_id = report.robot_id.as_str();
         let mirror = self
             .inner
             .hub
@@ -680,6 +1002,9 @@ struct Runner {
     sim_pause: Option<Arc<SimPause>>,
 }
 
+/// The success ring of a trajectory picture without an evaluation's goal, metres.
+pub const DEFAULT_SUCCESS_RADIUS_M: f64 = 3.0;
+
 /// Steps in a row with no usable answer after which the episode fails; before that the robot
 /// holds, scans (so the next step sees more of where it is) and the episode goes on.
 const MAX_UNUSABLE_STEPS: u32 = 3;
@@ -800,6 +1125,17 @@ impl Runner {
             self.hold();
         }
         self.finish(status, reason);
+        // The picture for the history, on the map as it is at the end (the robot may be gone
+        // later). Without a map or pose there is none; the history then renders on request.
+        let report = lock(&self.shared).report.clone();
+        let manager = self.manager.clone();
+        let png = tokio::task::spawn_blocking(move || {
+            manager.render_picture(&report, &[], None, DEFAULT_SUCCESS_RADIUS_M)
+        })
+        .await;
+        if let Ok(Ok(png)) = png {
+            self.update(|sh| sh.final_picture = Some(Arc::from(png)));
+        }
     }
 
     /// The episode; `Err((status, reason))` ends it (a stop too).

@@ -16,6 +16,12 @@
 //! | `GET /api/robots/{id}/bev.png` | the last BEV the model saw (`image/png`) |
 //! | `POST /api/robots/{id}/episode/trajectory.png` | the episode's trajectory picture for people (`image/png`): the whole map, the path travelled, waypoints, the robot; body `{"reference_path": [[x,y,z], ...], "goal": [x,y,z], "success_radius_m": 3.0}` (each optional; robot frame) adds an evaluation's reference and goal; `404` no episode, `400` bad body |
 //! | `GET /api/robots/{id}/episode/steps/{n}/{image}.png` | an image step `n` showed the model, by its label with `_` for spaces (the `images` of its exchanges): `bev`, `view_0`..`view_3`, `imagined_1`..; all steps' images are kept up to 256 MiB per episode, the oldest dropped first (then 404) |
+//! | `GET /api/episodes` | the episode history, newest first, every robot: `{"episodes": [{"episode_id", "robot_id", "instruction", "brain", "status", "reason", "steps", "started_ns", "ended_ns", "duration_s", "path_length_m", "usage", "tokens", "cost_usd", "metrics"}], "dropped": n, "kept_per_robot": 32}`; the last 32 episodes per robot are kept (the oldest dropped and counted); `metrics` is `null` until an evaluator attaches them |
+//! | `GET /api/episodes/{episode_id}` | a kept episode's full report (as `GET /api/robots/{id}/episode`) with `path_length_m` and `duration_s`; `404` unknown or dropped, `400` not a number |
+//! | `GET /api/episodes/{episode_id}/trajectory.png` | its trajectory picture (`image/png`), rendered when it ended on the map as it was then (`x-gta-picture: at-end`); while it runs, or with a `POST` body as for `.../episode/trajectory.png` (reference, goal), rendered now on the robot's current map (`x-gta-picture: live`; `409` when the robot has gone) |
+//! | `GET /api/episodes/{episode_id}/transcript` | `{"episode_id", "robot_id", "instruction", "brain", "status", "reason", "checklist": [exchange], "steps": [{"step", "position_m", "yaw_rad", "thought", "checklist", "action", "view", "waypoint_m", "command_id", "outcome", "brain_ms", "overhead_ms", "exchanges": [exchange]}]}`, an exchange `{"purpose", "prompt", "images": [{"label", "url"}], "reply", "model", "latency_ms", "error"}`; `url` is `null` once the image was dropped (only a robot's latest episode keeps its images) |
+//! | `GET /api/episodes/{episode_id}/steps/{n}/{image}.png` | an image of that episode, as `.../episode/steps/{n}/{image}.png` |
+//! | `PUT` or `POST /api/episodes/{episode_id}/metrics` | an evaluator attaches an ended episode's metrics: body a JSON object of at most 64 finite numbers (`{"distance_to_goal": 1.2, "success": 1, "spl": 0.8, "ndtw": 0.7, ...}`, names `A-Z a-z 0-9 _ - .`, at most 64 bytes; 16 KiB at most), replacing any attached before; `200` the episode's history entry; `400` not JSON / not an object / a value not a number (the error names it), `404` unknown episode, `409` not ended yet, `413` too large |
 //!
 //! The live state:
 //! ```json
@@ -48,7 +54,10 @@ use axum::routing::{get, post};
 use gta_proto::wire::{self, downlink};
 use serde_json::{Value, json};
 
-use crate::episode::{Control, EpisodeError, EpisodeManager, EpisodeSpec};
+use crate::episode::{
+    Control, DEFAULT_SUCCESS_RADIUS_M, EpisodeError, EpisodeManager, EpisodeSpec,
+    MAX_EPISODES_PER_ROBOT, image_slug,
+};
 use crate::link::{Event, SendError};
 
 /// The API's shared state.
@@ -142,6 +151,21 @@ pub fn router(manager: EpisodeManager, token: &str, ack_timeout: Duration) -> Ro
             get(step_image),
         )
         .route("/api/robots/{id}/{command}", post(command))
+        .route("/api/episodes", get(list_episodes))
+        .route("/api/episodes/{episode}", get(past_episode))
+        .route(
+            "/api/episodes/{episode}/trajectory.png",
+            get(past_trajectory_png).post(past_trajectory_png),
+        )
+        .route("/api/episodes/{episode}/transcript", get(past_transcript))
+        .route(
+            "/api/episodes/{episode}/steps/{step}/{image}",
+            get(past_step_image),
+        )
+        .route(
+            "/api/episodes/{episode}/metrics",
+            axum::routing::put(attach_metrics).post(attach_metrics),
+        )
         .with_state(state);
     // The web console (issue 7): the page at `/` and the live stream, see [`crate::console`].
     crate::console::with_console(api, token)
@@ -331,8 +355,9 @@ fn episode_error(e: &EpisodeError) -> ApiError {
     let status = match e {
         EpisodeError::NotConnected(_)
         | EpisodeError::AlreadyRunning(_)
-        | EpisodeError::Finished(_) => StatusCode::CONFLICT,
-        EpisodeError::NoEpisode(_) => StatusCode::NOT_FOUND,
+        | EpisodeError::Finished(_)
+        | EpisodeError::NotEnded(_) => StatusCode::CONFLICT,
+        EpisodeError::NoEpisode(_) | EpisodeError::UnknownEpisode(_) => StatusCode::NOT_FOUND,
         EpisodeError::BadRequest(_) => StatusCode::BAD_REQUEST,
     };
     ApiError::new(status, e.to_string())
@@ -429,7 +454,26 @@ struct TrajectoryRequest {
 }
 
 fn default_success_radius() -> f64 {
-    3.0
+    DEFAULT_SUCCESS_RADIUS_M
+}
+
+/// A trajectory request body; empty means none.
+fn trajectory_request(body: &[u8]) -> Result<TrajectoryRequest, ApiError> {
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Ok(TrajectoryRequest {
+            reference_path: Vec::new(),
+            goal: None,
+            success_radius_m: default_success_radius(),
+        });
+    }
+    serde_json::from_slice(body).map_err(|e| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!(
+                "the body is not {{\"reference_path\"?, \"goal\"?, \"success_radius_m\"?}}: {e}"
+            ),
+        )
+    })
 }
 
 async fn trajectory_png(
@@ -439,22 +483,7 @@ async fn trajectory_png(
     body: Bytes,
 ) -> Result<Response, ApiError> {
     known(&state, &id)?;
-    let req: TrajectoryRequest = if body.iter().all(u8::is_ascii_whitespace) {
-        TrajectoryRequest {
-            reference_path: Vec::new(),
-            goal: None,
-            success_radius_m: default_success_radius(),
-        }
-    } else {
-        serde_json::from_slice(&body).map_err(|e| {
-            ApiError::new(
-                StatusCode::BAD_REQUEST,
-                format!(
-                    "the body is not {{\"reference_path\"?, \"goal\"?, \"success_radius_m\"?}}: {e}"
-                ),
-            )
-        })?
-    };
+    let req = trajectory_request(&body)?;
     let manager = state.manager.clone();
     let png = tokio::task::spawn_blocking(move || {
         manager.trajectory_png(&id, &req.reference_path, req.goal, req.success_radius_m)
@@ -548,4 +577,198 @@ async fn command(
             }),
         )),
     }
+}
+
+/// The largest metrics body, bytes.
+pub const MAX_METRICS_BODY: usize = 16 << 10;
+
+/// `{episode}` as an episode id.
+fn episode_id(text: &str) -> Result<u64, ApiError> {
+    text.parse().map_err(|_| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!("{text:?} is not an episode id (a positive integer)"),
+        )
+    })
+}
+
+async fn list_episodes(_: Authorized, State(state): State<ApiState>) -> axum::Json<Value> {
+    axum::Json(json!({
+        "episodes": state.manager.episodes(),
+        "dropped": state.manager.dropped_episodes(),
+        "kept_per_robot": MAX_EPISODES_PER_ROBOT,
+    }))
+}
+
+async fn past_episode(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path(episode): Path<String>,
+) -> Result<axum::Json<Value>, ApiError> {
+    let r = state
+        .manager
+        .episode(episode_id(&episode)?)
+        .map_err(|e| episode_error(&e))?;
+    let now = state.manager.now_ns();
+    let mut out = report_json(&r)?;
+    if let Some(obj) = out.0.as_object_mut() {
+        obj.insert("path_length_m".into(), json!(r.path_length_m()));
+        obj.insert("duration_s".into(), json!(r.duration_s(now)));
+    }
+    Ok(out)
+}
+
+async fn past_trajectory_png(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path(episode): Path<String>,
+    body: Bytes,
+) -> Result<Response, ApiError> {
+    let id = episode_id(&episode)?;
+    let req = trajectory_request(&body)?;
+    let manager = state.manager.clone();
+    let pic = tokio::task::spawn_blocking(move || {
+        manager.episode_trajectory_png(id, &req.reference_path, req.goal, req.success_radius_m)
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+    .map_err(|e| match e {
+        EpisodeError::NotConnected(_) => ApiError::new(
+            StatusCode::CONFLICT,
+            format!("episode {id} has no picture from its end and its robot has gone: {e}"),
+        ),
+        e => episode_error(&e),
+    })?;
+    let origin = if pic.at_end { "at-end" } else { "live" };
+    Ok((
+        [
+            (header::CONTENT_TYPE, "image/png"),
+            (header::HeaderName::from_static("x-gta-picture"), origin),
+        ],
+        pic.png.to_vec(),
+    )
+        .into_response())
+}
+
+async fn past_transcript(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path(episode): Path<String>,
+) -> Result<axum::Json<Value>, ApiError> {
+    let id = episode_id(&episode)?;
+    let r = state.manager.episode(id).map_err(|e| episode_error(&e))?;
+    let exchange = |step: u32, x: &crate::episode::Exchange| {
+        let images: Vec<Value> =
+            x.images
+                .iter()
+                .map(|label| {
+                    let url = state.manager.has_step_image(id, step, label).then(|| {
+                        format!("/api/episodes/{id}/steps/{step}/{}.png", image_slug(label))
+                    });
+                    json!({ "label": label, "url": url })
+                })
+                .collect();
+        json!({
+            "purpose": x.purpose,
+            "prompt": x.prompt,
+            "images": images,
+            "reply": x.reply,
+            "model": x.model,
+            "latency_ms": x.latency_ms,
+            "error": x.error,
+        })
+    };
+    let checklist: Vec<Value> = r
+        .checklist_exchanges
+        .iter()
+        .map(|x| exchange(0, x))
+        .collect();
+    let steps: Vec<Value> = r
+        .steps
+        .iter()
+        .map(|s| {
+            json!({
+                "step": s.step,
+                "position_m": s.position_m,
+                "yaw_rad": s.yaw_rad,
+                "thought": s.thought,
+                "checklist": s.checklist,
+                "action": s.action,
+                "view": s.view,
+                "waypoint_m": s.waypoint_m,
+                "command_id": s.command_id,
+                "outcome": s.outcome,
+                "brain_ms": s.brain_ms,
+                "overhead_ms": s.overhead_ms,
+                "exchanges": s.exchanges.iter().map(|x| exchange(s.step, x)).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    Ok(axum::Json(json!({
+        "episode_id": r.episode_id,
+        "robot_id": r.robot_id,
+        "instruction": r.instruction,
+        "brain": r.brain,
+        "status": r.status,
+        "reason": r.reason,
+        "checklist": checklist,
+        "steps": steps,
+    })))
+}
+
+async fn past_step_image(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path((episode, step, image)): Path<(String, u32, String)>,
+) -> Result<Response, ApiError> {
+    let id = episode_id(&episode)?;
+    let slug = image.strip_suffix(".png").unwrap_or(&image);
+    let png = state
+        .manager
+        .episode_step_image(id, step, slug)
+        .ok_or_else(|| {
+            ApiError::new(
+                StatusCode::NOT_FOUND,
+                format!(
+                    "episode {id} has no image {image:?} at step {step} (only a robot's latest \
+                     episode keeps its images)"
+                ),
+            )
+        })?;
+    Ok(([(header::CONTENT_TYPE, "image/png")], png.to_vec()).into_response())
+}
+
+async fn attach_metrics(
+    _: Authorized,
+    State(state): State<ApiState>,
+    Path(episode): Path<String>,
+    body: Bytes,
+) -> Result<axum::Json<Value>, ApiError> {
+    let id = episode_id(&episode)?;
+    if body.len() > MAX_METRICS_BODY {
+        return Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!(
+                "the metrics body is {} bytes; at most {MAX_METRICS_BODY} are taken",
+                body.len()
+            ),
+        ));
+    }
+    let value: Value = serde_json::from_slice(&body).map_err(|e| {
+        ApiError::new(
+            StatusCode::BAD_REQUEST,
+            format!(
+                "the metrics body is not JSON ({e}); send an object of finite numbers, e.g. \
+                 {{\"spl\": 0.8}} (NaN and Infinity are not JSON numbers)"
+            ),
+        )
+    })?;
+    let r = state
+        .manager
+        .attach_metrics(id, &value)
+        .map_err(|e| episode_error(&e))?;
+    let now = state.manager.now_ns();
+    serde_json::to_value(r.summary(now))
+        .map(axum::Json)
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))
 }

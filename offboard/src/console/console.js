@@ -274,80 +274,174 @@ function startBody() {
 
 // --- past episodes -----------------------------------------------------------------------
 
+let shownEpisode = null;
+
+function cell(tr, v) {
+  const td = document.createElement('td');
+  td.textContent = v === null || v === undefined ? '–' : String(v);
+  tr.appendChild(td);
+  return td;
+}
+
+function metricsText(m) {
+  if (!m) return '–';
+  return Object.entries(m).map(([k, v]) => k + ' ' + Number(v).toFixed(2)).join(' · ');
+}
+
 async function loadEpisodes() {
   const body = $('episode-list').querySelector('tbody');
-  body.innerHTML = '';
-  if (!robot) return;
   let r;
-  try { r = await api('GET', '/api/robots/' + encodeURIComponent(robot) + '/episode'); } catch (e) { return; }
-  if (!r.ok) {
-    body.innerHTML = '<tr><td colspan="7" class="muted">no episode yet</td></tr>';
+  try { r = await api('GET', '/api/episodes'); } catch (e) { return; }
+  body.innerHTML = '';
+  if (!r.ok || !r.data.episodes.length) {
+    body.innerHTML = '<tr><td colspan="10" class="muted">no episode yet</td></tr>';
     return;
   }
-  const ep = r.data;
-  const tr = document.createElement('tr');
-  const dur = ep.ended_ns && ep.started_ns ? ((ep.ended_ns - ep.started_ns) / 1e9).toFixed(1) + ' s' : 'running';
-  const usage = ep.usage ? (ep.usage.prompt_tokens + ep.usage.completion_tokens) : '–';
-  for (const v of [ep.episode_id, ep.instruction, ep.brain, ep.status + (ep.reason ? ' (' + ep.reason + ')' : ''), ep.step, dur, usage]) {
-    const td = document.createElement('td');
-    td.textContent = String(v);
-    tr.appendChild(td);
+  const eps = r.data.episodes;
+  $('episode-note').textContent = 'The episodes this server has run, every robot, newest first (the last ' +
+    r.data.kept_per_robot + ' per robot are kept' + (r.data.dropped ? '; ' + r.data.dropped + ' older ones dropped' : '') + ').';
+  for (const ep of eps) {
+    const tr = document.createElement('tr');
+    tr.dataset.episodeId = String(ep.episode_id);
+    const running = !ep.ended_ns;
+    for (const v of [ep.episode_id, ep.robot_id, ep.instruction, ep.status + (ep.reason ? ' (' + ep.reason + ')' : ''), ep.steps,
+      fmt(ep.duration_s, 1) + ' s' + (running ? ' (running)' : ''), fmt(ep.path_length_m, 2) + ' m', ep.tokens,
+      ep.cost_usd === null ? '–' : '$' + fmt(ep.cost_usd, 4), metricsText(ep.metrics)]) cell(tr, v);
+    tr.onclick = () => showEpisode(ep.episode_id);
+    body.appendChild(tr);
   }
-  tr.onclick = () => showEpisode(ep);
-  body.appendChild(tr);
-  showEpisode(ep);
+  const keep = eps.some((e) => e.episode_id === shownEpisode) ? shownEpisode : eps[0].episode_id;
+  showEpisode(keep);
 }
 
-// The server's trajectory picture (the final map, the path, the waypoints); the canvas sketch
-// stays when there is none (no map yet, or the robot has gone).
-async function showTrajectoryPicture() {
+// The server's trajectory picture (the map at the episode's end, the path, the waypoints); the
+// canvas sketch stays when there is none (no map yet, or the robot has gone).
+async function showTrajectoryPicture(id) {
   const img = $('trajectory-picture');
-  try {
-    const r = await fetch('/api/robots/' + encodeURIComponent(robot) + '/episode/trajectory.png', {
-      method: 'POST', headers: { Authorization: 'Bearer ' + token, 'Content-Type': 'application/json' }, body: '{}',
-    });
-    if (!r.ok) { img.hidden = true; return; }
-    if (img.src) URL.revokeObjectURL(img.src);
-    img.src = URL.createObjectURL(await r.blob());
-    img.hidden = false;
-    $('trajectory').hidden = true;
-  } catch (e) {
-    img.hidden = true;
-  }
+  const ok = await loadImage(img, '/api/episodes/' + id + '/trajectory.png');
+  if (shownEpisode !== id) return;
+  img.hidden = !ok;
+  $('trajectory').hidden = ok;
 }
 
-function showEpisode(ep) {
-  $('ed-id').textContent = '#' + ep.episode_id + ': ' + ep.instruction;
+function drawSketch(pts) {
   const c = $('trajectory');
   const g = c.getContext('2d');
   g.fillStyle = '#000';
   g.fillRect(0, 0, c.width, c.height);
-  const pts = ep.trajectory_m || [];
-  if (pts.length) {
-    const xs = pts.map((p) => p[0]);
-    const ys = pts.map((p) => p[1]);
-    const x0 = Math.min(...xs); const y0 = Math.min(...ys);
-    const span = Math.max(Math.max(...xs) - x0, Math.max(...ys) - y0, 1);
-    const sc = (c.width - 20) / span;
-    g.strokeStyle = '#3fb950';
-    g.lineWidth = 2;
-    g.beginPath();
-    pts.forEach((p, i) => {
-      const x = 10 + (p[0] - x0) * sc; const y = c.height - 10 - (p[1] - y0) * sc;
-      if (i) g.lineTo(x, y); else g.moveTo(x, y);
-    });
-    g.stroke();
+  if (!pts.length) return;
+  const xs = pts.map((p) => p[0]);
+  const ys = pts.map((p) => p[1]);
+  const x0 = Math.min(...xs); const y0 = Math.min(...ys);
+  const span = Math.max(Math.max(...xs) - x0, Math.max(...ys) - y0, 1);
+  const sc = (c.width - 20) / span;
+  g.strokeStyle = '#3fb950';
+  g.lineWidth = 2;
+  g.beginPath();
+  pts.forEach((p, i) => {
+    const x = 10 + (p[0] - x0) * sc; const y = c.height - 10 - (p[1] - y0) * sc;
+    if (i) g.lineTo(x, y); else g.moveTo(x, y);
+  });
+  g.stroke();
+}
+
+function fillDl(dl, rows) {
+  dl.innerHTML = '';
+  for (const [k, v] of rows) {
+    const dt = document.createElement('dt'); dt.textContent = k; dl.appendChild(dt);
+    const dd = document.createElement('dd'); dd.textContent = v; dd.dataset.key = k; dl.appendChild(dd);
   }
-  showTrajectoryPicture();
+}
+
+async function showEpisode(id) {
+  shownEpisode = id;
+  for (const tr of $('episode-list').querySelectorAll('tbody tr')) tr.classList.toggle('selected', tr.dataset.episodeId === String(id));
+  let r;
+  try { r = await api('GET', '/api/episodes/' + id); } catch (e) { return; }
+  if (!r.ok || shownEpisode !== id) return;
+  const ep = r.data;
+  $('ed-id').textContent = '#' + ep.episode_id + ' (' + ep.robot_id + '): ' + ep.instruction;
+  const usage = ep.usage || { prompt_tokens: 0, completion_tokens: 0 };
+  fillDl($('episode-facts'), [
+    ['status', ep.status + (ep.reason ? ' (' + ep.reason + ')' : '')],
+    ['brain', ep.brain],
+    ['steps', String(ep.step)],
+    ['duration', fmt(ep.duration_s, 1) + ' s' + (ep.ended_ns ? '' : ' (running)')],
+    ['path length', fmt(ep.path_length_m, 2) + ' m'],
+    ['tokens', usage.prompt_tokens + ' prompt + ' + usage.completion_tokens + ' completion'],
+    ['cost', ep.cost_usd === null ? '– (no price)' : '$' + fmt(ep.cost_usd, 4)],
+    ['started', new Date(ep.started_ns / 1e6).toISOString()],
+    ['ended', ep.ended_ns ? new Date(ep.ended_ns / 1e6).toISOString() : '–'],
+  ]);
+  const m = ep.metrics;
+  fillDl($('episode-metrics'), m ? Object.entries(m).map(([k, v]) => [k, String(v)]) : []);
+  $('metrics-note').textContent = m ? 'attached by the evaluator' : 'none attached (the server has no ground truth; an evaluator posts them)';
+  drawSketch(ep.trajectory_m || []);
+  $('trajectory').hidden = false;
+  showTrajectoryPicture(id);
+  loadTranscript(id);
+}
+
+function pre(text, cls) {
+  const p = document.createElement('pre');
+  p.className = 'pre' + (cls ? ' ' + cls : '');
+  p.textContent = text;
+  return p;
+}
+
+function exchangeView(x) {
+  const d = document.createElement('details');
+  d.className = 'exchange';
+  const s = document.createElement('summary');
+  s.textContent = x.purpose + (x.model ? ' · ' + x.model : '') + ' · ' + fmt(x.latency_ms, 0) + ' ms' + (x.error ? ' · ERROR: ' + x.error : '');
+  if (x.error) s.className = 'msg bad';
+  d.appendChild(s);
+  d.appendChild(pre(x.prompt, 'prompt'));
+  const imgs = document.createElement('div');
+  imgs.className = 'views';
+  for (const im of x.images || []) {
+    if (!im.url) { imgs.appendChild(pre(im.label + ' (image dropped)', 'muted')); continue; }
+    const img = document.createElement('img');
+    img.className = 'view'; img.alt = im.label; img.title = im.label; img.dataset.url = im.url;
+    imgs.appendChild(img);
+  }
+  d.appendChild(imgs);
+  d.appendChild(pre(x.reply === null ? '(no reply)' : x.reply, 'reply'));
+  d.addEventListener('toggle', () => {
+    if (!d.open) return;
+    for (const img of imgs.querySelectorAll('img[data-url]')) {
+      if (!img.src) loadImage(img, img.dataset.url);
+    }
+  });
+  return d;
+}
+
+async function loadTranscript(id) {
   const t = $('transcript');
+  let r;
+  try { r = await api('GET', '/api/episodes/' + id + '/transcript'); } catch (e) { return; }
+  if (!r.ok || shownEpisode !== id) return;
   t.innerHTML = '';
-  for (const s of ep.steps || []) {
+  const tr = r.data;
+  if ((tr.checklist || []).length) {
     const d = document.createElement('div');
-    d.className = 'step pre';
-    d.textContent = 'step ' + s.step + ' · ' + (s.action || '') + ' → ' + (s.outcome || '') + '\n' + (s.thought || '') +
-      ((s.checklist || []).length ? '\n' + s.checklist.join('\n') : '');
+    d.className = 'step';
+    d.appendChild(pre('checklist call'));
+    for (const x of tr.checklist) d.appendChild(exchangeView(x));
     t.appendChild(d);
   }
+  for (const s of tr.steps || []) {
+    const d = document.createElement('div');
+    d.className = 'step';
+    d.dataset.step = String(s.step);
+    d.appendChild(pre('step ' + s.step + ' at ' + (s.position_m || []).map((v) => v.toFixed(2)).join(', ') +
+      ' · ' + (s.action || '(no action)') + ' → ' + (s.outcome || '') +
+      (s.waypoint_m ? ' · waypoint ' + s.waypoint_m.map((v) => v.toFixed(2)).join(', ') : '') + '\n' + (s.thought || '') +
+      ((s.checklist || []).length ? '\n' + s.checklist.join('\n') : '')));
+    for (const x of s.exchanges || []) d.appendChild(exchangeView(x));
+    t.appendChild(d);
+  }
+  if (!t.children.length) t.textContent = 'no step yet';
 }
 
 // --- wiring ------------------------------------------------------------------------------
