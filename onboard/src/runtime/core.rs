@@ -835,7 +835,6 @@ impl Runtime {
         now: Timestamp,
         dt: f64,
         axis: &ScanAxis,
-        pose: Option<&Isometry3<f64>>,
         proceed: bool,
     ) -> Option<f64> {
         let taken = self.scan_taken;
@@ -901,7 +900,9 @@ impl Runtime {
                             position_m: s.position_m,
                         };
                         self.scan = None;
-                        self.finish(now, &outcome, pose);
+                        // Turning in place is no arrival: the graph's visit counts (and its
+                        // loop alert) are for places the robot comes back to.
+                        self.finish(now, &outcome, None);
                     }
                 } else if secs(since) > SCAN_VIEW_TIMEOUT_S {
                     let text = format!("no camera frame at scan angle {}°", s.index * 90);
@@ -1082,7 +1083,7 @@ impl Runtime {
             self.cancel_pending(now, "aborted by the safety supervisor");
         }
         if let Some(axis) = self.scan_axis(v)
-            && let Some(yaw) = self.step_scan(now, dt, &axis, pose, proceed)
+            && let Some(yaw) = self.step_scan(now, dt, &axis, proceed)
             && let Some(s) = &self.scan
         {
             self.executor.set_hold(Setpoint {
@@ -1129,7 +1130,7 @@ impl Runtime {
         let servo = self.scan_mode == ScanMode::Servo;
         if let Some(axis) = self.scan_axis(v) {
             let index = self.scan.map(|s| s.index);
-            let commanded = self.step_scan(now, dt, &axis, pose, proceed);
+            let commanded = self.step_scan(now, dt, &axis, proceed);
             if servo {
                 fx.servo_rad = commanded;
             } else if let (Some(s), Some(yaw)) = (self.scan, commanded)

@@ -170,8 +170,10 @@ fn a_scan_turns_through_four_angles_and_waits_for_each_view() {
         &map,
     );
     let mut views = Vec::new();
+    let mut graph = None;
     for _ in 0..2000 {
         let fx = rt.tick(t(now), &inputs(t(now), p, true, true), &map);
+        graph = fx.topo.or(graph);
         if let Some(sp) = fx.tick.and_then(|k| k.setpoint) {
             p = pose(
                 sp.position_m[0],
@@ -193,6 +195,8 @@ fn a_scan_turns_through_four_angles_and_waits_for_each_view() {
     }
     assert_eq!(rt.action(), Some((2, ActionStatus::Succeeded)));
     assert_eq!(views.len(), 4);
+    // Turning in place is no arrival: no visit counted, so the graph did not change.
+    assert_eq!(graph, None, "the scan changed the graph");
     for (i, y) in views.iter().enumerate() {
         let want = 0.3 + i as f64 * FRAC_PI_2;
         assert!(
