@@ -1112,7 +1112,6 @@ impl Runtime {
         decision: &Decision,
         fx: &mut Effects,
     ) {
-        let pose = v.pose.as_ref();
         let mut response = decision.response;
         if self.operator_hold && response == Response::Proceed {
             response = Response::PauseInPlace;
