@@ -51,7 +51,8 @@ function startRun() {
     child.stdout.on('data', onData);
     child.stderr.on('data', onData);
     exited.then((e) => rej(new Error('gta-sim exited before the console was up: ' + JSON.stringify(e))));
-    setTimeout(() => rej(new Error('gta-sim printed no operator console URL in 300 s')), 300_000);
+    // unref: a pending limit must not keep node alive once the test is done
+    setTimeout(() => rej(new Error('gta-sim printed no operator console URL in 300 s')), 300_000).unref();
   });
   return { url, exited };
 }
@@ -134,7 +135,7 @@ async function main() {
   await shot(page, '06-episodes');
 
   // The episode ended, so gta-sim run finishes by itself.
-  const exit = await Promise.race([run.exited, new Promise((r) => setTimeout(() => r(null), 120_000))]);
+  const exit = await Promise.race([run.exited, new Promise((r) => setTimeout(() => r(null), 120_000).unref())]);
   say('gta-sim exit:', JSON.stringify(exit));
   if (!exit) throw new Error('gta-sim run did not end after the episode ended');
 }
@@ -153,6 +154,7 @@ try {
   await main();
   await cleanup();
   say('PASS; screenshots in', artifacts);
+  process.exit(0);
 } catch (e) {
   say('FAIL:', e && e.stack ? e.stack : e);
   for (const p of (context ? context.pages() : [])) await shot(p, 'failure').catch(() => {});
