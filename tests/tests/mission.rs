@@ -143,6 +143,8 @@ fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) {
         "{stdout}"
     );
     check_folder(&out);
+    // the scores went to the server's episode history too (a refusal would be noted)
+    assert!(!stdout.contains("metrics not attached"), "{stdout}");
     let m = read_json(&out.join("metrics.json"));
     assert_eq!(m["status"], "stopped", "{m:#}\n{stdout}");
     let metrics = &m["metrics"];

@@ -700,13 +700,15 @@ pub fn run(
         &serde_json::to_string_pretty(&episode_json).unwrap_or_default(),
     )?;
 
-    // Stop the robot first (it lands or stops), then the world, then the server.
+    // Stop the robot first (it lands or stops), then the world (which writes the true
+    // trajectory), score it, give the server the scores for its episode history, then stop it.
     onboard.stop(GRACE);
     sim.stop(GRACE);
-    offboard.stop(GRACE);
 
     let status = episode_json["status"].as_str().unwrap_or("?").to_owned();
     let metrics = score(config, &episode, &out, status == "stopped")?;
+    attach_metrics(&api, &episode_json, &metrics, progress);
+    offboard.stop(GRACE);
     write(
         &out.join("metrics.json"),
         &serde_json::to_string_pretty(&json!({
@@ -802,6 +804,40 @@ fn is_terminal(status: &Value) -> bool {
         status.as_str(),
         Some("stopped" | "failed" | "aborted" | "limit_reached")
     )
+}
+
+/// Attaches the episode's scores to the server's record of it (`PUT /api/episodes/{id}/metrics`,
+/// shown on the console's past-episodes page); a refusal is only noted, the run folder has them.
+fn attach_metrics(
+    api: &Client,
+    episode_json: &Value,
+    metrics: &EpisodeMetrics,
+    progress: &mut dyn FnMut(Progress),
+) {
+    let Some(id) = episode_json["episode_id"].as_u64() else {
+        progress(Progress::Note(
+            "the server's episode has no id: its metrics stay in the run folder".to_owned(),
+        ));
+        return;
+    };
+    let body = match serde_json::to_value(metrics) {
+        Ok(b) => b,
+        Err(e) => {
+            progress(Progress::Note(format!("metrics not attached: {e}")));
+            return;
+        }
+    };
+    match api.request("PUT", &format!("/api/episodes/{id}/metrics"), Some(&body)) {
+        Ok(r) if r.status == 200 => {}
+        Ok(r) => progress(Progress::Note(format!(
+            "metrics not attached to the server's episode {id}: it answered {}: {}",
+            r.status,
+            r.text()
+        ))),
+        Err(e) => progress(Progress::Note(format!(
+            "metrics not attached to the server's episode {id}: {e}"
+        ))),
+    }
 }
 
 /// Scores the true trajectory the simulator reported. The drone's positions are taken on the
