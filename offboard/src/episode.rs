@@ -833,23 +833,14 @@ impl EpisodeManager {
         goal: Option<[f64; 3]>,
         success_radius_m: f64,
     ) -> Result<Vec<u8>, EpisodeError> {
-        let finite = |p: &[f64; 3]| p.iter().all(|v| v.is_finite());
-        let valid = reference.iter().all(finite)
-            && goal.as_ref().is_none_or(finite)
-            && success_radius_m.is_finite()
-            && success_radius_m >= 0.0;
-        if !valid {
-            return Err(EpisodeError::BadRequest(
-                "reference_path, goal and success_radius_m must be finite (the radius ≥ 0)".into(),
-            ));
-        }
         let report = self
             .report(robot_id)
             .ok_or_else(|| EpisodeError::NoEpisode(robot_id.to_owned()))?;
         self.render_picture(&report, reference, goal, success_radius_m)
     }
 
-    /// The trajectory picture of `report` on its robot's current map.
+    /// The trajectory picture of `report` on its robot's current map; refuses a reference,
+    /// goal or radius that is not finite (the radius must be ≥ 0).
     fn render_picture(
         &self,
         report: &EpisodeReport,
