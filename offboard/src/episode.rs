@@ -1247,6 +1247,10 @@ impl Runner {
             let _ = self.drain_events();
             if self.connected_and_synced() {
                 self.update(|sh| sh.report.reason = None);
+                // The robot held when its link dropped and stays held until told to go on
+                // (it never drives off by itself, DESIGN §2); the episode goes on, so tell it.
+                let id = self.manager.next_command_id();
+                let _ = self.send(downlink::Body::Resume(wire::Resume { command_id: id }));
                 return Ok(());
             }
             if *self.control.borrow() == Control::Stop {
@@ -1329,17 +1333,18 @@ impl Runner {
             match event {
                 Ok(Ok(e)) => {
                     if let Err(why) = self.on_event(&e) {
-                        // The robot holds when its link drops; after it is back the action
-                        // counts only if the robot reports it done.
+                        // The robot holds its goal while the link is down and goes on with it
+                        // once resumed: wait for it as before, the outage not counted.
+                        let lost_at = self.clock().now();
                         if self.wait_reconnect(&why).await.is_err() {
                             return ActionEnd::Failed(format!("the link was lost ({why})"));
                         }
-                        if self.action_status(id) == Some(ActionStatus::Succeeded) {
-                            return ActionEnd::Done;
+                        let now = self.clock().now();
+                        deadline = add_duration(deadline, duration_between(lost_at, now));
+                        // an ack lost with the link: the command may never have arrived
+                        if ack_deadline.is_some() {
+                            ack_deadline = Some(add_duration(now, ack_timeout));
                         }
-                        return ActionEnd::Failed(format!(
-                            "the link was lost during it ({why}); the robot held"
-                        ));
                     }
                     if let Event::CommandAck { robot_id, ack } = &e
                         && *robot_id == self.robot_id

@@ -448,19 +448,30 @@ async fn a_link_cut_mid_move_is_waited_out_and_the_episode_still_succeeds() {
         .await
         .expect("the episode ends");
     assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
-    // The second move was cut: recorded as failed, and the next step told the model so.
+    // The second move was cut: the robot held it, the server resumed it after the robot was
+    // back and synced, and it was reached; no step was lost to the outage.
     let cut = &report.steps[1];
+    assert_eq!(cut.outcome, "reached", "{cut:?}");
+    let commands = log.lock().expect("log").commands.clone();
+    let cut_goto = commands
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| matches!(c, downlink::Body::GoTo(_)))
+        .nth(1)
+        .map(|(i, _)| i)
+        .expect("a second GoTo");
+    let after = commands.get(cut_goto + 1);
     assert!(
-        cut.outcome.starts_with("failed: the link was lost"),
-        "{cut:?}"
+        matches!(after, Some(downlink::Body::Resume(_))),
+        "the command after the cut move: {after:?}"
     );
-    let next = &report.steps[2];
-    assert!(
-        next.exchanges[0].prompt.contains("previous action failed"),
-        "{}",
-        next.exchanges[0].prompt
-    );
-    assert_eq!(next.outcome, "reached");
+    if let Some(next) = report.steps.get(2) {
+        assert!(
+            !next.exchanges[0].prompt.contains("previous action failed"),
+            "{}",
+            next.exchanges[0].prompt
+        );
+    }
     let m = hub.mirror_snapshot("r1").expect("mirror");
     assert!(
         m.hash_matches() && m.resyncs() == 0,

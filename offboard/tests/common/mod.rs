@@ -73,7 +73,8 @@ pub async fn robot_stand_in(
 
 /// [`robot_stand_in`] whose link drops on its `cut_at_goto`-th `GoTo` (1-based): it acks the
 /// command, closes the session without executing it (a robot holds when its link drops),
-/// waits 300 ms and dials in again with a new session, reporting the action `HELD`.
+/// waits 300 ms and dials in again with a new session, reporting the action `HELD`; a `Resume`
+/// then carries the held move out (as the real robot does).
 pub async fn robot_stand_in_cut(
     addr: std::net::SocketAddr,
     cert_pem: String,
@@ -88,6 +89,7 @@ pub async fn robot_stand_in_cut(
     let mut action: Option<(u64, ActionStatus)> = None;
     let mut keyframe_id = 0u64;
     let mut gotos = 0usize;
+    let mut held: Option<wire::GoTo> = None;
     let state = |pose: [f64; 3], yaw: f64, action: Option<(u64, ActionStatus)>| {
         let iso = Isometry3::from_parts(
             Translation3::new(pose[0], pose[1], pose[2]),
@@ -194,6 +196,7 @@ pub async fn robot_stand_in_cut(
                     gotos += 1;
                     if cut_at_goto == Some(gotos) {
                         action = Some((g.command_id, ActionStatus::Held));
+                        held = Some(*g);
                         drop(down);
                         drop(send);
                         drop(tx);
@@ -207,10 +210,24 @@ pub async fn robot_stand_in_cut(
                     action = Some((g.command_id, ActionStatus::Succeeded));
                     send(state(pose, yaw, action)).await;
                 }
+                downlink::Body::Resume(wire::Resume { command_id }) => {
+                    send(uplink::Body::CommandAck(CommandAck {
+                        command_id: *command_id,
+                        accepted: true,
+                        ..Default::default()
+                    }))
+                    .await;
+                    if let Some(g) = held.take() {
+                        let t = g.target_m.expect("GoTo has a target");
+                        yaw = (t.y - pose[1]).atan2(t.x - pose[0]);
+                        pose = [t.x, t.y, t.z];
+                        action = Some((g.command_id, ActionStatus::Succeeded));
+                        send(state(pose, yaw, action)).await;
+                    }
+                }
                 downlink::Body::Hold(wire::Hold { command_id })
                 | downlink::Body::Land(wire::Land { command_id })
                 | downlink::Body::Estop(wire::EStop { command_id })
-                | downlink::Body::Resume(wire::Resume { command_id })
                 | downlink::Body::Stop(wire::Stop { command_id }) => {
                     send(uplink::Body::CommandAck(CommandAck {
                         command_id: *command_id,
