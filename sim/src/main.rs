@@ -196,6 +196,11 @@ struct RunArgs {
     /// when set.
     #[arg(long)]
     operator_only: bool,
+    /// Fault injection: cut the robot's link to the server for SECONDS once step STEP is
+    /// moving (STEP:SECONDS, e.g. 2:5); the robot reaches the server through a loopback relay
+    /// that closes every connection and refuses new ones meanwhile.
+    #[arg(long, value_name = "STEP:SECONDS")]
+    link_cut: Option<gta_sim::mission::LinkCut>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -608,6 +613,7 @@ fn mission(args: &RunArgs) -> Result<()> {
         max_time_s: args.max_time_s,
         realtime_reasoning: args.realtime_reasoning,
         operator_only: args.operator_only,
+        link_cut: args.link_cut,
     };
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     {
@@ -1377,6 +1383,7 @@ fn evaluate(args: &EvalArgs) -> Result<()> {
             max_time_s: args.max_time_s,
             realtime_reasoning: args.realtime_reasoning,
             operator_only: false,
+            link_cut: None,
         },
         out_dir: args.out.clone(),
         workers: args.workers,

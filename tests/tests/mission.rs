@@ -27,6 +27,7 @@ const DOMAIN_PX4: u16 = 211;
 const DOMAIN_ARDUPILOT: u16 = 212;
 const DOMAIN_OPENAI: u16 = 213;
 const DOMAIN_ROVER: u16 = 214;
+const DOMAIN_LINK_CUT: u16 = 215;
 
 /// The missions' camera stream.
 const CAMERA: &str = "160x120@15";
@@ -116,8 +117,8 @@ fn check_folder(out: &Path) {
 }
 
 /// The oracle brain on episode 101 with `vehicle` (`args` pick it), scored on the truth: SR 1,
-/// SPL above `min_spl`, NE under 3 m.
-fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) {
+/// SPL above `min_spl`, NE under 3 m. The run's `metrics.json`, its stdout and the robot's log.
+fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) -> (Value, String, String) {
     let _one = mission_lock();
     let out = scratch(name);
     let domain = domain.to_string();
@@ -159,7 +160,11 @@ fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) {
             .is_some_and(|d| d < 3.0),
         "{m:#}"
     );
+    // the mirror ends with the robot's map
+    assert_eq!(m["link"]["hash_matches"], true, "{m:#}");
+    let robot_log = std::fs::read_to_string(out.join("onboard.log")).unwrap_or_default();
     let _ = std::fs::remove_dir_all(&out);
+    (m, stdout, robot_log)
 }
 
 #[test]
@@ -175,6 +180,38 @@ fn the_oracle_drone_reaches_the_goal_behind_ardupilot() {
         DOMAIN_ARDUPILOT,
         0.5,
     );
+}
+
+/// A 5 s cut of the robot's link to the server while the drone moves at step 2 (the runner's
+/// relay closes the TLS session and refuses new ones): the robot holds, dials in again, the
+/// mirror resyncs from the new session's snapshot, the server resumes the held move, and the
+/// episode still succeeds.
+#[test]
+fn the_oracle_drone_rides_out_a_5_s_link_cut_and_still_reaches_the_goal() {
+    let (m, stdout, robot_log) = oracle(
+        "drone-link-cut",
+        &["--autopilot", "px4", "--link-cut", "2:5"],
+        DOMAIN_LINK_CUT,
+        0.5,
+    );
+    assert!(
+        stdout.contains("link cut for 5.0 s during step 2"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("link cut over"), "{stdout}");
+    let link = &m["link"];
+    assert_eq!(link["cut"]["happened"], true, "{m:#}");
+    assert!(link["cut"]["connections_cut"].as_u64() >= Some(1), "{m:#}");
+    assert!(link["reconnects"].as_u64() >= Some(1), "{m:#}");
+    // the robot held when the link went (its safety supervisor's alerts), was let go again
+    // after the link came back (the server's Resume), and never came to land for it
+    let held = robot_log.find("server link lost: no message");
+    let cleared = robot_log.find("link_lost cleared");
+    assert!(
+        held.is_some() && cleared > held,
+        "no link hold then release in the robot's log:\n{robot_log}"
+    );
+    assert!(!robot_log.contains("server link lost for"), "{robot_log}");
 }
 
 /// The rover behind the emulated Nav2 over ROS 2: the floor its level camera sees at grazing

@@ -22,6 +22,9 @@
 pub mod eval;
 pub mod http;
 pub mod procs;
+pub mod relay;
 pub mod run;
 
-pub use run::{Brain, DEFAULT_EPISODE, MissionConfig, MissionError, MissionResult, Progress, run};
+pub use run::{
+    Brain, DEFAULT_EPISODE, LinkCut, MissionConfig, MissionError, MissionResult, Progress, run,
+};

@@ -6,13 +6,16 @@ use std::io::Read as _;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::Arc;
 use std::thread;
 use std::time::Duration;
 
+use gta_proto::clock::SystemClock;
 use serde_json::{Value, json};
 
 use super::http::{Client, HttpError};
 use super::procs::{Proc, ProcError};
+use super::relay::Relay;
 use crate::episode::generate::{EpisodeSpec, GT_STEP_M};
 use crate::episode::{
     Episode, EpisodeFile, GroundTruthFile, TrajectoryFile, benchmark, habitat_to_world,
@@ -94,6 +97,42 @@ pub struct MissionConfig {
     /// episode someone starts there (the web console, issue 7) to end, or for Ctrl-C. The
     /// oracle block for the episode is written to `oracle.json` in the episode folder.
     pub operator_only: bool,
+    /// Cut the robot's link to the server once, mid-episode (fault injection; see
+    /// [`LinkCut`]).
+    pub link_cut: Option<LinkCut>,
+}
+
+/// A cut of the robot's link to the server: once step `at_step` is moving (its command sent),
+/// every connection between the robot and the server is closed and new ones are refused for
+/// `duration`. The robot reaches the server through a loopback relay owned by the runner
+/// ([`super::relay`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkCut {
+    /// The step (1-based) during whose move the link drops.
+    pub at_step: u64,
+    /// How long the link stays down.
+    pub duration: Duration,
+}
+
+impl std::str::FromStr for LinkCut {
+    type Err = String;
+
+    /// `STEP:SECONDS`, e.g. `2:5`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("{s:?}: the link cut is STEP:SECONDS, e.g. 2:5");
+        let (step, secs) = s.split_once(':').ok_or_else(bad)?;
+        let at_step: u64 = step.trim().parse().map_err(|_| bad())?;
+        let secs: f64 = secs.trim().parse().map_err(|_| bad())?;
+        if at_step == 0 || !secs.is_finite() || secs <= 0.0 || secs > 600.0 {
+            return Err(format!(
+                "{s:?}: the step counts from 1 and the cut lasts more than 0 and at most 600 s"
+            ));
+        }
+        Ok(Self {
+            at_step,
+            duration: Duration::from_secs_f64(secs),
+        })
+    }
 }
 
 /// Why a mission could not run to an end.
@@ -449,7 +488,26 @@ pub fn run(
         },
         "robot",
     )?;
-    set(&mut robot_cfg, "server", "address", link_addr.clone());
+    // With a link cut to come, the robot reaches the server through the runner's relay.
+    let relay = match config.link_cut {
+        Some(_) => {
+            let server: SocketAddr = link_addr
+                .parse()
+                .map_err(|e| MissionError::Setup(format!("the link address {link_addr}: {e}")))?;
+            let relay = Relay::start(server, Arc::new(SystemClock::new()))
+                .map_err(io_err(Path::new("the link relay")))?;
+            progress(Progress::Note(format!(
+                "the robot's link goes through a relay on {} (a cut is planned)",
+                relay.addr()
+            )));
+            Some(relay)
+        }
+        None => None,
+    };
+    let robot_link = relay
+        .as_ref()
+        .map_or_else(|| link_addr.clone(), |r| r.addr().to_string());
+    set(&mut robot_cfg, "server", "address", robot_link);
     set(&mut robot_cfg, "server", "fingerprint", fingerprint);
     set(&mut robot_cfg, "server", "token_env", "GTA_ROBOT_TOKEN");
     set(
@@ -580,6 +638,8 @@ pub fn run(
     let mut polled = Duration::ZERO;
     let budget = Duration::from_secs_f64(config.max_time_s.max(1.0));
     let mut stop_sent = false;
+    let mut cut_done = false;
+    let mut cut_over_noted = false;
     let episode_json = loop {
         check_all(&mut [&mut offboard, &mut sim, &mut onboard])?;
         if interrupted() {
@@ -625,6 +685,30 @@ pub fn run(
                 alerts,
             });
             reported += 1;
+        }
+        if let (Some(cut), Some(relay)) = (config.link_cut, &relay)
+            && !cut_done
+            && steps.iter().any(|s| {
+                s["step"].as_u64() >= Some(cut.at_step) && s["outcome"].as_str() == Some("running")
+            })
+        {
+            relay.cut(cut.duration);
+            cut_done = true;
+            progress(Progress::Note(format!(
+                "link cut for {:.1} s during step {} (fault injection)",
+                cut.duration.as_secs_f64(),
+                cut.at_step
+            )));
+        }
+        if let Some(relay) = &relay
+            && cut_done
+            && !relay.is_cut()
+            && !cut_over_noted
+        {
+            cut_over_noted = true;
+            progress(Progress::Note(
+                "link cut over: connections go through again".into(),
+            ));
         }
         if is_terminal(&ep["status"]) {
             break ep;
@@ -700,6 +784,16 @@ pub fn run(
         &serde_json::to_string_pretty(&episode_json).unwrap_or_default(),
     )?;
 
+    let link = link_record(&api, robot, config.link_cut, cut_done, relay.as_ref());
+    if let Some(cut) = config.link_cut
+        && !cut_done
+    {
+        progress(Progress::Note(format!(
+            "the link cut planned for step {} never happened: the episode ended first",
+            cut.at_step
+        )));
+    }
+
     // Stop the robot first (it lands or stops), then the world (which writes the true
     // trajectory), score it, give the server the scores for its episode history, then stop it.
     onboard.stop(GRACE);
@@ -708,6 +802,21 @@ pub fn run(
     let status = episode_json["status"].as_str().unwrap_or("?").to_owned();
     let metrics = score(config, &episode, &out, status == "stopped")?;
     attach_metrics(&api, &episode_json, &metrics, progress);
+    if config.operator_only {
+        // The operator looks at the scored episode on the console's past-episodes page.
+        progress(Progress::Note(format!(
+            "episode scored: SR {}, SPL {:.2}, NE {:.2} m; the console stays up at \
+             http://{operator_addr}/ until Ctrl-C",
+            metrics.success, metrics.spl, metrics.distance_to_goal
+        )));
+        while !interrupted() {
+            if let Err(e) = offboard.check() {
+                progress(Progress::Note(format!("the console went away: {e}")));
+                break;
+            }
+            thread::sleep(POLL);
+        }
+    }
     offboard.stop(GRACE);
     write(
         &out.join("metrics.json"),
@@ -721,6 +830,7 @@ pub fn run(
             "steps": episode_json["steps"].as_array().map_or(0, Vec::len),
             "usage": episode_json["usage"],
             "cost_usd": episode_json["cost_usd"],
+            "link": link,
             "metrics": metrics,
         }))
         .unwrap_or_default(),
@@ -797,6 +907,46 @@ impl RobotFrame {
         let (s, c) = self.yaw_rad.sin_cos();
         [c * dx + s * dy, -s * dx + c * dy, p[2] - self.origin[2]]
     }
+}
+
+/// The link's record for `metrics.json`: the robot's reconnects and the mirror's resyncs as
+/// the server saw them at the end, whether the mirror's map hash equals the robot's (waited
+/// for up to 5 s: the last deltas may be in flight), and the cut, if one was planned.
+fn link_record(
+    api: &Client,
+    robot: &str,
+    cut: Option<LinkCut>,
+    cut_happened: bool,
+    relay: Option<&Relay>,
+) -> Value {
+    let mut state = Value::Null;
+    for _ in 0..20 {
+        state = api
+            .get(&format!("/api/robots/{robot}/state"))
+            .ok()
+            .and_then(|r| r.json().ok())
+            .unwrap_or(Value::Null);
+        if state["map"]["hash_matches"] == true {
+            break;
+        }
+        thread::sleep(POLL);
+    }
+    json!({
+        "connected": state["link"]["connected"],
+        "reconnects": state["link"]["reconnects"],
+        "resyncs": state["map"]["resyncs"],
+        "hash_matches": state["map"]["hash_matches"],
+        "cut": cut.map(|c| {
+            let stats = relay.map(Relay::stats).unwrap_or_default();
+            json!({
+                "at_step": c.at_step,
+                "seconds": c.duration.as_secs_f64(),
+                "happened": cut_happened,
+                "connections_cut": stats.cut,
+                "connections_refused": stats.refused,
+            })
+        }),
+    })
 }
 
 fn is_terminal(status: &Value) -> bool {
@@ -1007,3 +1157,26 @@ fn transcript(ep: &Value, instruction: &str, has_picture: bool) -> String {
 
 /// The episode `gta-sim run` runs when none is named: the first of the first house.
 pub const DEFAULT_EPISODE: u64 = 101;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_link_cut_is_step_colon_seconds_and_bad_ones_say_what_is_expected() {
+        let c: LinkCut = "2:5".parse().expect("2:5");
+        assert_eq!(c.at_step, 2);
+        assert_eq!(c.duration, Duration::from_secs(5));
+        let c: LinkCut = "3:0.5".parse().expect("3:0.5");
+        assert_eq!(c.duration, Duration::from_millis(500));
+        for bad in [
+            "", "2", "2:", ":5", "x:5", "2:y", "0:5", "2:0", "2:-1", "2:inf", "2:601",
+        ] {
+            let e = bad.parse::<LinkCut>().expect_err(bad);
+            assert!(
+                e.contains("STEP:SECONDS") || e.contains("counts from 1"),
+                "{bad}: {e}"
+            );
+        }
+    }
+}
