@@ -1,7 +1,9 @@
 // End-to-end test of the operator web console (issue 7) in headless Debian Chromium through
 // playwright-core: `gta-sim run --operator-only` (drone, oracle brain) with a known operator
 // token; a wrong token is refused; log in; start an episode from the instruction box; the BEV
-// and the checklist update; E-STOP (confirmed on the page) stops the robot and an alert shows.
+// and the checklist update; E-STOP (confirmed on the page) stops the robot and an alert shows;
+// the past-episodes page shows the episode, its trajectory picture and, once gta-sim run has
+// scored it, its metrics; Ctrl-C then ends the run cleanly.
 // Screenshots go to $GTA_ARTIFACTS (default target/browser-artifacts/).
 //
 // Env: GTA_SIM (the gta-sim binary), GTA_BIN_DIR (gta-onboard and gta-offboard), optional
@@ -134,10 +136,32 @@ async function main() {
   }, null, { timeout: 10_000 });
   await shot(page, '06-episodes');
 
-  // The episode ended, so gta-sim run finishes by itself.
-  const exit = await Promise.race([run.exited, new Promise((r) => setTimeout(() => r(null), 120_000).unref())]);
+  // The episode ended: gta-sim run scores it on the simulator's truth, attaches the scores to
+  // the server's record and keeps the console up; the page shows them once reloaded.
+  const scoredBy = Date.now() + 120_000;
+  while (!log.some((l) => l.startsWith('episode scored:'))) {
+    if (Date.now() > scoredBy) throw new Error('gta-sim run did not score the episode within 120 s');
+    if (child.exitCode !== null || child.signalCode !== null) throw new Error('gta-sim run exited before scoring the episode');
+    await new Promise((r) => setTimeout(r, 250));
+  }
+  await page.click('#nav-live');
+  await page.click('#nav-episodes');
+  await page.waitForFunction(() => document.getElementById('metrics-note').textContent === 'attached by the evaluator', null, { timeout: 20_000 });
+  const metrics = await page.$$eval('#episode-metrics dd', (dds) => Object.fromEntries(dds.map((d) => [d.dataset.key, d.textContent])));
+  say('metrics on the page:', JSON.stringify(metrics));
+  for (const k of ['success', 'spl', 'distance_to_goal', 'ndtw']) {
+    if (!(k in metrics) || !Number.isFinite(Number(metrics[k]))) throw new Error('the page shows no number for ' + k + ': ' + JSON.stringify(metrics));
+  }
+  const listed = await page.textContent('#episode-list tbody tr td:last-child');
+  if (!/success/.test(listed)) throw new Error('the episode list shows no metrics: ' + listed);
+  await shot(page, '07-episode-metrics');
+
+  // Ctrl-C ends the run cleanly.
+  process.kill(child.pid, 'SIGINT');
+  const exit = await Promise.race([run.exited, new Promise((r) => setTimeout(() => r(null), 60_000).unref())]);
   say('gta-sim exit:', JSON.stringify(exit));
-  if (!exit) throw new Error('gta-sim run did not end after the episode ended');
+  if (!exit) throw new Error('gta-sim run did not end after Ctrl-C');
+  if (exit.code !== 0) throw new Error('gta-sim run ended with ' + JSON.stringify(exit) + ' after the episode and Ctrl-C');
 }
 
 async function cleanup() {

@@ -374,7 +374,7 @@ async function showEpisode(id) {
     ['ended', ep.ended_ns ? new Date(ep.ended_ns / 1e6).toISOString() : '–'],
   ]);
   const m = ep.metrics;
-  fillDl($('episode-metrics'), m ? Object.entries(m).map(([k, v]) => [k, String(v)]) : []);
+  fillDl($('episode-metrics'), m ? Object.entries(m).map(([k, v]) => [k, Number.isInteger(v) ? String(v) : Number(v).toFixed(3)]) : []);
   $('metrics-note').textContent = m ? 'attached by the evaluator' : 'none attached (the server has no ground truth; an evaluator posts them)';
   drawSketch(ep.trajectory_m || []);
   $('trajectory').hidden = false;
