@@ -192,8 +192,8 @@ struct RunArgs {
     #[arg(long)]
     realtime_reasoning: bool,
     /// Start no episode: with everything up, print the operator console's URL and wait for an
-    /// episode started there to end (or Ctrl-C). The operator token is `GTA_OPERATOR_TOKEN`
-    /// when set.
+    /// episode started there to end (or Ctrl-C); once it is scored, the console stays up with
+    /// its metrics until Ctrl-C. The operator token is `GTA_OPERATOR_TOKEN` when set.
     #[arg(long)]
     operator_only: bool,
     /// Fault injection: cut the robot's link to the server for SECONDS once step STEP is

@@ -2,7 +2,9 @@
 //! `tests/browser/console.test.mjs` (playwright-core driving headless Debian Chromium) against
 //! `gta-sim run --operator-only` (drone, oracle brain): a wrong token is refused, log in, start
 //! an episode from the instruction box, the BEV and the checklist update, E-STOP (confirmed)
-//! stops the robot and an alert appears. Screenshots go to `target/browser-artifacts/`.
+//! stops the robot and an alert appears; the past-episodes page shows the episode with its
+//! trajectory picture and, once `gta-sim run` scored it, its metrics; Ctrl-C ends the run with
+//! 0. Screenshots go to `target/browser-artifacts/`.
 //!
 //! Needs `node`, `/usr/bin/chromium` and `npm ci --prefix tests/browser` (all installed by
 //! `.ci/run`); without them it fails under `CI=true` and skips with a message elsewhere.

@@ -6,6 +6,8 @@
 //! - the oracle drone behind the PX4-like and the ArduPilot-like flight controller reaches the
 //!   goal of episode 101 (SR 1), with the world paused while the brain thinks;
 //! - the oracle rover behind the emulated Nav2 (ROS 2) reaches the same goal (SR 1, SPL > 0.8);
+//! - a 5 s cut of the robot's link mid-move (`--link-cut 2:5`): the drone holds, reconnects, the
+//!   mirror resyncs (hash equal), the server resumes the move and the episode still succeeds;
 //! - the `openai` brain against the loopback OpenAI-compatible server (`gta_tests::openai_server`,
 //!   a stand-in for a paid model): a 429 with `Retry-After` is waited out, a malformed answer is
 //!   sent back with its error, and the episode ends on the model's `stop`.

@@ -95,7 +95,8 @@ pub struct MissionConfig {
     pub realtime_reasoning: bool,
     /// Start nothing: with everything up, print the operator console's URL and wait for an
     /// episode someone starts there (the web console, issue 7) to end, or for Ctrl-C. The
-    /// oracle block for the episode is written to `oracle.json` in the episode folder.
+    /// oracle block for the episode is written to `oracle.json` in the episode folder. Once the
+    /// episode is scored the console stays up (its metrics attached) until Ctrl-C.
     pub operator_only: bool,
     /// Cut the robot's link to the server once, mid-episode (fault injection; see
     /// [`LinkCut`]).
