@@ -2,5 +2,6 @@
 //!
 //! This crate may depend on every other crate. Its tests live in `tests/tests/`.
 
+pub mod mirror;
 pub mod openai_server;
 pub mod workspace;

@@ -22,11 +22,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use gta_offboard::link::{self, Mirror, ServerConfig, ServerCredentials, TokenStore};
+use gta_offboard::link::{self, ServerConfig, ServerCredentials, TokenStore};
 use gta_onboard::config::{Config, MavlinkFlavor};
 use gta_proto::wire::{
     AckReason, ActionStatus, AlertKind, ControlMode, GoTo, Scan, Vec3, downlink,
 };
+use gta_tests::mirror::{ack_of, position, wait_for};
 use gta_tests::workspace::{binary, root};
 
 const ROBOT: &str = "sim-drone";
@@ -141,47 +142,6 @@ fn robot_config(
     let path = dir.join("robot.toml");
     std::fs::write(&path, c.to_toml().unwrap()).unwrap();
     path
-}
-
-async fn wait_for<T>(
-    hub: &link::Hub,
-    what: &str,
-    limit: Duration,
-    mut f: impl FnMut(&Mirror) -> Option<T>,
-) -> T {
-    let mut waited = Duration::ZERO;
-    loop {
-        if let Some(Some(x)) = hub.with_mirror(ROBOT, &mut f) {
-            return x;
-        }
-        assert!(
-            waited < limit,
-            "{what}: not within {} s (robots: {:?}; the robot's state and last alerts: {})",
-            limit.as_secs(),
-            hub.robots(),
-            hub.with_mirror(ROBOT, |m| {
-                let n = m.alerts().len();
-                let alerts: Vec<_> = m
-                    .alerts()
-                    .skip(n.saturating_sub(5))
-                    .map(|a| a.text.clone())
-                    .collect();
-                format!("{:?}; {alerts:?}", m.state())
-            })
-            .unwrap_or_default()
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        waited += Duration::from_millis(50);
-    }
-}
-
-fn ack_of(m: &Mirror, id: u64) -> Option<gta_proto::wire::CommandAck> {
-    m.acks().find(|a| a.command_id == id).cloned()
-}
-
-fn position(m: &Mirror) -> Option<[f64; 3]> {
-    let t = m.state()?.world_from_body.as_ref()?.translation_m?;
-    Some([t.x, t.y, t.z])
 }
 
 fn heading_deg(k: &gta_proto::wire::Keyframe) -> f64 {
@@ -344,11 +304,17 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
     rt.block_on(async {
         let hub = &server.hub;
         // Hello, then the map: deltas until the mirror equals the robot.
-        let start = wait_for(hub, "the robot's state", Duration::from_secs(90), |m| {
-            (m.version() > 5 && m.hash_matches())
-                .then(|| position(m))
-                .flatten()
-        })
+        let start = wait_for(
+            hub,
+            ROBOT,
+            "the robot's state",
+            Duration::from_secs(90),
+            |m| {
+                (m.version() > 5 && m.hash_matches())
+                    .then(|| position(m))
+                    .flatten()
+            },
+        )
         .await;
         let info = hub.robots();
         assert!(
@@ -369,7 +335,7 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
             speed_mps: 0.0,
         };
         hub.send(ROBOT, downlink::Body::GoTo(far)).unwrap();
-        let a = wait_for(hub, "the refusal", Duration::from_secs(10), |m| {
+        let a = wait_for(hub, ROBOT, "the refusal", Duration::from_secs(10), |m| {
             ack_of(m, 1)
         })
         .await;
@@ -390,7 +356,7 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
             speed_mps: 0.0,
         };
         hub.send(ROBOT, downlink::Body::GoTo(blind)).unwrap();
-        let a = wait_for(hub, "the refusal", Duration::from_secs(10), |m| {
+        let a = wait_for(hub, ROBOT, "the refusal", Duration::from_secs(10), |m| {
             ack_of(m, 2)
         })
         .await;
@@ -401,12 +367,12 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
         // The 4-view scan (on the ground: it takes off first): 4 marked keyframes 90° apart.
         hub.send(ROBOT, downlink::Body::Scan(Scan { command_id: 3 }))
             .unwrap();
-        let a = wait_for(hub, "the Scan's ack", Duration::from_secs(10), |m| {
+        let a = wait_for(hub, ROBOT, "the Scan's ack", Duration::from_secs(10), |m| {
             ack_of(m, 3)
         })
         .await;
         assert!(a.accepted, "{a:?}");
-        let views = wait_for(hub, "the scan done", Duration::from_mins(2), |m| {
+        let views = wait_for(hub, ROBOT, "the scan done", Duration::from_mins(2), |m| {
             let st = m.state()?;
             let done =
                 st.action_command_id == Some(3) && st.action_status() == ActionStatus::Succeeded;
@@ -443,6 +409,7 @@ fn drone_px4_maps_goes_to_scans_and_lands_after_losing_the_server() {
         let hub = &server.hub;
         let alerts = wait_for(
             hub,
+            ROBOT,
             "the robot back with its alerts",
             Duration::from_secs(30),
             |m| {
@@ -507,14 +474,18 @@ fn drone_ardupilot_scans_and_lands_before_exiting_on_ctrl_c() {
     } = rig("ardupilot", DOMAIN_ARDUPILOT);
     rt.block_on(async {
         let hub = &server.hub;
-        wait_for(hub, "the map in sync", Duration::from_secs(90), |m| {
-            (m.version() > 5 && m.hash_matches()).then_some(())
-        })
+        wait_for(
+            hub,
+            ROBOT,
+            "the map in sync",
+            Duration::from_secs(90),
+            |m| (m.version() > 5 && m.hash_matches()).then_some(()),
+        )
         .await;
         // The scan takes off first (GUIDED, arm, takeoff) and yaws through 4 marked views.
         hub.send(ROBOT, downlink::Body::Scan(Scan { command_id: 1 }))
             .unwrap();
-        wait_for(hub, "the scan done", Duration::from_mins(2), |m| {
+        wait_for(hub, ROBOT, "the scan done", Duration::from_mins(2), |m| {
             let st = m.state()?;
             let marked = m
                 .keyframes()

@@ -30,6 +30,7 @@ use std::time::Duration;
 use gta_offboard::link::{self, Mirror, ServerConfig, ServerCredentials, TokenStore};
 use gta_onboard::config::Config;
 use gta_proto::wire::{AckReason, ActionStatus, GoTo, Scan, Vec3, downlink};
+use gta_tests::mirror::{ack_of, position, wait_for};
 use gta_tests::workspace::{binary, root};
 
 const ROBOT: &str = "sim-rover";
@@ -112,37 +113,6 @@ impl Control {
             v["yaw_rad"].as_f64().unwrap(),
         ]
     }
-}
-
-async fn wait_for<T>(
-    hub: &link::Hub,
-    what: &str,
-    limit: Duration,
-    mut f: impl FnMut(&Mirror) -> Option<T>,
-) -> T {
-    let mut waited = Duration::ZERO;
-    loop {
-        if let Some(Some(x)) = hub.with_mirror(ROBOT, &mut f) {
-            return x;
-        }
-        assert!(
-            waited < limit,
-            "{what}: not within {} s (robots: {:?})",
-            limit.as_secs(),
-            hub.robots()
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        waited += Duration::from_millis(50);
-    }
-}
-
-fn ack_of(m: &Mirror, id: u64) -> Option<gta_proto::wire::CommandAck> {
-    m.acks().find(|a| a.command_id == id).cloned()
-}
-
-fn position(m: &Mirror) -> Option<[f64; 3]> {
-    let t = m.state()?.world_from_body.as_ref()?.translation_m?;
-    Some([t.x, t.y, t.z])
 }
 
 fn heading_deg(k: &gta_proto::wire::Keyframe) -> f64 {
@@ -332,11 +302,17 @@ fn scenario(go_to: bool) {
     rt.block_on(async {
         let hub = &server.hub;
         // Hello, then the map: deltas until the mirror equals the robot.
-        let here = wait_for(hub, "the robot's state", Duration::from_mins(2), |m| {
-            (m.version() > 5 && m.hash_matches())
-                .then(|| position(m))
-                .flatten()
-        })
+        let here = wait_for(
+            hub,
+            ROBOT,
+            "the robot's state",
+            Duration::from_mins(2),
+            |m| {
+                (m.version() > 5 && m.hash_matches())
+                    .then(|| position(m))
+                    .flatten()
+            },
+        )
         .await;
         let info = hub.robots();
         assert!(
@@ -348,12 +324,12 @@ fn scenario(go_to: bool) {
         // The 4-view scan by the servo: 4 marked keyframes 90° apart.
         hub.send(ROBOT, downlink::Body::Scan(Scan { command_id: 1 }))
             .unwrap();
-        let a = wait_for(hub, "the Scan's ack", Duration::from_secs(10), |m| {
+        let a = wait_for(hub, ROBOT, "the Scan's ack", Duration::from_secs(10), |m| {
             ack_of(m, 1)
         })
         .await;
         assert!(a.accepted, "{a:?}");
-        let views = wait_for(hub, "the scan done", Duration::from_mins(3), |m| {
+        let views = wait_for(hub, ROBOT, "the scan done", Duration::from_mins(3), |m| {
             let st = m.state()?;
             let done =
                 st.action_command_id == Some(1) && st.action_status() == ActionStatus::Succeeded;
@@ -384,34 +360,40 @@ fn scenario(go_to: bool) {
         if go_to {
             // A point of observed open floor: accepted and reached through Nav2.
             let mut refusals_shown = false;
-            let (here, goal) = wait_for(hub, "an observed goal", Duration::from_secs(30), |m| {
-                if !m.hash_matches() {
-                    return None;
-                }
-                let here = position(m)?;
-                match observed_goal(m, &config, here) {
-                    Ok(g) => Some((here, g)),
-                    Err(refusals) => {
-                        if !refusals_shown {
-                            refusals_shown = true;
-                            eprintln!("no observed goal yet from {here:?}: {refusals:?}");
-                            for x in [0.8, 1.2, 1.5, 2.0] {
-                                let col: Vec<String> = (-8..=10)
-                                    .map(|k| {
-                                        let z = f64::from(k) * 0.05;
-                                        m.map().sdf_at([here[0] + x, here[1], z]).map_or_else(
-                                            || format!("{z:.2}:-"),
-                                            |d| format!("{z:.2}:{d:.2}"),
-                                        )
-                                    })
-                                    .collect();
-                                eprintln!("column {x} m ahead: {}", col.join(" "));
-                            }
-                        }
-                        None
+            let (here, goal) = wait_for(
+                hub,
+                ROBOT,
+                "an observed goal",
+                Duration::from_secs(30),
+                |m| {
+                    if !m.hash_matches() {
+                        return None;
                     }
-                }
-            })
+                    let here = position(m)?;
+                    match observed_goal(m, &config, here) {
+                        Ok(g) => Some((here, g)),
+                        Err(refusals) => {
+                            if !refusals_shown {
+                                refusals_shown = true;
+                                eprintln!("no observed goal yet from {here:?}: {refusals:?}");
+                                for x in [0.8, 1.2, 1.5, 2.0] {
+                                    let col: Vec<String> = (-8..=10)
+                                        .map(|k| {
+                                            let z = f64::from(k) * 0.05;
+                                            m.map().sdf_at([here[0] + x, here[1], z]).map_or_else(
+                                                || format!("{z:.2}:-"),
+                                                |d| format!("{z:.2}:{d:.2}"),
+                                            )
+                                        })
+                                        .collect();
+                                    eprintln!("column {x} m ahead: {}", col.join(" "));
+                                }
+                            }
+                            None
+                        }
+                    }
+                },
+            )
             .await;
             eprintln!("going from {here:?} to {goal:?} (odom)");
             hub.send(
@@ -428,12 +410,12 @@ fn scenario(go_to: bool) {
                 }),
             )
             .unwrap();
-            let a = wait_for(hub, "the GoTo's ack", Duration::from_secs(10), |m| {
+            let a = wait_for(hub, ROBOT, "the GoTo's ack", Duration::from_secs(10), |m| {
                 ack_of(m, 2)
             })
             .await;
             assert!(a.accepted, "{a:?}");
-            let status = wait_for(hub, "the GoTo's end", Duration::from_mins(3), |m| {
+            let status = wait_for(hub, ROBOT, "the GoTo's end", Duration::from_mins(3), |m| {
                 let st = m.state()?;
                 (st.action_command_id == Some(2)
                     && !matches!(
@@ -451,7 +433,7 @@ fn scenario(go_to: bool) {
             assert!(off < 0.3, "the simulator has it {off:.3} m from the goal");
         }
         // Into a wall the map saw: refused, with the reason.
-        let (here, wall) = wait_for(hub, "a wall in view", Duration::from_secs(30), |m| {
+        let (here, wall) = wait_for(hub, ROBOT, "a wall in view", Duration::from_secs(30), |m| {
             let here = position(m)?;
             wall_point(m, here).map(|w| (here, w))
         })
@@ -470,9 +452,13 @@ fn scenario(go_to: bool) {
             }),
         )
         .unwrap();
-        let a = wait_for(hub, "the wall GoTo's ack", Duration::from_secs(10), |m| {
-            ack_of(m, 3)
-        })
+        let a = wait_for(
+            hub,
+            ROBOT,
+            "the wall GoTo's ack",
+            Duration::from_secs(10),
+            |m| ack_of(m, 3),
+        )
         .await;
         eprintln!("wall at {wall:?}: {a:?}");
         assert!(!a.accepted, "{a:?}");
