@@ -23,7 +23,7 @@ use nalgebra::{Isometry3, Point3};
 
 use crate::answer::{Move, ViewRef};
 use crate::columns::ColumnClass;
-use crate::nav::{Cell, NavGrid};
+use crate::nav::{Blocked, Cell, NavGrid};
 use crate::render::{BevTransform, PinholeCamera};
 
 /// A horizontal polygon with a height range.
@@ -258,7 +258,7 @@ pub enum DecodeError {
     RobotOffGrid,
     /// No path with clearance.
     #[error(
-        "the point (u={u:.0}, v={v:.0}) of view {view} cannot be reached from where you are without passing obstacles or unknown space"
+        "the point (u={u:.0}, v={v:.0}) of view {view} cannot be reached from where you are without passing obstacles or unknown space{detail}"
     )]
     Unreachable {
         /// The view.
@@ -267,7 +267,35 @@ pub enum DecodeError {
         u: f64,
         /// Its v.
         v: f64,
+        /// Where the way is blocked and by what (`"; the way is blocked by … at (u, v) of the
+        /// bird's-eye view, … m from you"`), or empty.
+        detail: String,
     },
+}
+
+/// [`DecodeError::Unreachable`], saying where the way is blocked (in the BEV's grid, which
+/// every model sees) when the search knows.
+fn unreachable(
+    inputs: &DecodeInputs<'_>,
+    view: ViewRef,
+    u: f64,
+    v: f64,
+    blocked: Option<Blocked>,
+) -> DecodeError {
+    let detail = blocked.map_or_else(String::new, |b| {
+        let [x, y, _] = inputs.grid.point(b.beyond);
+        let [bu, bv] = inputs.bev.world_to_uv(x, y);
+        let from_robot = (x - inputs.robot.x).hypot(y - inputs.robot.y);
+        format!(
+            "; the way is blocked by {} at (u={:.0}, v={:.0}) of the bird's-eye view, {:.1} m \
+             from you",
+            b.blockage.describe(),
+            bu.clamp(0.0, 1000.0),
+            bv.clamp(0.0, 1000.0),
+            from_robot
+        )
+    });
+    DecodeError::Unreachable { view, u, v, detail }
 }
 
 fn describe(class: ColumnClass) -> &'static str {
@@ -372,19 +400,26 @@ pub fn decode_move(
         if inputs.grid.columns().cell_of(r.x, r.y).is_none() {
             return Err(DecodeError::RobotOffGrid);
         }
-        inputs
+        let path = inputs
             .grid
-            .astar_from_robot([r.x, r.y], goal, config.d_max_m)
-            .ok_or(DecodeError::Unreachable { view, u, v })?
+            .astar_from_robot([r.x, r.y], goal, config.d_max_m);
+        let Some(cells) = path else {
+            let blocked = inputs
+                .grid
+                .blocked_from_robot([r.x, r.y], goal, config.d_max_m);
+            return Err(unreachable(inputs, view, u, v, blocked));
+        };
+        cells
     } else {
         let start: Cell = inputs
             .grid
             .nearest_traversable(r.x, r.y, config.start_snap_radius_m)
             .ok_or(DecodeError::RobotOffGrid)?;
-        inputs
-            .grid
-            .astar(start, goal)
-            .ok_or(DecodeError::Unreachable { view, u, v })?
+        let Some(cells) = inputs.grid.astar(start, goal) else {
+            let blocked = inputs.grid.blocked(start, goal);
+            return Err(unreachable(inputs, view, u, v, blocked));
+        };
+        cells
     };
     Ok(Waypoint {
         target_m: target,
@@ -659,5 +694,11 @@ mod tests {
         let e = decode_move(&closed, &bev_move(&s, 1.0, 1.0), &DecodeConfig::ground()).unwrap_err();
         assert!(matches!(e, DecodeError::Unreachable { .. }), "{e}");
         assert!(e.to_string().contains("cannot be reached"), "{e}");
+        // and says what is in the way: the closet's wall, between the robot and the goal
+        assert!(
+            e.to_string()
+                .contains("the way is blocked by an obstacle at (u="),
+            "{e}"
+        );
     }
 }

@@ -68,6 +68,9 @@ impl Default for NavConfig {
 pub struct NavGrid {
     columns: ColumnGrid,
     free: Vec<bool>,
+    /// Per cell: free before the clearance was taken around obstacles (what [`NavGrid::blocked`]
+    /// tells a gap kept clear from the obstacle itself by).
+    open: Vec<bool>,
     /// A drone's grid: its band and the flight-band class of every cell.
     flight: Option<Flight>,
     /// A ground robot's grid following its validation: its floor band and where a goal may be.
@@ -78,6 +81,8 @@ pub struct NavGrid {
 #[derive(Debug, Clone)]
 struct Floor {
     band: FloorBand,
+    /// The floor class of each cell, as the map has it (before the start disk).
+    states: Vec<ColumnState>,
     /// Per cell: the robot's validation finds a navigable surface there (its column is free, or
     /// unknown within the start disk over a surface within a step of the floor).
     goal_ok: Vec<bool>,
@@ -93,6 +98,46 @@ struct Flight {
 
 /// A grid cell `(i, j)` (`i` along x).
 pub type Cell = (usize, usize);
+
+/// Why a path search found no path ([`NavGrid::blocked_from_robot`], [`NavGrid::blocked`]): the
+/// reachable cell nearest the goal, and what the next cell from there towards the goal holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Blocked {
+    /// The reachable cell nearest the goal.
+    pub reached: Cell,
+    /// The cell beyond it, towards the goal.
+    pub beyond: Cell,
+    /// What that cell is.
+    pub blockage: Blockage,
+}
+
+/// How far past a cell kept clear [`NavGrid::blocked`] looks for what it is kept clear of.
+const CLEARANCE_LOOK_CELLS: usize = 12;
+
+/// What stops a path ([`Blocked`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Blockage {
+    /// Space the map has not observed.
+    Unknown,
+    /// An obstacle (or, for a ground robot, a step or a drop).
+    Obstacle,
+    /// Free space too close to an obstacle for the robot's clearance.
+    Clearance,
+    /// The edge of the area one move may search (the robot's box) or of the map.
+    Limit,
+}
+
+impl Blockage {
+    /// In words, for the model.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Self::Unknown => "unknown (never observed) space",
+            Self::Obstacle => "an obstacle",
+            Self::Clearance => "a gap narrower than the robot's clearance",
+            Self::Limit => "the limit of one move",
+        }
+    }
+}
 
 impl NavGrid {
     /// The grid of `map` for a robot standing on the floor at `floor_z_m`.
@@ -181,10 +226,10 @@ impl NavGrid {
                 }
             }
         }
-        free = inflated;
         Self {
             columns,
-            free,
+            free: inflated,
+            open: free,
             flight: None,
             floor: None,
         }
@@ -230,6 +275,7 @@ impl NavGrid {
         Self {
             columns,
             free: inflated,
+            open: free,
             flight: Some(Flight { band, states }),
             floor: None,
         }
@@ -288,8 +334,13 @@ impl NavGrid {
         Self {
             columns,
             free: inflated,
+            open: free,
             flight: None,
-            floor: Some(Floor { band, goal_ok }),
+            floor: Some(Floor {
+                band,
+                states,
+                goal_ok,
+            }),
         }
     }
 
@@ -414,7 +465,7 @@ impl NavGrid {
         if !(self.traversable(start) && self.traversable(goal)) {
             return None;
         }
-        self.search(start, goal, None)
+        self.search(start, goal, None).ok()
     }
 
     /// The robot's own search, as its `GoTo` validation runs it: from the cell of world
@@ -432,6 +483,13 @@ impl NavGrid {
         if !self.traversable(goal) {
             return None;
         }
+        let bounds = self.robot_box(robot_xy, goal, margin_m);
+        self.search(start, goal, Some(bounds)).ok()
+    }
+
+    /// The box [`NavGrid::astar_from_robot`] searches: around the robot and `goal`, grown by
+    /// `margin_m` (at least 1 m), in cells of this grid (`[i_min, j_min, i_max, j_max]`).
+    fn robot_box(&self, robot_xy: [f64; 2], goal: Cell, margin_m: f64) -> [i64; 4] {
         // The robot's box, in global voxel columns, as cells of this grid.
         let s = self.columns.cell_m;
         let margin = margin_m.max(1.0);
@@ -442,13 +500,132 @@ impl NavGrid {
         let (nx, ny) = (n(robot_xy[0], gx, x0), n(robot_xy[1], gy, y0));
         let i0 = x0 - f64::from(self.columns.ix0);
         let j0 = y0 - f64::from(self.columns.iy0);
-        let bounds = [i0, j0, i0 + nx - 1.0, j0 + ny - 1.0].map(|v| v as i64);
-        self.search(start, goal, Some(bounds))
+        [i0, j0, i0 + nx - 1.0, j0 + ny - 1.0].map(|v| v as i64)
+    }
+
+    /// Why [`NavGrid::astar_from_robot`] finds no path, or `None` when it finds one (or the
+    /// robot is off the grid, or `goal` is not traversable).
+    pub fn blocked_from_robot(
+        &self,
+        robot_xy: [f64; 2],
+        goal: Cell,
+        margin_m: f64,
+    ) -> Option<Blocked> {
+        let start = self.columns.cell_of(robot_xy[0], robot_xy[1])?;
+        if !self.traversable(goal) {
+            return None;
+        }
+        let bounds = self.robot_box(robot_xy, goal, margin_m);
+        let reached = self.search(start, goal, Some(bounds)).err()?;
+        Some(self.blockage(start, reached, goal, Some(bounds)))
+    }
+
+    /// Why [`NavGrid::astar`] finds no path, or `None` when it finds one (or either end is not
+    /// traversable).
+    pub fn blocked(&self, start: Cell, goal: Cell) -> Option<Blocked> {
+        if !(self.traversable(start) && self.traversable(goal)) {
+            return None;
+        }
+        let reached = self.search(start, goal, None).err()?;
+        Some(self.blockage(start, reached, goal, None))
+    }
+
+    /// What lies beyond `reached` (the reachable cell nearest `goal`) towards the goal.
+    fn blockage(
+        &self,
+        start: Cell,
+        reached: Cell,
+        goal: Cell,
+        bounds: Option<[i64; 4]>,
+    ) -> Blocked {
+        let step = |a: usize, b: usize| (b as i64 - a as i64).signum();
+        let (di, dj) = (step(reached.0, goal.0), step(reached.1, goal.1));
+        // the diagonal towards the goal first, then each axis
+        let mut candidates = vec![(di, dj)];
+        if di != 0 && dj != 0 {
+            candidates.extend([(di, 0), (0, dj)]);
+        }
+        let inside = |a: i64, b: i64| {
+            a >= 0
+                && b >= 0
+                && (a as usize) < self.columns.nx
+                && (b as usize) < self.columns.ny
+                && bounds
+                    .is_none_or(|[i0, j0, i1, j1]| (i0..=i1).contains(&a) && (j0..=j1).contains(&b))
+        };
+        for (di, dj) in candidates {
+            let (a, b) = (reached.0 as i64 + di, reached.1 as i64 + dj);
+            if !inside(a, b) {
+                return Blocked {
+                    reached,
+                    beyond: (a.max(0) as usize, b.max(0) as usize),
+                    blockage: Blockage::Limit,
+                };
+            }
+            let c = (a as usize, b as usize);
+            if c != start && !self.traversable(c) {
+                // Free space kept clear of something: name the something, when it is near.
+                let mut far = (a, b);
+                for _ in 0..CLEARANCE_LOOK_CELLS {
+                    if self.class_of((far.0 as usize, far.1 as usize)) != Blockage::Clearance {
+                        break;
+                    }
+                    let next = (far.0 + di, far.1 + dj);
+                    if !inside(next.0, next.1) {
+                        break;
+                    }
+                    far = next;
+                }
+                let far = (far.0 as usize, far.1 as usize);
+                let (beyond, blockage) = match self.class_of(far) {
+                    Blockage::Clearance => (c, Blockage::Clearance),
+                    other => (far, other),
+                };
+                return Blocked {
+                    reached,
+                    beyond,
+                    blockage,
+                };
+            }
+        }
+        // only a corner rule stopped it
+        Blocked {
+            reached,
+            beyond: (
+                (reached.0 as i64 + di) as usize,
+                (reached.1 as i64 + dj) as usize,
+            ),
+            blockage: Blockage::Clearance,
+        }
+    }
+
+    /// What a non-traversable cell holds.
+    fn class_of(&self, c: Cell) -> Blockage {
+        let k = c.1 * self.columns.nx + c.0;
+        if self.open[k] {
+            return Blockage::Clearance;
+        }
+        let state = self
+            .flight
+            .as_ref()
+            .map(|f| f.states[k])
+            .or_else(|| self.floor.as_ref().map(|f| f.states[k]));
+        match state {
+            Some(ColumnState::Unknown) => Blockage::Unknown,
+            Some(ColumnState::Obstacle) => Blockage::Obstacle,
+            Some(ColumnState::Free) => Blockage::Clearance,
+            None => match self.columns.cell(c.0, c.1).map(|col| col.class) {
+                Some(ColumnClass::Unknown) | None => Blockage::Unknown,
+                Some(ColumnClass::Floor) => Blockage::Clearance,
+                Some(_) => Blockage::Obstacle,
+            },
+        }
     }
 
     /// A* from `start` (passable by definition) to `goal` over traversable cells, inside
-    /// `bounds` (`[i_min, j_min, i_max, j_max]`, inclusive) when given.
-    fn search(&self, start: Cell, goal: Cell, bounds: Option<[i64; 4]>) -> Option<Vec<Cell>> {
+    /// `bounds` (`[i_min, j_min, i_max, j_max]`, inclusive) when given. With no path: the
+    /// reached cell nearest the goal (by the heuristic; ties: the one reached first).
+    fn search(&self, start: Cell, goal: Cell, bounds: Option<[i64; 4]>) -> Result<Vec<Cell>, Cell> {
         let nx = self.columns.nx;
         let idx = |c: Cell| c.1 * nx + c.0;
         let inside = |a: i64, b: i64| {
@@ -467,12 +644,16 @@ impl NavGrid {
         let mut open = BinaryHeap::new();
         g[idx(start)] = 0;
         open.push(Reverse((h(start), 0u32, idx(start))));
+        let mut nearest = (h(start), start);
         while let Some(Reverse((_, gc, i))) = open.pop() {
             if closed[i] {
                 continue;
             }
             closed[i] = true;
             let c = (i % nx, i / nx);
+            if h(c) < nearest.0 {
+                nearest = (h(c), c);
+            }
             if c == goal {
                 let mut path = vec![c];
                 let mut k = i;
@@ -481,7 +662,7 @@ impl NavGrid {
                     path.push((k % nx, k / nx));
                 }
                 path.reverse();
-                return Some(path);
+                return Ok(path);
             }
             for (di, dj) in [
                 (1i64, 0i64),
@@ -514,7 +695,7 @@ impl NavGrid {
                 }
             }
         }
-        None
+        Err(nearest.1)
     }
 
     /// Length of a cell path, metres.
@@ -751,6 +932,19 @@ mod tests {
             "{towards_unknown:?}"
         );
         assert!(open.unknown_fraction_around_end < towards_unknown.unknown_fraction_around_end);
+        // Why: the closet's wall, between the robot and the goal.
+        let cell = |x: f64, y: f64| grid.nearest_traversable(x, y, 0.2).expect("floor");
+        let (start, inside) = (cell(3.0, 3.0), cell(1.3, 1.3));
+        let b = grid
+            .blocked(start, inside)
+            .expect("no path into the closet");
+        assert_eq!(b.blockage, Blockage::Obstacle, "{b:?}");
+        let [x, y, _] = grid.point(b.beyond);
+        assert!(
+            (0.7..=1.9).contains(&x) && (0.7..=1.9).contains(&y),
+            "the wall is at ({x}, {y})"
+        );
+        assert_eq!(grid.blocked(start, cell(2.5, 0.5)), None, "there is a path");
     }
 
     #[test]
