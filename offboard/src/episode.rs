@@ -133,6 +133,8 @@ pub struct StepRecord {
     pub position_m: [f64; 3],
     /// The robot's heading at the start of the step, radians.
     pub yaw_rad: f64,
+    /// The version of the mirrored map the step decided on.
+    pub map_version: u64,
     /// Requests and replies, in order (retries included).
     pub exchanges: Vec<Exchange>,
     /// The reasoning of the answer that was used.
@@ -1000,6 +1002,11 @@ pub const DEFAULT_SUCCESS_RADIUS_M: f64 = 3.0;
 /// holds, scans (so the next step sees more of where it is) and the episode goes on.
 const MAX_UNUSABLE_STEPS: u32 = 3;
 
+/// How long a step waits for the mirror to catch up with the robot's map (polled every
+/// [`MAP_POLL`]); then it decides on what the mirror has.
+const MAP_CATCH_UP_POLLS: u32 = 250;
+const MAP_POLL: Duration = Duration::from_millis(20);
+
 fn pose_of(state: &wire::State) -> Option<([f64; 3], f64)> {
     let iso = wire::isometry(state.world_from_body.as_ref(), "world_from_body").ok()?;
     let t = iso.translation.vector;
@@ -1191,6 +1198,32 @@ impl Runner {
             }
             self.update(|sh| sh.report.step = step_no);
             self.step(step_no).await?;
+        }
+    }
+
+    /// Waits (up to [`MAP_CATCH_UP_POLLS`] × [`MAP_POLL`]) until the mirror holds the map the
+    /// robot reports having now. After a move or a scan the robot's map can be ahead of its
+    /// mirror by what the uplink's byte budget has not sent yet, and a step decided on the older
+    /// map finds unknown space where the robot has already looked (a scan's views would be in
+    /// the prompt, its map not).
+    async fn await_map(&mut self) {
+        let mirror_at = |m: &crate::link::Mirror| {
+            (
+                m.state().map(|s| s.map_version),
+                m.version(),
+                m.awaiting_snapshot(),
+            )
+        };
+        let Some((Some(target), _, _)) = self.hub().with_mirror(&self.robot_id, mirror_at) else {
+            return;
+        };
+        for _ in 0..MAP_CATCH_UP_POLLS {
+            match self.hub().with_mirror(&self.robot_id, mirror_at) {
+                Some((_, version, false)) if version >= target => return,
+                None => return,
+                Some(_) => {}
+            }
+            tokio::time::sleep(MAP_POLL).await;
         }
     }
 
@@ -1588,6 +1621,7 @@ impl Runner {
     /// One reasoning step: prepare, ask, decode, act.
     async fn step(&mut self, step_no: u32) -> Result<(), (EpisodeStatus, String)> {
         let fail = |r: String| (EpisodeStatus::Failed, r);
+        self.await_map().await;
         let mirror = self
             .hub()
             .mirror_snapshot(&self.robot_id)
@@ -1596,6 +1630,7 @@ impl Runner {
             .state()
             .and_then(pose_of)
             .ok_or_else(|| fail("the robot's state has no pose".into()))?;
+        let map_version = mirror.version();
         let start_z = *self.start_z.get_or_insert(position[2]);
         let mut alerts = std::mem::take(&mut self.pending_alerts);
         alerts.retain(|a| a.kind() != wire::AlertKind::ActionFailed);
@@ -1681,6 +1716,7 @@ impl Runner {
             step: step_no,
             position_m: position,
             yaw_rad: yaw,
+            map_version,
             exchanges: Vec::new(),
             thought: String::new(),
             checklist: Vec::new(),

@@ -10,7 +10,7 @@ mod common;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use common::{Log, hello, robot_stand_in, server, wait_connected};
+use common::{Log, Script, hello, robot_stand_in, server, wait_connected};
 use gta_offboard::brain::{Brain, BrainFuture, ChatReply, ChatRequest, Part, Purpose, Usage};
 use gta_offboard::config::{Counterfactual, EpisodeSection, OracleSection, StepSection};
 use gta_offboard::episode::{
@@ -423,14 +423,17 @@ async fn a_link_cut_mid_move_is_waited_out_and_the_episode_still_succeeds() {
     let s = server().await;
     let map = Room::with_table().build(default_params()).expect("room");
     let log = Arc::new(Mutex::new(Log::default()));
-    let robot = tokio::spawn(common::robot_stand_in_cut(
+    let robot = tokio::spawn(common::robot_stand_in_scripted(
         s.link.addr,
         s.creds.cert_pem.clone(),
         hello("r1", &s.token),
         map,
         [1.0, 1.0, 0.0],
         log.clone(),
-        Some(2),
+        Script {
+            cut_at_goto: Some(2),
+            ..Script::default()
+        },
     ));
     let hub = s.link.hub.clone();
     wait_connected(&hub).await;
@@ -476,6 +479,61 @@ async fn a_link_cut_mid_move_is_waited_out_and_the_episode_still_succeeds() {
     assert!(
         m.hash_matches() && m.resyncs() == 0,
         "resynced by the new session's snapshot"
+    );
+    s.link.shutdown().await.expect("shutdown");
+    let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;
+}
+
+/// The robot's map after a move is ahead of its mirror (the uplink has not sent it yet): the
+/// next step waits for the map the robot reports before it decides.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_step_decides_on_the_map_the_robot_has_not_on_an_older_mirror() {
+    let s = server().await;
+    let map = Room::with_table().build(default_params()).expect("room");
+    let mut late = Room {
+        unobserved_xy: None,
+        ..Room::with_table()
+    }
+    .build(default_params())
+    .expect("room");
+    while late.version() <= map.version() {
+        let _ = late.edit();
+    }
+    let (first_version, late_version) = (map.version(), late.version());
+    let log = Arc::new(Mutex::new(Log::default()));
+    let robot = tokio::spawn(common::robot_stand_in_scripted(
+        s.link.addr,
+        s.creds.cert_pem.clone(),
+        hello("r1", &s.token),
+        map,
+        [1.0, 1.0, 0.0],
+        log.clone(),
+        Script {
+            late_map: Some((late, Duration::from_millis(1500))),
+            ..Script::default()
+        },
+    ));
+    let hub = s.link.hub.clone();
+    wait_connected(&hub).await;
+    let manager = EpisodeManager::new(
+        hub.clone(),
+        Arc::new(SystemClock::new()),
+        settings(2),
+        BrainSource::Oracle(OracleSection::default()),
+    );
+    manager
+        .start("r1", &oracle_spec([4.8, 3.2, 0.0]))
+        .expect("started");
+    let report = manager
+        .wait_finished("r1", Duration::from_mins(1))
+        .await
+        .expect("the episode ends");
+    assert_eq!(report.status, EpisodeStatus::Stopped, "{:?}", report.reason);
+    assert_eq!(report.steps[0].map_version, first_version);
+    assert_eq!(
+        report.steps[1].map_version, late_version,
+        "step 2 decided on map v{} while the robot had v{late_version}",
+        report.steps[1].map_version
     );
     s.link.shutdown().await.expect("shutdown");
     let _ = tokio::time::timeout(Duration::from_secs(5), robot).await;

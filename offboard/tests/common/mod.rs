@@ -68,40 +68,59 @@ pub async fn robot_stand_in(
     start: [f64; 3],
     log: Arc<Mutex<Log>>,
 ) {
-    robot_stand_in_cut(addr, cert_pem, hello, map, start, log, None).await;
+    robot_stand_in_scripted(addr, cert_pem, hello, map, start, log, Script::default()).await;
 }
 
-/// [`robot_stand_in`] whose link drops on its `cut_at_goto`-th `GoTo` (1-based): it acks the
-/// command, closes the session without executing it (a robot holds when its link drops),
-/// waits 300 ms and dials in again with a new session, reporting the action `HELD`; a `Resume`
-/// then carries the held move out (as the real robot does).
-pub async fn robot_stand_in_cut(
+/// What a scripted [`robot_stand_in_scripted`] does besides answering.
+#[derive(Default)]
+pub struct Script {
+    /// Its link drops on its `n`-th `GoTo` (1-based): it acks the command, closes the session
+    /// without executing it (a robot holds when its link drops), waits 300 ms and dials in
+    /// again with a new session, reporting the action `HELD`; a `Resume` then carries the held
+    /// move out (as the real robot does).
+    pub cut_at_goto: Option<usize>,
+    /// After its first `GoTo` it reports this map's version at once but sends the map itself
+    /// (as a full delta) only after the delay: an uplink behind its map.
+    pub late_map: Option<(VoxelMap, Duration)>,
+}
+
+/// [`robot_stand_in`] following `script`.
+pub async fn robot_stand_in_scripted(
     addr: std::net::SocketAddr,
     cert_pem: String,
     hello: Hello,
     map: VoxelMap,
     start: [f64; 3],
     log: Arc<Mutex<Log>>,
-    cut_at_goto: Option<usize>,
+    script: Script,
 ) {
+    let Script {
+        cut_at_goto,
+        mut late_map,
+    } = script;
+    let mut map = map;
+    let mut map_version = map.snapshot().expect("snapshot").version;
+    let mut delta_seq = 1u64;
     let mut pose = start;
     let mut yaw = 0.0f64;
     let mut action: Option<(u64, ActionStatus)> = None;
     let mut keyframe_id = 0u64;
     let mut gotos = 0usize;
     let mut held: Option<wire::GoTo> = None;
-    let state = |pose: [f64; 3], yaw: f64, action: Option<(u64, ActionStatus)>| {
-        let iso = Isometry3::from_parts(
-            Translation3::new(pose[0], pose[1], pose[2]),
-            UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
-        );
-        uplink::Body::State(State {
-            world_from_body: Some(Pose::from_isometry(&iso)),
-            action_command_id: action.map(|a| a.0),
-            action_status: action.map_or(ActionStatus::None, |a| a.1).into(),
-            ..Default::default()
-        })
-    };
+    let state =
+        |pose: [f64; 3], yaw: f64, action: Option<(u64, ActionStatus)>, map_version: u64| {
+            let iso = Isometry3::from_parts(
+                Translation3::new(pose[0], pose[1], pose[2]),
+                UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+            );
+            uplink::Body::State(State {
+                world_from_body: Some(Pose::from_isometry(&iso)),
+                action_command_id: action.map(|a| a.0),
+                action_status: action.map_or(ActionStatus::None, |a| a.1).into(),
+                map_version,
+                ..Default::default()
+            })
+        };
     'sessions: loop {
         let tls = ClientTlsConfig::new()
             .ca_certificate(Certificate::from_pem(&cert_pem))
@@ -150,7 +169,7 @@ pub async fn robot_stand_in_cut(
                 downlink::Body::Resync(_) => {
                     let d = map.snapshot().expect("snapshot");
                     send(uplink::Body::MapDelta(MapDelta {
-                        delta_seq: 1,
+                        delta_seq,
                         base_version: d.base_version,
                         version: d.version,
                         block_count: d.block_count,
@@ -159,7 +178,7 @@ pub async fn robot_stand_in_cut(
                         full: d.full,
                     }))
                     .await;
-                    send(state(pose, yaw, action)).await;
+                    send(state(pose, yaw, action, map_version)).await;
                 }
                 downlink::Body::Scan(s) => {
                     send(uplink::Body::CommandAck(CommandAck {
@@ -184,7 +203,7 @@ pub async fn robot_stand_in_cut(
                         .await;
                     }
                     action = Some((s.command_id, ActionStatus::Succeeded));
-                    send(state(pose, yaw, action)).await;
+                    send(state(pose, yaw, action, map_version)).await;
                 }
                 downlink::Body::GoTo(g) => {
                     send(uplink::Body::CommandAck(CommandAck {
@@ -208,7 +227,26 @@ pub async fn robot_stand_in_cut(
                     yaw = (t.y - pose[1]).atan2(t.x - pose[0]);
                     pose = [t.x, t.y, t.z];
                     action = Some((g.command_id, ActionStatus::Succeeded));
-                    send(state(pose, yaw, action)).await;
+                    if let Some((late, delay)) = late_map.take() {
+                        let d = late.snapshot().expect("snapshot");
+                        map_version = d.version;
+                        send(state(pose, yaw, action, map_version)).await;
+                        tokio::time::sleep(delay).await;
+                        delta_seq += 1;
+                        send(uplink::Body::MapDelta(MapDelta {
+                            delta_seq,
+                            base_version: d.base_version,
+                            version: d.version,
+                            block_count: d.block_count,
+                            payload: d.bytes.clone(),
+                            content_hash: d.content_hash.to_vec(),
+                            full: d.full,
+                        }))
+                        .await;
+                        map = late;
+                        continue;
+                    }
+                    send(state(pose, yaw, action, map_version)).await;
                 }
                 downlink::Body::Resume(wire::Resume { command_id }) => {
                     send(uplink::Body::CommandAck(CommandAck {
@@ -222,7 +260,7 @@ pub async fn robot_stand_in_cut(
                         yaw = (t.y - pose[1]).atan2(t.x - pose[0]);
                         pose = [t.x, t.y, t.z];
                         action = Some((g.command_id, ActionStatus::Succeeded));
-                        send(state(pose, yaw, action)).await;
+                        send(state(pose, yaw, action, map_version)).await;
                     }
                 }
                 downlink::Body::Hold(wire::Hold { command_id })
