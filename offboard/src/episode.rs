@@ -938,11 +938,13 @@ pub fn step_config(vehicle: VehicleKind, s: &StepSection) -> StepConfig {
         // the onboard planner's clearance (robot radius 0.25 m + margin 0.15 m of the example
         // drone config): a waypoint closer to an obstacle would be refused there
         c.nav.robot_radius_m = 0.4;
+        c.nav.body_radius_m = 0.25;
     } else {
         // the onboard rover's shape (onboard/config/sim-rover.toml `[motion]`), which its `GoTo`
         // validation plans with: clearance = robot radius 0.18 m + margin 0.1 m, body height
         // 0.45 m (the step, 0.1 m, is the default); the floor grid follows that rule
         c.nav.robot_radius_m = 0.28;
+        c.nav.body_radius_m = 0.18;
         c.nav.robot_height_m = 0.45;
         // and `blind_radius_m` 0.6: its level camera 0.3 m up (vertical field of view 64°)
         // first sees the floor about 0.5 m from its centre; unobserved floor within that counts

@@ -24,6 +24,10 @@
 //! a navigable surface under it ([`NavGrid::goal_allowed`]), and paths are searched from the
 //! robot's cell ([`NavGrid::astar_from_robot`]).
 //!
+//! Both follow the robot in one more way: within the clearance of where the robot is, a cell
+//! kept clear only by the clearance is traversable when no obstacle lies within the robot's own
+//! radius (`body_radius_m`), so a robot standing in the margin can leave it.
+//!
 //! Build the grid once per reasoning step ([`NavGrid::from_map`]) and run every decode and
 //! rollout of that step on it.
 
@@ -41,6 +45,10 @@ use crate::columns::{ColumnClass, ColumnGrid, ColumnParams};
 pub struct NavConfig {
     /// Clearance radius, metres.
     pub robot_radius_m: f64,
+    /// The robot's own radius (the clearance less its margin), metres: what a path keeps from
+    /// obstacles within the clearance of where the robot is ([`NavGrid::from_flight`],
+    /// [`NavGrid::from_floor`]).
+    pub body_radius_m: f64,
     /// Height of the robot, metres (the column cut is this plus 0.3 m above the floor).
     pub robot_height_m: f64,
     /// Largest step up or down that is still floor, metres.
@@ -56,6 +64,7 @@ impl Default for NavConfig {
     fn default() -> Self {
         Self {
             robot_radius_m: 0.2,
+            body_radius_m: 0.2,
             robot_height_m: 0.5,
             step_m: 0.1,
             occupied_radius_m: 0.4,
@@ -71,6 +80,9 @@ pub struct NavGrid {
     /// Per cell: free before the clearance was taken around obstacles (what [`NavGrid::blocked`]
     /// tells a gap kept clear from the obstacle itself by).
     open: Vec<bool>,
+    /// Per cell: free with the full clearance (`free` less the robot's way out of the margin
+    /// it stands in): where a goal may be.
+    clear: Vec<bool>,
     /// A drone's grid: its band and the flight-band class of every cell.
     flight: Option<Flight>,
     /// A ground robot's grid following its validation: its floor band and where a goal may be.
@@ -228,6 +240,7 @@ impl NavGrid {
         }
         Self {
             columns,
+            clear: inflated.clone(),
             free: inflated,
             open: free,
             flight: None,
@@ -242,6 +255,7 @@ impl NavGrid {
         columns: ColumnGrid,
         map: &VoxelMap,
         band: FlightBand,
+        robot_radius_m: f64,
         position_xy: [f64; 2],
     ) -> Self {
         let (nx, ny) = (columns.nx, columns.ny);
@@ -270,12 +284,19 @@ impl NavGrid {
                 };
             }
         }
-        let disk = traverse::clearance_disk(band.clearance_m, columns.cell_m);
-        let inflated = inflate(&free, &states, nx, ny, &disk);
+        let (inflated, clear) = inflate_escaping(
+            &free,
+            &states,
+            &columns,
+            band.clearance_m,
+            robot_radius_m,
+            position_xy,
+        );
         Self {
             columns,
             free: inflated,
             open: free,
+            clear,
             flight: Some(Flight { band, states }),
             floor: None,
         }
@@ -291,6 +312,7 @@ impl NavGrid {
         map: &VoxelMap,
         band: FloorBand,
         clearance_m: f64,
+        robot_radius_m: f64,
         start_free_radius_m: f64,
         position_xy: [f64; 2],
     ) -> Self {
@@ -329,12 +351,19 @@ impl NavGrid {
                 };
             }
         }
-        let disk = traverse::clearance_disk(clearance_m, columns.cell_m);
-        let inflated = inflate(&free, &states, nx, ny, &disk);
+        let (inflated, clear) = inflate_escaping(
+            &free,
+            &states,
+            &columns,
+            clearance_m,
+            robot_radius_m,
+            position_xy,
+        );
         Self {
             columns,
             free: inflated,
             open: free,
+            clear,
             flight: None,
             floor: Some(Floor {
                 band,
@@ -374,13 +403,15 @@ impl NavGrid {
         )
     }
 
-    /// Whether a goal may be on cell `c`: it is traversable and, in a drone's grid, its flight
+    /// Whether a goal may be on cell `c`: it is traversable with the full clearance and, in a
+    /// drone's grid, its flight
     /// band was observed free (the robot refuses a target whose flight height it has not seen,
     /// even beside it); in a ground robot's [`NavGrid::from_floor`] grid, a surface within a
     /// step of the floor was observed under it.
     pub fn goal_allowed(&self, c: Cell) -> bool {
         let k = c.1 * self.columns.nx + c.0;
         self.traversable(c)
+            && self.clear[k]
             && self
                 .flight
                 .as_ref()
@@ -841,6 +872,39 @@ fn inflate(
     inflated
 }
 
+/// `free` less the clearance around obstacle columns, except within the clearance of
+/// `position_xy`, where only the robot's own radius is kept (the shared rule of
+/// [`traverse`]: a robot standing in the margin may leave it); and `free` less the clearance
+/// everywhere.
+fn inflate_escaping(
+    free: &[bool],
+    states: &[ColumnState],
+    columns: &ColumnGrid,
+    clearance_m: f64,
+    robot_radius_m: f64,
+    position_xy: [f64; 2],
+) -> (Vec<bool>, Vec<bool>) {
+    let (nx, ny) = (columns.nx, columns.ny);
+    let disk = traverse::clearance_disk(clearance_m, columns.cell_m);
+    let clear = inflate(free, states, nx, ny, &disk);
+    let mut inflated = clear.clone();
+    let body = traverse::clearance_disk(robot_radius_m.min(clearance_m), columns.cell_m);
+    let touching = inflate(free, states, nx, ny, &body);
+    for j in 0..ny {
+        for i in 0..nx {
+            let k = j * nx + i;
+            if inflated[k] || !touching[k] {
+                continue;
+            }
+            let [x, y] = columns.center(i, j);
+            if (x - position_xy[0]).hypot(y - position_xy[1]) <= clearance_m {
+                inflated[k] = true;
+            }
+        }
+    }
+    (inflated, clear)
+}
+
 fn simplify(cells: &[Cell]) -> Vec<Cell> {
     if cells.len() <= 2 {
         return cells.to_vec();
@@ -864,6 +928,40 @@ mod tests {
     fn room_grid(room: &Room) -> NavGrid {
         let map = room.build(default_params()).unwrap();
         NavGrid::from_map(&map, 0.0, &NavConfig::default())
+    }
+
+    /// A rover's floor grid of the test room with the robot at `robot` (clearance 0.28 m, body
+    /// radius `body_m`).
+    fn rover_grid(robot: [f64; 2], body_m: f64) -> NavGrid {
+        let map = Room::with_table().build(default_params()).unwrap();
+        let columns = ColumnGrid::from_map(&map, ColumnParams::for_robot(0.0, 0.45));
+        let band = FloorBand {
+            floor_z_m: 0.0,
+            max_step_m: 0.1,
+            body_height_m: 0.45,
+        };
+        NavGrid::from_floor(columns, &map, band, 0.28, body_m, 0.28, robot)
+    }
+
+    #[test]
+    fn a_robot_in_the_margin_of_a_wall_may_leave_it_as_the_robot_allows() {
+        // 0.2 m from the wall at x = 0: inside the clearance, outside the robot's radius.
+        let robot = [0.2, 2.0];
+        let grid = rover_grid(robot, 0.18);
+        let goal = grid.columns().cell_of(1.5, 2.0).unwrap();
+        let path = grid
+            .astar_from_robot(robot, goal, 3.0)
+            .expect("it may leave");
+        // (from the wall's nearest column centres, at x = -0.025; the robot's own cell aside)
+        for &c in &path[1..] {
+            let d = grid.point(c)[0] + 0.025;
+            assert!(d > 0.18 - 1e-9, "the path passes {d:.3} m from the wall");
+        }
+        // with no radius to spare it is boxed in, and says so
+        let wide = rover_grid(robot, 0.28);
+        assert!(wide.astar_from_robot(robot, goal, 3.0).is_none());
+        let b = wide.blocked_from_robot(robot, goal, 3.0).expect("blocked");
+        assert_eq!(b.blockage, Blockage::Clearance, "{b:?}");
     }
 
     #[test]

@@ -214,6 +214,7 @@ pub fn prepare_cached(
                 flight_height_m: h,
                 clearance_m: config.nav.robot_radius_m,
             },
+            config.nav.body_radius_m,
             [world.position.x, world.position.y],
         ),
         // A ground robot: the robot's own floor rule, its z the floor it stands on (as its
@@ -227,6 +228,7 @@ pub fn prepare_cached(
                 body_height_m: config.nav.robot_height_m,
             },
             config.nav.robot_radius_m,
+            config.nav.body_radius_m,
             config.nav.occupied_radius_m,
             [world.position.x, world.position.y],
         ),

@@ -132,6 +132,10 @@ pub struct Params {
     pub d_max_m: f64,
     /// Robot radius + margin, metres.
     pub clearance_m: f64,
+    /// The robot's own radius, metres: within the clearance of where it is, a path may pass
+    /// closer to obstacles than the clearance but never closer than this (it leaves the margin
+    /// it already stands in).
+    pub robot_radius_m: f64,
     /// Rover: the height band above the floor the body needs free, metres.
     pub body_height_m: f64,
     /// Rover: largest navigable height change of the floor, metres.
@@ -152,6 +156,7 @@ impl Params {
             kind: config.robot.kind,
             d_max_m: config.motion.d_max_m(config.robot.kind),
             clearance_m: config.motion.clearance_m(),
+            robot_radius_m: config.motion.robot_radius_m,
             body_height_m: config.motion.robot_height_m,
             max_floor_step_m: config.motion.max_floor_step_m,
             flight_height_m: config.motion.flight_height_m,
@@ -389,8 +394,12 @@ struct Grid<'a> {
     ny: usize,
     column: Vec<Option<Column>>,
     near_obstacle: Vec<Option<bool>>,
+    /// Per cell: an obstacle column lies within the robot's own radius.
+    touching_obstacle: Vec<Option<bool>>,
     /// Cell offsets within the clearance (a disk).
     disk: Vec<(isize, isize)>,
+    /// Cell offsets within the robot's own radius.
+    body_disk: Vec<(isize, isize)>,
     /// Where the robot is: unseen columns within the start-free radius of it are free (the
     /// robot is there; its camera does not see the space it occupies, nor a rover's floor
     /// right around it).
@@ -412,6 +421,10 @@ impl<'a> Grid<'a> {
         let nx = (((start[0].max(goal[0]) + margin) - x0) / cell_m).ceil() as usize + 1;
         let ny = (((start[1].max(goal[1]) + margin) - y0) / cell_m).ceil() as usize + 1;
         let disk = traverse::clearance_disk(probe.params.clearance_m, cell_m);
+        let body_disk = traverse::clearance_disk(
+            probe.params.robot_radius_m.min(probe.params.clearance_m),
+            cell_m,
+        );
         Self {
             start_xy: [start[0], start[1]],
             probe,
@@ -423,7 +436,9 @@ impl<'a> Grid<'a> {
             ny,
             column: vec![None; nx * ny],
             near_obstacle: vec![None; nx * ny],
+            touching_obstacle: vec![None; nx * ny],
             disk,
+            body_disk,
         }
     }
 
@@ -449,10 +464,37 @@ impl<'a> Grid<'a> {
         if let Some(near) = self.near_obstacle[c] {
             return near;
         }
+        let near = self.obstacle_within(c, false);
+        self.near_obstacle[c] = Some(near);
+        near
+    }
+
+    /// Whether an obstacle column of the grid is within the robot's own radius of cell `c`.
+    fn touching_obstacle(&mut self, c: usize) -> bool {
+        if let Some(near) = self.touching_obstacle[c] {
+            return near;
+        }
+        let near = self.obstacle_within(c, true);
+        self.touching_obstacle[c] = Some(near);
+        near
+    }
+
+    /// Whether an obstacle column lies within the clearance disk (`body`: the robot's own
+    /// radius) of cell `c`.
+    fn obstacle_within(&mut self, c: usize, body: bool) -> bool {
         let (i, j) = ((c % self.nx) as isize, (c / self.nx) as isize);
+        let n = if body {
+            self.body_disk.len()
+        } else {
+            self.disk.len()
+        };
         let mut near = false;
-        for k in 0..self.disk.len() {
-            let (di, dj) = self.disk[k];
+        for k in 0..n {
+            let (di, dj) = if body {
+                self.body_disk[k]
+            } else {
+                self.disk[k]
+            };
             let (ii, jj) = (i + di, j + dj);
             if ii >= 0
                 && jj >= 0
@@ -464,7 +506,6 @@ impl<'a> Grid<'a> {
                 break;
             }
         }
-        self.near_obstacle[c] = Some(near);
         near
     }
 
@@ -483,11 +524,20 @@ impl<'a> Grid<'a> {
             .then(|| j as usize * self.nx + i as usize)
     }
 
+    /// A cell a path may pass: inside the fence, free, and with the clearance from every
+    /// obstacle; within the clearance of where the robot is, the robot's own radius is enough
+    /// (the shared rule of [`traverse`]: it may leave the margin it stands in).
     fn passable(&mut self, c: usize) -> bool {
         let (x, y) = self.center(c);
-        self.geofence.is_none_or(|g| g.contains_xy(x, y))
-            && self.column(c) == Column::Free
-            && !self.near_obstacle(c)
+        if !(self.geofence.is_none_or(|g| g.contains_xy(x, y)) && self.column(c) == Column::Free) {
+            return false;
+        }
+        if !self.near_obstacle(c) {
+            return true;
+        }
+        let escaping =
+            (x - self.start_xy[0]).hypot(y - self.start_xy[1]) <= self.probe.params.clearance_m;
+        escaping && !self.touching_obstacle(c)
     }
 
     /// The cells from `start` to `goal`, and whether the search hit its limit.

@@ -217,6 +217,7 @@ fn executor() -> Executor {
             kind: VehicleKind::Drone,
             d_max_m: 5.0,
             clearance_m: 0.3,
+            robot_radius_m: 0.2,
             body_height_m: 0.5,
             max_floor_step_m: 0.1,
             flight_height_m: HEIGHT_M,

@@ -24,6 +24,7 @@ use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaterni
 const FLIGHT_HEIGHT_M: f64 = 1.2;
 /// The example drone config's robot radius 0.25 m + margin 0.15 m.
 const CLEARANCE_M: f64 = 0.4;
+const RADIUS_M: f64 = 0.25;
 const D_MAX_M: f64 = 5.0;
 
 /// Two rooms, 8 m × 4 m × 2.5 m in all, split by a wall at x ∈ [3.9, 4.1] with a doorway at
@@ -178,6 +179,7 @@ fn onboard_params() -> Params {
         kind: VehicleKind::Drone,
         d_max_m: D_MAX_M,
         clearance_m: CLEARANCE_M,
+        robot_radius_m: RADIUS_M,
         body_height_m: 0.5,
         max_floor_step_m: 0.1,
         flight_height_m: FLIGHT_HEIGHT_M,
@@ -195,6 +197,7 @@ fn drone_grid(map: &VoxelMap, robot: [f64; 2]) -> NavGrid {
             flight_height_m: FLIGHT_HEIGHT_M,
             clearance_m: CLEARANCE_M,
         },
+        RADIUS_M,
         robot,
     )
 }
@@ -202,11 +205,14 @@ fn drone_grid(map: &VoxelMap, robot: [f64; 2]) -> NavGrid {
 #[test]
 fn every_target_the_drone_grid_reaches_the_robot_accepts_and_no_other() {
     let room = scene();
-    // Routes of different coverage: the first room only; up to the doorway; through it.
-    let routes: [&[[f64; 2]]; 3] = [
+    // Routes of different coverage: the first room only; up to the doorway; through it; and
+    // one that ends in the doorway inside the clearance of its jamb (0.33 m from the jamb's
+    // columns, clearance 0.4 m, radius 0.25 m: the robot may leave the margin it stands in).
+    let routes: [&[[f64; 2]]; 4] = [
         &[[1.5, 2.5]],
         &[[1.5, 2.5], [3.2, 2.0]],
         &[[1.5, 2.5], [3.2, 2.0], [5.0, 2.0]],
+        &[[1.5, 2.5], [3.2, 2.0], [4.0, 1.8]],
     ];
     let params = onboard_params();
     let mut rng = Rng(0x5eed_d00e);
@@ -323,6 +329,7 @@ fn every_decoded_drone_waypoint_is_accepted_by_the_robot() {
 /// The rover of `onboard/config/sim-rover.toml`: robot radius 0.18 m + margin 0.1 m, body
 /// height 0.45 m, step 0.1 m, `d_max` 3 m.
 const ROVER_CLEARANCE_M: f64 = 0.28;
+const ROVER_RADIUS_M: f64 = 0.18;
 const ROVER_BODY_M: f64 = 0.45;
 const ROVER_STEP_M: f64 = 0.1;
 const ROVER_D_MAX_M: f64 = 3.0;
@@ -348,6 +355,7 @@ fn rover_params() -> Params {
         kind: VehicleKind::Rover,
         d_max_m: ROVER_D_MAX_M,
         clearance_m: ROVER_CLEARANCE_M,
+        robot_radius_m: ROVER_RADIUS_M,
         body_height_m: ROVER_BODY_M,
         max_floor_step_m: ROVER_STEP_M,
         flight_height_m: FLIGHT_HEIGHT_M,
@@ -367,6 +375,7 @@ fn rover_grid(map: &VoxelMap, robot: [f64; 2]) -> NavGrid {
             body_height_m: ROVER_BODY_M,
         },
         ROVER_CLEARANCE_M,
+        ROVER_RADIUS_M,
         ROVER_BLIND_M,
         robot,
     )
@@ -375,10 +384,13 @@ fn rover_grid(map: &VoxelMap, robot: [f64; 2]) -> NavGrid {
 #[test]
 fn every_target_the_rover_grid_reaches_the_robot_accepts_and_no_other() {
     let room = rover_scene();
-    let routes: [&[[f64; 2]]; 3] = [
+    // the last route ends in the doorway 0.245 m from its jamb's columns (clearance 0.28 m,
+    // radius 0.18 m)
+    let routes: [&[[f64; 2]]; 4] = [
         &[[1.5, 2.5]],
         &[[1.5, 2.5], [3.2, 2.0]],
         &[[1.5, 2.5], [3.2, 2.0], [5.0, 2.0]],
+        &[[1.5, 2.5], [3.2, 2.0], [4.0, 1.72]],
     ];
     let params = rover_params();
     let mut rng = Rng(0x5eed_0e0e);

@@ -70,6 +70,7 @@ fn params() -> ExecutorParams {
             kind: VehicleKind::Drone,
             d_max_m: 6.0,
             clearance_m: 0.3,
+            robot_radius_m: 0.2,
             body_height_m: 0.5,
             max_floor_step_m: 0.1,
             flight_height_m: 1.5,

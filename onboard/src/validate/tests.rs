@@ -80,6 +80,7 @@ fn rover() -> Params {
         kind: VehicleKind::Rover,
         d_max_m: 3.0,
         clearance_m: 0.28,
+        robot_radius_m: 0.18,
         body_height_m: 0.4,
         max_floor_step_m: 0.1,
         flight_height_m: 1.2,
@@ -93,6 +94,7 @@ fn drone() -> Params {
         kind: VehicleKind::Drone,
         d_max_m: 5.0,
         clearance_m: 0.35,
+        robot_radius_m: 0.25,
         ..rover()
     }
 }
@@ -399,4 +401,31 @@ fn obstacle_distance_along_a_path_finds_what_blocks_it() {
         path_obstacle_distance(&open, &rover(), [1.0, 1.0, 0.0], &[]),
         None
     );
+}
+
+#[test]
+fn a_rover_standing_in_the_margin_of_a_wall_may_leave_it_never_closer_than_its_body() {
+    let map = Room { closed: false }.map();
+    // 0.2 m from the wall's nearest columns: inside the 0.28 m clearance, outside the 0.18 m
+    // robot radius (the map grew around it, or the controller cut a corner).
+    let start = [1.77, 1.0, 0.0];
+    let away = validate_goto(&map, None, &rover(), start, [1.0, 1.0, 0.0]).expect("it may leave");
+    for p in &away.path_m {
+        assert!(
+            1.975 - p[0] > 0.18 - 1e-9,
+            "the path passes {:.3} m from the wall",
+            1.975 - p[0]
+        );
+    }
+    // Farther than the clearance from where it stands, the clearance holds again: along the
+    // wall to a point still in its margin is refused.
+    let along = validate_goto(&map, None, &rover(), start, [1.77, 2.5, 0.0]).unwrap_err();
+    assert!(matches!(along, Rejection::NoClearance { .. }), "{along:?}");
+    // Without the robot's own radius to spare (it is as wide as its clearance) it is stuck.
+    let wide = Params {
+        robot_radius_m: 0.28,
+        ..rover()
+    };
+    let stuck = validate_goto(&map, None, &wide, start, [1.0, 1.0, 0.0]).unwrap_err();
+    assert!(matches!(stuck, Rejection::Unreachable { .. }), "{stuck:?}");
 }

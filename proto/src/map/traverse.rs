@@ -18,7 +18,10 @@
 //!
 //! How a planner uses the classes (both sides do this): a cell is passable when its column is
 //! free and no obstacle column lies within the clearance of it horizontally
-//! ([`clearance_disk`]); unknown columns are not passable but do not grow.
+//! ([`clearance_disk`]); unknown columns are not passable but do not grow. Within the clearance
+//! of where the robot is, a free cell is passable when no obstacle column lies within the robot's
+//! own radius of it: a robot that stands in the margin (the map grew around it, a controller cut
+//! a corner) may leave it, never by passing closer to an obstacle than its own body.
 
 use super::{Occupancy, VoxelMap};
 
