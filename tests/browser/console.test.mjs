@@ -3,7 +3,8 @@
 // token; a wrong token is refused; log in; start an episode from the instruction box; the BEV
 // and the checklist update; E-STOP (confirmed on the page) stops the robot and an alert shows;
 // the past-episodes page shows the episode, its trajectory picture and, once gta-sim run has
-// scored it, its metrics; Ctrl-C then ends the run cleanly.
+// scored it, its metrics; Ctrl-C then ends the run cleanly, and the live page marks its data
+// stale once the server is gone.
 // Screenshots go to $GTA_ARTIFACTS (default target/browser-artifacts/).
 //
 // Env: GTA_SIM (the gta-sim binary), GTA_BIN_DIR (gta-onboard and gta-offboard), optional
@@ -162,6 +163,12 @@ async function main() {
   say('gta-sim exit:', JSON.stringify(exit));
   if (!exit) throw new Error('gta-sim run did not end after Ctrl-C');
   if (exit.code !== 0) throw new Error('gta-sim run ended with ' + JSON.stringify(exit) + ' after the episode and Ctrl-C');
+
+  // The server is gone: the live page says its data is stale (and keeps trying to reconnect).
+  await page.click('#nav-live');
+  await page.waitForFunction(() => /^STALE: no update for/.test(document.getElementById('conn').textContent), null, { timeout: 30_000 });
+  say('after the server went:', await page.textContent('#conn'));
+  await shot(page, '08-stale');
 }
 
 async function cleanup() {
