@@ -339,15 +339,7 @@ mod tests {
     }
 
     fn msg(d: &gta_proto::map::Delta, seq: u64) -> MapDelta {
-        MapDelta {
-            delta_seq: seq,
-            base_version: d.base_version,
-            version: d.version,
-            block_count: d.block_count,
-            payload: d.bytes.clone(),
-            content_hash: d.content_hash.to_vec(),
-            full: d.full,
-        }
+        d.clone().into_wire(seq)
     }
 
     fn robot_map() -> VoxelMap {

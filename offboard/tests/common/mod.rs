@@ -16,8 +16,8 @@ use gta_offboard::render::camera_looking_along;
 use gta_proto::map::VoxelMap;
 use gta_proto::wire::link_client::LinkClient;
 use gta_proto::wire::{
-    self, ActionStatus, CameraIntrinsics, CommandAck, Hello, Keyframe, MapDelta, Pose, State,
-    Uplink, VehicleKind, downlink, uplink,
+    self, ActionStatus, CameraIntrinsics, CommandAck, Hello, Keyframe, Pose, State, Uplink,
+    VehicleKind, downlink, uplink,
 };
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion};
 use tokio::sync::mpsc;
@@ -168,16 +168,7 @@ pub async fn robot_stand_in_scripted(
             match &body {
                 downlink::Body::Resync(_) => {
                     let d = map.snapshot().expect("snapshot");
-                    send(uplink::Body::MapDelta(MapDelta {
-                        delta_seq,
-                        base_version: d.base_version,
-                        version: d.version,
-                        block_count: d.block_count,
-                        payload: d.bytes.clone(),
-                        content_hash: d.content_hash.to_vec(),
-                        full: d.full,
-                    }))
-                    .await;
+                    send(uplink::Body::MapDelta(d.into_wire(delta_seq))).await;
                     send(state(pose, yaw, action, map_version)).await;
                 }
                 downlink::Body::Scan(s) => {
@@ -233,16 +224,7 @@ pub async fn robot_stand_in_scripted(
                         send(state(pose, yaw, action, map_version)).await;
                         tokio::time::sleep(delay).await;
                         delta_seq += 1;
-                        send(uplink::Body::MapDelta(MapDelta {
-                            delta_seq,
-                            base_version: d.base_version,
-                            version: d.version,
-                            block_count: d.block_count,
-                            payload: d.bytes.clone(),
-                            content_hash: d.content_hash.to_vec(),
-                            full: d.full,
-                        }))
-                        .await;
+                        send(uplink::Body::MapDelta(d.into_wire(delta_seq))).await;
                         map = late;
                         continue;
                     }

@@ -869,15 +869,7 @@ impl Runner {
         }
         .map_err(|e| format!("encoding the map delta: {e}"))?;
         drop(map);
-        Ok(Some(MapDelta {
-            delta_seq: link.next_seq,
-            base_version: delta.base_version,
-            version: delta.version,
-            block_count: delta.block_count,
-            payload: delta.bytes,
-            content_hash: delta.content_hash.to_vec(),
-            full: delta.full,
-        }))
+        Ok(Some(delta.into_wire(link.next_seq)))
     }
 
     /// Sends what is due while the budget allows: acks, alerts, state, graph, then map deltas and

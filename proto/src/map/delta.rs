@@ -716,6 +716,19 @@ impl DecodedDelta {
 }
 
 impl Delta {
+    /// The wire message that carries it, the sender's `delta_seq`-th.
+    pub fn into_wire(self, delta_seq: u64) -> crate::wire::MapDelta {
+        crate::wire::MapDelta {
+            delta_seq,
+            base_version: self.base_version,
+            version: self.version,
+            block_count: self.block_count,
+            payload: self.bytes,
+            content_hash: self.content_hash.to_vec(),
+            full: self.full,
+        }
+    }
+
     /// A delta from a received payload alone, its fields read from the payload's header (which
     /// is checked; the rest is checked when it is decoded or applied).
     pub fn from_bytes(bytes: Vec<u8>) -> Result<Self, DeltaError> {
