@@ -461,27 +461,25 @@ impl<'a> Grid<'a> {
 
     /// Whether an obstacle column of the grid is within the clearance of cell `c`.
     fn near_obstacle(&mut self, c: usize) -> bool {
-        if let Some(near) = self.near_obstacle[c] {
-            return near;
-        }
-        let near = self.obstacle_within(c, false);
-        self.near_obstacle[c] = Some(near);
-        near
+        self.obstacle_within(c, false)
     }
 
     /// Whether an obstacle column of the grid is within the robot's own radius of cell `c`.
     fn touching_obstacle(&mut self, c: usize) -> bool {
-        if let Some(near) = self.touching_obstacle[c] {
-            return near;
-        }
-        let near = self.obstacle_within(c, true);
-        self.touching_obstacle[c] = Some(near);
-        near
+        self.obstacle_within(c, true)
     }
 
     /// Whether an obstacle column lies within the clearance disk (`body`: the robot's own
-    /// radius) of cell `c`.
+    /// radius) of cell `c`; each answer is worked out once.
     fn obstacle_within(&mut self, c: usize, body: bool) -> bool {
+        let cached = if body {
+            self.touching_obstacle[c]
+        } else {
+            self.near_obstacle[c]
+        };
+        if let Some(near) = cached {
+            return near;
+        }
         let (i, j) = ((c % self.nx) as isize, (c / self.nx) as isize);
         let n = if body {
             self.body_disk.len()
@@ -505,6 +503,11 @@ impl<'a> Grid<'a> {
                 near = true;
                 break;
             }
+        }
+        if body {
+            self.touching_obstacle[c] = Some(near);
+        } else {
+            self.near_obstacle[c] = Some(near);
         }
         near
     }
