@@ -28,6 +28,7 @@ pub mod control;
 pub mod geofence;
 pub mod hal;
 pub mod keyframe;
+pub mod lockstep;
 pub mod mapping;
 pub mod mavlink;
 pub mod notify;

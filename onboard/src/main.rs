@@ -68,6 +68,11 @@ enum Command {
         /// Follow the simulator's `/clock` (ROS's `use_sim_time`) instead of the system clock.
         #[arg(long)]
         sim_time: bool,
+        /// With --sim-time: step the simulator in lockstep through its control port
+        /// (`gta-sim serve --control ADDR --speed 0`) instead of following its /clock, so the
+        /// same episode runs the same however loaded the machine is (simulated drone only).
+        #[arg(long, value_name = "127.0.0.1:PORT", requires = "sim_time")]
+        lockstep: Option<std::net::SocketAddr>,
     },
 }
 
@@ -79,7 +84,11 @@ fn main() -> ExitCode {
             rate,
             threads,
         } => replay(&recording, rate, threads),
-        Command::Run { config, sim_time } => run(&config, sim_time),
+        Command::Run {
+            config,
+            sim_time,
+            lockstep,
+        } => run(&config, sim_time, lockstep),
         Command::Check { config } => {
             let checks = preflight::run(&config, &SystemClock::new());
             for c in &checks {
@@ -94,7 +103,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(path: &std::path::Path, sim_time: bool) -> ExitCode {
+fn run(path: &std::path::Path, sim_time: bool, lockstep: Option<std::net::SocketAddr>) -> ExitCode {
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -115,6 +124,7 @@ fn run(path: &std::path::Path, sim_time: bool) -> ExitCode {
     }
     let options = RunOptions {
         sim_time,
+        lockstep,
         stop,
         recorder: Recorder::default(),
         record: true,

@@ -49,6 +49,7 @@ fn tcp_link_telemetry_heartbeat_stream_requests_a_refused_arm_and_an_unanswered_
     let params = LinkParams {
         ack_timeout: Duration::from_millis(1500),
         stream_silence: Duration::from_millis(500),
+        ..LinkParams::default()
     };
     let ap = Arc::new(MavlinkAutopilot::connect(&config, clock, params).unwrap());
     let (mut stream, _) = listener.accept().unwrap();
@@ -178,4 +179,111 @@ fn tcp_link_telemetry_heartbeat_stream_requests_a_refused_arm_and_an_unanswered_
         }) => assert!((timeout_s - 1.5).abs() < 1e-9),
         other => panic!("expected a timeout, got {other:?}"),
     }
+}
+
+/// Lockstep mode (`LinkParams::lockstep`): nothing goes out until the caller pumps, the count of
+/// what went out names the last message's number on the wire, the flight controller's last
+/// number is what was read, and poses are filed at the flight controller's time, not at their
+/// arrival (the robot's clock here stands still at 0).
+#[test]
+fn lockstep_sends_only_when_pumped_names_sequence_numbers_and_files_poses_at_fc_time() {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let clock = Arc::new(gta_onboard::hal::ManualClock::new(
+        gta_proto::wire::Timestamp::from_ns(0),
+    ));
+    let config = Autopilot {
+        flavor: MavlinkFlavor::Px4,
+        url: format!("tcpout:127.0.0.1:{port}"),
+        ..Autopilot::default()
+    };
+    let params = LinkParams {
+        lockstep: true,
+        ..LinkParams::default()
+    };
+    let ap = MavlinkAutopilot::connect(&config, clock.clone(), params).unwrap();
+    let (mut stream, _) = listener.accept().unwrap();
+    assert_eq!(ap.last_sent_sequence(), None);
+    assert_eq!(ap.last_fc_sequence(), None);
+
+    // Unpumped, the backend is silent.
+    stream
+        .set_read_timeout(Some(Duration::from_millis(300)))
+        .unwrap();
+    let mut reader = mavlink::MavlinkReader::new(stream.try_clone().unwrap());
+    assert!(
+        reader.read_any_message::<MavMessage>().is_err(),
+        "nothing before the first pump"
+    );
+    ap.pump();
+    stream
+        .set_read_timeout(Some(Duration::from_secs(5)))
+        .unwrap();
+    let (h, msg) = reader.read_any_message::<MavMessage>().unwrap();
+    assert!(matches!(msg, MavMessage::HEARTBEAT(_)), "{msg:?}");
+    assert_eq!(ap.last_sent_sequence(), Some(h.sequence));
+    // A second pump at the same instant owes nothing: the heartbeat is due once a second.
+    ap.pump();
+    assert_eq!(ap.last_sent_sequence(), Some(h.sequence));
+
+    // The flight controller: a heartbeat and two poses 100 ms apart (its boot time).
+    let mut seq = 40;
+    write(
+        &mut stream,
+        &mut seq,
+        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: (4 << 16) | (3 << 24),
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_STANDBY,
+            mavlink_version: 3,
+        }),
+    );
+    for (ms, x) in [(1000, 0.0), (1100, 1.0)] {
+        write(
+            &mut stream,
+            &mut seq,
+            &MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+                time_boot_ms: ms,
+                q1: 1.0,
+                ..ATTITUDE_QUATERNION_DATA::DEFAULT
+            }),
+        );
+        write(
+            &mut stream,
+            &mut seq,
+            &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                time_boot_ms: ms,
+                x,
+                ..LOCAL_POSITION_NED_DATA::DEFAULT
+            }),
+        );
+    }
+    let last = seq.wrapping_sub(1);
+    for _ in 0..500 {
+        if ap.last_fc_sequence() == Some(last) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    assert_eq!(ap.last_fc_sequence(), Some(last), "every message read");
+    let mid = ap
+        .pose_at(gta_proto::wire::Timestamp::from_ns(1_050_000_000))
+        .expect("poses filed at 1.0 s and 1.1 s of the flight controller's time");
+    assert!((mid.translation.vector.x - 0.5).abs() < 1e-9, "{mid:?}");
+    assert!(
+        ap.pose_at(gta_proto::wire::Timestamp::from_ns(0)).is_err(),
+        "not at their arrival time (the clock stands at 0)"
+    );
+    // The pump now streams the stream requests too (the flight controller has appeared, the
+    // pose is new), and counts them.
+    clock.advance(Duration::from_secs(2));
+    ap.pump();
+    let mut numbers = Vec::new();
+    while numbers.len() < 5 {
+        let (h, _) = reader.read_any_message::<MavMessage>().unwrap();
+        numbers.push(h.sequence);
+    }
+    assert_eq!(ap.last_sent_sequence(), numbers.last().copied());
 }

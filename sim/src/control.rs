@@ -16,6 +16,14 @@
 //! - `step N`: while paused, run exactly N physics steps back to back (with everything due at
 //!   them: telemetry, `/clock`, camera), then reply with the new time; the simulator stays
 //!   paused. Refused while running.
+//! - `lockstep N SEQ`: while paused, first wait (answering the links, at most
+//!   [`LOCKSTEP_INPUT_WAIT`] of wall time) until the robot's `MAVLink` message with sequence
+//!   number SEQ has arrived (`-`: the robot has sent nothing yet), then `step N`. The reply's `lockstep` record says what the steps sent: the
+//!   sequence number of the last `MAVLink` message and the stamp of the last camera frame. A
+//!   robot that steps the simulator this way (`gta-onboard run --lockstep`, as PX4's SITL
+//!   lockstep) knows every message it sent was applied before the steps, and can wait until it
+//!   has taken in everything they produced before its next decision: the same episode runs the
+//!   same, however loaded the machine.
 //! - `status`: the simulation time, steps, whether paused, the speed and the vehicle's pose.
 //! - `set_speed X`: real time × X from now on (X > 0; `inf` for as fast as possible); while
 //!   paused it sets the speed `resume` will use.
@@ -51,6 +59,14 @@ pub enum Request {
     Resume,
     /// While paused: this many physics steps, then reply.
     Step(u64),
+    /// While paused: once the robot's `MAVLink` message numbered `after` has arrived (or after
+    /// [`LOCKSTEP_INPUT_WAIT`]), `n` physics steps, then reply.
+    Lockstep {
+        /// Physics steps.
+        n: u64,
+        /// The sequence number of the robot's last message (`None`: it sent none yet).
+        after: Option<u8>,
+    },
     /// Only the status.
     Status,
     /// Real time × this (`f64::INFINITY`: as fast as possible).
@@ -65,7 +81,7 @@ impl std::str::FromStr for Request {
     fn from_str(line: &str) -> Result<Self, Self::Err> {
         let line = line.trim();
         let bad = |why: &str| ControlError::BadRequest(format!("{line:?}: {why}"));
-        let (cmd, arg): (String, Option<String>) = if line.starts_with('{') {
+        let (cmd, arg, arg2): (String, Option<String>, Option<String>) = if line.starts_with('{') {
             let v: serde_json::Value =
                 serde_json::from_str(line).map_err(|e| bad(&e.to_string()))?;
             let cmd = v
@@ -73,20 +89,44 @@ impl std::str::FromStr for Request {
                 .and_then(serde_json::Value::as_str)
                 .ok_or_else(|| bad("no \"cmd\""))?
                 .to_owned();
-            let arg = v
-                .get("n")
-                .or_else(|| v.get("speed"))
-                .map(|a| a.as_str().map_or_else(|| a.to_string(), str::to_owned));
-            (cmd, arg)
+            let text =
+                |a: &serde_json::Value| a.as_str().map_or_else(|| a.to_string(), str::to_owned);
+            let arg = v.get("n").or_else(|| v.get("speed")).map(text);
+            let arg2 = v.get("after").map(text);
+            (cmd, arg, arg2)
         } else {
             let mut words = line.split_whitespace();
             let cmd = words.next().ok_or_else(|| bad("empty"))?.to_owned();
             let arg = words.next().map(str::to_owned);
+            let arg2 = if cmd == "lockstep" {
+                words.next().map(str::to_owned)
+            } else {
+                None
+            };
             if words.next().is_some() {
                 return Err(bad("too many words"));
             }
-            (cmd, arg)
+            (cmd, arg, arg2)
         };
+        if cmd == "lockstep" {
+            let n = arg
+                .as_deref()
+                .ok_or_else(|| bad("lockstep takes a number of physics steps"))?
+                .parse::<u64>()
+                .map_err(|_| bad("lockstep takes a whole number of physics steps"))?;
+            let after = match arg2.as_deref() {
+                Some("-" | "null") => None,
+                Some(seq) => Some(seq.parse::<u8>().map_err(|_| {
+                    bad("the robot's last MAVLink sequence number is 0 to 255, or -")
+                })?),
+                None => {
+                    return Err(bad(
+                        "lockstep takes the robot's last MAVLink sequence number",
+                    ));
+                }
+            };
+            return Ok(Self::Lockstep { n, after });
+        }
         let no_arg = |r: Self| match arg {
             None => Ok(r),
             Some(_) => Err(bad("takes no argument")),
@@ -113,7 +153,7 @@ impl std::str::FromStr for Request {
                 }
             }
             _ => Err(bad(
-                "unknown request (pause, resume, step N, status, set_speed X)",
+                "unknown request (pause, resume, step N, lockstep N SEQ, status, set_speed X)",
             )),
         }
     }
@@ -151,7 +191,32 @@ pub struct Status {
     pub position: [f64; 3],
     /// The vehicle's heading (rad, counter-clockwise from +x).
     pub yaw_rad: f64,
+    /// What the links have carried, for a robot in lockstep (absent for a simulator without
+    /// them).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lockstep: Option<LockstepInfo>,
 }
+
+/// What a simulator's links have carried so far: what a robot stepping it in lockstep waits to
+/// have taken in before it decides again.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct LockstepInfo {
+    /// `MAVLink` messages received from the robot, from the start.
+    pub messages_received: u64,
+    /// The sequence number of the robot's last `MAVLink` message received (none yet: absent).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_robot_sequence: Option<u8>,
+    /// The sequence number of the last `MAVLink` message sent to the robot (none yet: absent).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_sequence: Option<u8>,
+    /// The stamp of the last camera frame published (ns of simulation time; none yet: absent).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_frame_ns: Option<i64>,
+}
+
+/// At most this long (wall time) a `lockstep` request waits for the robot's messages before it
+/// steps anyway (a lost datagram must not stop the world for good).
+pub const LOCKSTEP_INPUT_WAIT: Duration = Duration::from_millis(200);
 
 #[expect(
     clippy::trivially_copy_pass_by_ref,
@@ -247,6 +312,10 @@ pub trait Steppable {
     fn steps(&self) -> u64;
     /// The vehicle's world position and heading.
     fn pose(&self) -> ([f64; 3], f64);
+    /// What the links have carried (`None`: nothing a robot could step in lockstep with).
+    fn lockstep_info(&self) -> Option<LockstepInfo> {
+        None
+    }
 }
 
 /// The loop's side of the control: pause state, speed, the wall-clock pacer and the requests
@@ -259,6 +328,8 @@ pub struct Controller {
     pacer: Pacer,
     /// Steps left of a `step N` and whom to answer.
     stepping: Option<(u64, Reply)>,
+    /// A `lockstep N SEQ` waiting for the robot's message: N, SEQ, until when, whom to answer.
+    awaiting: Option<(u64, Option<u8>, std::time::Instant, Reply)>,
 }
 
 impl Controller {
@@ -278,6 +349,7 @@ impl Controller {
                 speed,
                 pacer: Pacer::new(Pacing::from_speed(speed)),
                 stepping: None,
+                awaiting: None,
             },
             ControlHandle { tx },
         )
@@ -300,6 +372,7 @@ impl Controller {
             speed: self.speed,
             position,
             yaw_rad,
+            lockstep: sim.lockstep_info(),
         }
     }
 
@@ -325,10 +398,21 @@ impl Controller {
             Request::SetSpeed(speed) => Err(ControlError::BadRequest(format!(
                 "speed {speed}: must be > 0"
             ))),
-            Request::Step(_) if !self.paused => Err(ControlError::NotPaused),
-            Request::Step(_) if self.stepping.is_some() => Err(ControlError::BadRequest(
-                "a step request is still running".into(),
-            )),
+            Request::Step(_) | Request::Lockstep { .. } if !self.paused => {
+                Err(ControlError::NotPaused)
+            }
+            Request::Step(_) | Request::Lockstep { .. }
+                if self.stepping.is_some() || self.awaiting.is_some() =>
+            {
+                Err(ControlError::BadRequest(
+                    "a step request is still running".into(),
+                ))
+            }
+            Request::Lockstep { n, after } => {
+                let until = crate::clock::wall_now() + LOCKSTEP_INPUT_WAIT;
+                self.awaiting = Some((n, after, until, reply));
+                return;
+            }
             Request::Step(n) => {
                 if n > 0 {
                     self.stepping = Some((n, reply));
@@ -361,6 +445,29 @@ pub fn run<S: Steppable>(
         controller.poll(sim);
         if until_ns.is_some_and(|u| sim.now_ns() >= u) {
             break;
+        }
+        if let Some((n, after, until, reply)) = controller.awaiting.take() {
+            sim.idle()?;
+            let last = sim.lockstep_info().and_then(|i| i.last_robot_sequence);
+            let waiting = after.is_some() && last != after;
+            if waiting && crate::clock::wall_now() < until {
+                controller.awaiting = Some((n, after, until, reply));
+                std::thread::sleep(Duration::from_micros(100));
+                continue;
+            }
+            if let (true, Some(seq)) = (waiting, after) {
+                eprintln!(
+                    "gta-sim: lockstep: the robot's MAVLink message {seq} did not arrive \
+                     within {} ms (the last was {last:?}); stepping anyway",
+                    LOCKSTEP_INPUT_WAIT.as_millis()
+                );
+            }
+            if n == 0 {
+                let _ = reply.send(Ok(controller.status(sim)));
+            } else {
+                controller.stepping = Some((n, reply));
+            }
+            continue;
         }
         if let Some((left, reply)) = controller.stepping.take() {
             sim.step()?;
@@ -504,6 +611,24 @@ mod tests {
             Ok(Request::Step(7))
         );
         assert_eq!(
+            "lockstep 13 200".parse::<Request>(),
+            Ok(Request::Lockstep {
+                n: 13,
+                after: Some(200)
+            })
+        );
+        assert_eq!(
+            "lockstep 13 -".parse::<Request>(),
+            Ok(Request::Lockstep { n: 13, after: None })
+        );
+        assert_eq!(
+            r#"{"cmd":"lockstep","n":13,"after":7}"#.parse::<Request>(),
+            Ok(Request::Lockstep {
+                n: 13,
+                after: Some(7)
+            })
+        );
+        assert_eq!(
             r#"{"cmd":"set_speed","speed":"inf"}"#.parse::<Request>(),
             Ok(Request::SetSpeed(f64::INFINITY))
         );
@@ -516,6 +641,10 @@ mod tests {
             "set_speed",
             "pause now",
             "{\"n\":1}",
+            "lockstep 13",
+            "lockstep 13 -1",
+            "lockstep 13 256",
+            "lockstep 1 2 3",
         ] {
             assert!(
                 matches!(bad.parse::<Request>(), Err(ControlError::BadRequest(_))),
@@ -534,11 +663,20 @@ mod tests {
             speed: f64::INFINITY,
             position: [1.0, 2.0, 3.0],
             yaw_rad: 0.5,
+            lockstep: Some(LockstepInfo {
+                messages_received: 9,
+                last_robot_sequence: Some(3),
+                last_sequence: Some(255),
+                last_frame_ns: None,
+            }),
         };
         let v: serde_json::Value = serde_json::from_str(&s.to_json_line()).unwrap();
         assert_eq!(v["ok"], true);
         assert_eq!(v["speed"], "inf");
         assert_eq!(v["steps"], 500);
         assert_eq!(v["paused"], true);
+        assert_eq!(v["lockstep"]["messages_received"], 9);
+        assert_eq!(v["lockstep"]["last_sequence"], 255);
+        assert!(v["lockstep"].get("last_frame_ns").is_none());
     }
 }

@@ -191,6 +191,12 @@ struct RunArgs {
     /// hardware). Default: the simulator is paused during each model request.
     #[arg(long)]
     realtime_reasoning: bool,
+    /// The robot steps the simulator in lockstep (drone only): the world moves only when
+    /// gta-onboard has taken in everything the last steps produced, so the same episode flies
+    /// the same however loaded the machine is (as fast as the robot keeps up; --speed then only
+    /// applies once the robot lets go at its shutdown).
+    #[arg(long, conflicts_with = "realtime_reasoning")]
+    lockstep: bool,
     /// Start no episode: with everything up, print the operator console's URL and wait for an
     /// episode started there to end (or Ctrl-C); once it is scored, the console stays up with
     /// its metrics until Ctrl-C. The operator token is `GTA_OPERATOR_TOKEN` when set.
@@ -612,6 +618,7 @@ fn mission(args: &RunArgs) -> Result<()> {
         max_steps: args.max_steps,
         max_time_s: args.max_time_s,
         realtime_reasoning: args.realtime_reasoning,
+        lockstep: args.lockstep,
         operator_only: args.operator_only,
         link_cut: args.link_cut,
     };
@@ -1329,6 +1336,9 @@ struct EvalArgs {
     /// Let the world run while the brain thinks.
     #[arg(long)]
     realtime_reasoning: bool,
+    /// The robot steps the simulator in lockstep (drone only; see `gta-sim run --lockstep`).
+    #[arg(long, conflicts_with = "realtime_reasoning")]
+    lockstep: bool,
 }
 
 fn evaluate(args: &EvalArgs) -> Result<()> {
@@ -1382,6 +1392,7 @@ fn evaluate(args: &EvalArgs) -> Result<()> {
             max_steps: args.max_steps,
             max_time_s: args.max_time_s,
             realtime_reasoning: args.realtime_reasoning,
+            lockstep: args.lockstep,
             operator_only: false,
             link_cut: None,
         },

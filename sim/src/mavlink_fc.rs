@@ -266,6 +266,11 @@ impl MavlinkFc {
         refusal_result(r)
     }
 
+    /// The sequence number the next message will carry.
+    pub fn next_sequence(&self) -> u8 {
+        self.sequence
+    }
+
     /// The header of our next message.
     pub fn next_header(&mut self) -> MavHeader {
         let h = MavHeader {

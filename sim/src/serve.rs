@@ -362,6 +362,8 @@ pub struct MavlinkUdp {
     buf: Vec<u8>,
     received: u64,
     sent: u64,
+    /// The sequence number of the last message received.
+    last_peer_sequence: Option<u8>,
 }
 
 impl MavlinkUdp {
@@ -380,6 +382,7 @@ impl MavlinkUdp {
             mav: MavlinkFc::new(autopilot),
             buf: vec![0; 65_536],
             received: 0,
+            last_peer_sequence: None,
             sent: 0,
         })
     }
@@ -454,8 +457,9 @@ impl MavlinkUdp {
             }
             let now_ns = sim.clock().now_ns();
             let mut replies = Vec::new();
-            for (_, msg) in mavlink_fc::decode_all(&self.buf[..n]) {
+            for (h, msg) in mavlink_fc::decode_all(&self.buf[..n]) {
                 self.received += 1;
+                self.last_peer_sequence = Some(h.sequence);
                 let (fc, state) = sim.fc_and_state();
                 replies.extend(self.mav.handle(&msg, fc, &state, now_ns));
             }
@@ -652,6 +656,19 @@ impl Steppable for Server {
     fn pose(&self) -> ([f64; 3], f64) {
         let s = self.sim.state();
         (s.position.into(), crate::vehicle::fc::yaw_of(&s.attitude))
+    }
+
+    fn lockstep_info(&self) -> Option<control::LockstepInfo> {
+        let (received, sent) = self.link.counts();
+        Some(control::LockstepInfo {
+            messages_received: received,
+            last_robot_sequence: self.link.last_peer_sequence,
+            last_sequence: (sent > 0).then(|| self.link.mav.next_sequence().wrapping_sub(1)),
+            last_frame_ns: self
+                .ros
+                .as_ref()
+                .and_then(crate::ros2::drone::DroneRos::last_frame_ns),
+        })
     }
 }
 

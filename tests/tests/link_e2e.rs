@@ -466,3 +466,66 @@ async fn a_server_restart_is_followed_by_reconnect_and_resync() {
     up.stop().expect("stopped");
     server.shutdown().await.expect("shutdown");
 }
+
+/// A state goes up at most every `state_period` of the robot's clock, but at once when its
+/// action's progress changed: the server takes a finished move from the state, and a clock that
+/// stands still (a simulator in lockstep while the robot waits for the server) must not hold it
+/// back for ever.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_finished_action_goes_up_at_once_even_on_a_clock_that_stands_still() {
+    let s = setup();
+    let server = link::serve(
+        "127.0.0.1:0".parse().expect("addr"),
+        &s.creds,
+        ServerConfig::new(s.tokens.clone()),
+    )
+    .await
+    .expect("serve");
+    let map = shared_map();
+    let frozen = Arc::new(gta_onboard::hal::ManualClock::new(
+        wire::Timestamp::from_ns(1_000_000_000),
+    ));
+    let (up, _commands) =
+        uplink::start(config(&s, server.addr), map.clone(), frozen).expect("uplink");
+    let state = |version: u64, status: wire::ActionStatus| wire::State {
+        map_version: version,
+        action_command_id: Some(7),
+        action_status: status.into(),
+        ..Default::default()
+    };
+    let mirrored = || {
+        server
+            .hub
+            .with_mirror("drone1", |m| {
+                m.state().map(|st| (st.map_version, st.action_status))
+            })
+            .flatten()
+    };
+    let until = |want: (u64, wire::ActionStatus)| async move {
+        tokio::time::timeout(WAIT, async {
+            while mirrored() != Some((want.0, want.1.into())) {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        })
+        .await
+        .is_ok()
+    };
+    up.set_state(state(1, wire::ActionStatus::Running));
+    assert!(
+        until((1, wire::ActionStatus::Running)).await,
+        "the first state is due"
+    );
+    // The same progress within the period (the clock has not moved): not sent.
+    up.set_state(state(2, wire::ActionStatus::Running));
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    assert_eq!(mirrored(), Some((1, wire::ActionStatus::Running.into())));
+    // The action finished: sent at once, the clock still standing.
+    up.set_state(state(3, wire::ActionStatus::Succeeded));
+    assert!(
+        until((3, wire::ActionStatus::Succeeded)).await,
+        "the finished action goes up: {:?}",
+        mirrored()
+    );
+    up.stop().expect("uplink ended cleanly");
+    server.shutdown().await.expect("shutdown");
+}

@@ -6,6 +6,8 @@
 //! - the oracle drone behind the PX4-like and the ArduPilot-like flight controller reaches the
 //!   goal of episode 101 (SR 1), with the world paused while the brain thinks;
 //! - the oracle rover behind the emulated Nav2 (ROS 2) reaches the same goal (SR 1, SPL > 0.8);
+//! - the same episode twice in lockstep (`--lockstep`: the robot steps the simulator) flies the
+//!   same trajectory within 1 cm, step for step;
 //! - a 5 s cut of the robot's link mid-move (`--link-cut 2:5`): the drone holds, reconnects, the
 //!   mirror resyncs (hash equal), the server resumes the move and the episode still succeeds;
 //! - the `openai` brain against the loopback OpenAI-compatible server (`gta_tests::openai_server`,
@@ -30,6 +32,7 @@ const DOMAIN_ARDUPILOT: u16 = 212;
 const DOMAIN_OPENAI: u16 = 213;
 const DOMAIN_ROVER: u16 = 214;
 const DOMAIN_LINK_CUT: u16 = 215;
+const DOMAIN_LOCKSTEP: u16 = 216;
 
 /// The missions' camera stream.
 const CAMERA: &str = "160x120@15";
@@ -118,9 +121,20 @@ fn check_folder(out: &Path) {
     assert!(mcaps >= 1, "no MCAP recording in {}", robot.display());
 }
 
+/// A finished oracle mission.
+struct Mission {
+    /// `metrics.json`.
+    metrics: Value,
+    stdout: String,
+    /// The robot's log.
+    robot_log: String,
+    /// The simulator's true trajectory (10 Hz): simulation time and position.
+    truth: Vec<(f64, [f64; 3])>,
+}
+
 /// The oracle brain on episode 101 with `vehicle` (`args` pick it), scored on the truth: SR 1,
-/// SPL above `min_spl`, NE under 3 m. The run's `metrics.json`, its stdout and the robot's log.
-fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) -> (Value, String, String) {
+/// SPL above `min_spl`, NE under 3 m.
+fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) -> Mission {
     let _one = mission_lock();
     let out = scratch(name);
     let domain = domain.to_string();
@@ -142,7 +156,8 @@ fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) -> (Value, Strin
     );
     assert!(stdout.starts_with("brain: oracle"), "{stdout}");
     assert!(
-        stdout.contains("the world is paused while the brain thinks"),
+        stdout.contains("the world is paused while the brain thinks")
+            || stdout.contains("the world, which stands still while the brain thinks"),
         "{stdout}"
     );
     check_folder(&out);
@@ -165,8 +180,23 @@ fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) -> (Value, Strin
     // the mirror ends with the robot's map
     assert_eq!(m["link"]["hash_matches"], true, "{m:#}");
     let robot_log = std::fs::read_to_string(out.join("onboard.log")).unwrap_or_default();
+    let report = read_json(&out.join("sim-report.json"));
+    let truth = report["trajectory"]
+        .as_array()
+        .expect("the simulator's trajectory")
+        .iter()
+        .map(|s| {
+            let p = |i: usize| s["position"][i].as_f64().expect("a position");
+            (s["t_s"].as_f64().expect("a time"), [p(0), p(1), p(2)])
+        })
+        .collect();
     let _ = std::fs::remove_dir_all(&out);
-    (m, stdout, robot_log)
+    Mission {
+        metrics: m,
+        stdout,
+        robot_log,
+        truth,
+    }
 }
 
 #[test]
@@ -190,7 +220,12 @@ fn the_oracle_drone_reaches_the_goal_behind_ardupilot() {
 /// episode still succeeds.
 #[test]
 fn the_oracle_drone_rides_out_a_5_s_link_cut_and_still_reaches_the_goal() {
-    let (m, stdout, robot_log) = oracle(
+    let Mission {
+        metrics: m,
+        stdout,
+        robot_log,
+        ..
+    } = oracle(
         "drone-link-cut",
         &["--autopilot", "px4", "--link-cut", "2:5"],
         DOMAIN_LINK_CUT,
@@ -214,6 +249,56 @@ fn the_oracle_drone_rides_out_a_5_s_link_cut_and_still_reaches_the_goal() {
         "no link hold then release in the robot's log:\n{robot_log}"
     );
     assert!(!robot_log.contains("server link lost for"), "{robot_log}");
+}
+
+/// Lockstep (`--lockstep`): the robot steps the simulator and takes in everything each step
+/// produced before it decides again, and the world stands still while the server thinks. Twice
+/// the same episode: the same steps, and the true trajectories (10 Hz, same simulation times)
+/// within 1 cm of each other all the way.
+#[test]
+fn the_same_episode_twice_in_lockstep_flies_the_same_trajectory_within_1_cm() {
+    let args = ["--autopilot", "px4", "--lockstep"];
+    let a = oracle("lockstep-a", &args, DOMAIN_LOCKSTEP, 0.5);
+    let b = oracle("lockstep-b", &args, DOMAIN_LOCKSTEP, 0.5);
+    for m in [&a, &b] {
+        assert!(m.stdout.contains("time: lockstep"), "{}", m.stdout);
+        assert_eq!(m.metrics["time"]["lockstep"], true, "{:#}", m.metrics);
+        assert!(
+            !m.robot_log.contains("did not arrive"),
+            "a tick went on without what the simulator sent:\n{}",
+            m.robot_log
+        );
+    }
+    let steps = |m: &Mission| -> Vec<String> {
+        m.stdout
+            .lines()
+            .filter(|l| l.starts_with("step "))
+            .map(str::to_owned)
+            .collect()
+    };
+    assert_eq!(steps(&a), steps(&b), "the same steps");
+    assert!(a.truth.len() > 100, "{} samples", a.truth.len());
+    assert_eq!(a.truth.len(), b.truth.len(), "the same duration");
+    let mut worst = (0.0_f64, 0.0);
+    for ((ta, pa), (tb, pb)) in a.truth.iter().zip(&b.truth) {
+        assert!((ta - tb).abs() < 1e-9, "samples at {ta} s and {tb} s");
+        let d = (0..3).map(|i| (pa[i] - pb[i]).powi(2)).sum::<f64>().sqrt();
+        if d > worst.0 {
+            worst = (d, *ta);
+        }
+    }
+    assert!(
+        worst.0 <= 0.01,
+        "the trajectories part by {:.4} m at {:.1} s",
+        worst.0,
+        worst.1
+    );
+    eprintln!(
+        "lockstep: {} samples, at most {:.4} m apart (at {:.1} s)",
+        a.truth.len(),
+        worst.0,
+        worst.1
+    );
 }
 
 /// The rover behind the emulated Nav2 over ROS 2: the floor its level camera sees at grazing

@@ -23,7 +23,7 @@
 //! [`MavlinkAutopilot::land`], [`MavlinkAutopilot::disarm`] and the setpoint stream.
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU8, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -326,6 +326,11 @@ pub struct LinkParams {
     pub ack_timeout: Duration,
     /// Pose silence after which the streams are requested again.
     pub stream_silence: Duration,
+    /// Lockstep with a simulator ([`crate::lockstep`]): no sender thread (the caller sends what
+    /// is due with [`MavlinkAutopilot::pump`] before each tick), and poses are stamped with the
+    /// flight controller's boot time, which in a simulator is the simulation clock the robot
+    /// runs on (their arrival time is whenever the reader thread got to them).
+    pub lockstep: bool,
 }
 
 impl Default for LinkParams {
@@ -333,6 +338,7 @@ impl Default for LinkParams {
         Self {
             ack_timeout: Duration::from_secs(3),
             stream_silence: Duration::from_secs(1),
+            lockstep: false,
         }
     }
 }
@@ -344,6 +350,12 @@ struct Shared {
     setpoint: Mutex<Option<Setpoint>>,
     stop: AtomicBool,
     sequence: AtomicU8,
+    /// Messages sent (headers made), for the lockstep.
+    sent: AtomicU64,
+    /// The flight controller's last sequence number + 1 (0: nothing yet), for the lockstep.
+    fc_sequence: AtomicU32,
+    /// Poses go into the buffer at the flight controller's time (lockstep), not on arrival.
+    fc_time: bool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -362,6 +374,10 @@ pub struct MavlinkAutopilot {
     component_id: u8,
     params: LinkParams,
     threads: Vec<JoinHandle<()>>,
+    /// The sender's schedule, when the caller pumps it (lockstep).
+    pumped: Mutex<Sender>,
+    /// How a wait on simulated time passes in lockstep (ticks); `None`: sleep.
+    sleeper: std::sync::OnceLock<Box<dyn Fn(Duration) + Send + Sync>>,
 }
 
 fn ns(d: Duration) -> i64 {
@@ -399,7 +415,11 @@ impl MavlinkAutopilot {
             setpoint: Mutex::new(None),
             stop: AtomicBool::new(false),
             sequence: AtomicU8::new(0),
+            sent: AtomicU64::new(0),
+            fc_sequence: AtomicU32::new(0),
+            fc_time: params.lockstep,
         });
+        let start = clock.now();
         let mut me = Self {
             conn,
             shared,
@@ -409,6 +429,8 @@ impl MavlinkAutopilot {
             component_id: config.component_id,
             params,
             threads: Vec::new(),
+            pumped: Mutex::new(Sender::new(start)),
+            sleeper: std::sync::OnceLock::new(),
         };
         let reader = {
             let (conn, shared, clock) = (me.conn.clone(), me.shared.clone(), me.clock.clone());
@@ -417,15 +439,15 @@ impl MavlinkAutopilot {
                 .name("mavlink-rx".into())
                 .spawn(move || read_loop(&*conn, &shared, &*clock, flavor))
         };
-        let sender = {
+        let sender = (!me.params.lockstep).then(|| {
             let (conn, shared, clock) = (me.conn.clone(), me.shared.clone(), me.clock.clone());
             let ids = (me.system_id, me.component_id);
             let silence = me.params.stream_silence;
             std::thread::Builder::new()
                 .name("mavlink-tx".into())
                 .spawn(move || send_loop(&*conn, &shared, &*clock, ids, silence))
-        };
-        for t in [reader, sender] {
+        });
+        for t in std::iter::once(reader).chain(sender) {
             me.threads.push(t.map_err(|source| Error::Connect {
                 url: config.url.clone(),
                 source,
@@ -437,6 +459,43 @@ impl MavlinkAutopilot {
     /// The firmware flavor.
     pub fn flavor(&self) -> MavlinkFlavor {
         self.flavor
+    }
+
+    /// Lockstep: sends what the sender thread would have sent by now (heartbeat, the setpoint
+    /// stream, stream requests), on the caller's thread.
+    pub fn pump(&self) {
+        let now = self.clock.now();
+        lock(&self.pumped).pump(
+            &*self.conn,
+            &self.shared,
+            now,
+            (self.system_id, self.component_id),
+            self.params.stream_silence,
+        );
+    }
+
+    /// The sequence number of our last message to the flight controller (`None`: none yet).
+    pub fn last_sent_sequence(&self) -> Option<u8> {
+        let sent = self.shared.sent.load(Ordering::SeqCst);
+        sent.checked_sub(1).map(|s| (s % 256) as u8)
+    }
+
+    /// The sequence number of the flight controller's last message read (and handled).
+    pub fn last_fc_sequence(&self) -> Option<u8> {
+        let s = self.shared.fc_sequence.load(Ordering::SeqCst);
+        s.checked_sub(1).map(|s| s as u8)
+    }
+
+    /// Lockstep: how a wait on simulated time passes (the caller's ticks), instead of sleeping.
+    pub fn set_sleeper(&self, sleeper: Box<dyn Fn(Duration) + Send + Sync>) {
+        let _ = self.sleeper.set(sleeper);
+    }
+
+    fn sleep(&self, d: Duration) {
+        match self.sleeper.get() {
+            Some(f) => f(d),
+            None => std::thread::sleep(d),
+        }
     }
 
     /// A copy of the latest telemetry.
@@ -490,12 +549,14 @@ impl MavlinkAutopilot {
         mut done: impl FnMut(&Telemetry) -> bool,
     ) -> Result<Telemetry, Error> {
         let deadline = self.clock.now().ns.saturating_add(ns(timeout));
+        // A clock that stands still (a paused or lockstep simulator) must not wait for ever.
+        let wall_deadline = crate::hal::WallDeadline::after(timeout);
         let mut t = lock(&self.shared.telemetry);
         loop {
             if done(&t) {
                 return Ok(t.clone());
             }
-            if self.clock.now().ns >= deadline {
+            if self.clock.now().ns >= deadline || wall_deadline.passed() {
                 return Err(Error::NotReached {
                     what,
                     timeout_s: timeout.as_secs_f64(),
@@ -519,8 +580,7 @@ impl MavlinkAutopilot {
 
     fn send(&self, what: &'static str, msg: &MavMessage) -> Result<(), Error> {
         let h = header(&self.shared, self.system_id, self.component_id);
-        self.conn
-            .send(&h, msg)
+        send_counted(&*self.conn, &self.shared, h, msg)
             .map(|_| ())
             .map_err(|e| Error::Send {
                 what,
@@ -552,6 +612,7 @@ impl MavlinkAutopilot {
             });
             self.send("COMMAND_LONG", &msg)?;
             let until = self.clock.now().ns.saturating_add(attempt_ns);
+            let wall_until = crate::hal::WallDeadline::after(timeout / 3);
             let mut t = lock(&self.shared.telemetry);
             loop {
                 let ack = t
@@ -566,7 +627,7 @@ impl MavlinkAutopilot {
                     drop(t);
                     return self.ack_outcome(command, ack);
                 }
-                if self.clock.now().ns >= until {
+                if self.clock.now().ns >= until || wall_until.passed() {
                     break;
                 }
                 t = self
@@ -667,7 +728,7 @@ impl MavlinkAutopilot {
             MavlinkFlavor::Px4 => {
                 self.set_setpoint(Some(sp));
                 // OFFBOARD is granted only to a running stream.
-                std::thread::sleep(Duration::from_secs_f64(6.0 / SETPOINT_RATE_HZ));
+                self.sleep(Duration::from_secs_f64(6.0 / SETPOINT_RATE_HZ));
                 self.set_mode(FlightMode::Offboard)
                     .and_then(|()| self.arm())
             }
@@ -727,6 +788,9 @@ fn read_loop(conn: &Connection, shared: &Shared, clock: &dyn Clock, flavor: Mavl
             Ok((h, msg)) => {
                 let now = clock.now();
                 handle(shared, flavor, now, h, &msg);
+                shared
+                    .fc_sequence
+                    .store(u32::from(h.sequence) + 1, Ordering::SeqCst);
                 shared.changed.notify_all();
             }
             // Nothing there yet (UDP/TCP non-blocking reads; serial reads time out).
@@ -863,8 +927,15 @@ fn new_pose(shared: &Shared, t: &mut Telemetry, p: FcPose) {
         return;
     }
     t.pose = Some(p);
+    let stamp = if shared.fc_time {
+        Timestamp {
+            ns: i64::from(p.time_boot_ms) * 1_000_000,
+        }
+    } else {
+        p.received
+    };
     // An out-of-order or non-finite pose is refused by the buffer; the latest stays valid.
-    let _ = lock(&shared.poses).push(p.received, p.world_from_body);
+    let _ = lock(&shared.poses).push(stamp, p.world_from_body);
 }
 
 /// The `SET_POSITION_TARGET_LOCAL_NED` of a world setpoint.
@@ -894,26 +965,59 @@ pub fn setpoint_message(sp: &Setpoint, target: (u8, u8), time_boot_ms: u32) -> M
     })
 }
 
-fn send_loop(
+/// Sends `msg`, counting it when the connection numbered it: the `mavlink` crate puts its own
+/// sequence numbers on the wire, counting only messages it had a destination for (a `udpin`
+/// link has none until the flight controller spoke first), so the count names the last
+/// message's number (the lockstep waits for it).
+fn send_counted(
     conn: &Connection,
     shared: &Shared,
-    clock: &dyn Clock,
-    (system_id, component_id): (u8, u8),
-    silence: Duration,
-) {
-    let start = clock.now();
-    let setpoint_ns = (1e9 / SETPOINT_RATE_HZ) as i64;
-    let mut next_heartbeat = start.ns;
-    let mut next_setpoint = start.ns;
-    let mut last_request: Option<i64> = None;
-    let send = |msg: &MavMessage| {
-        // A send error shows up as silence (heartbeat age) on the other side; nothing to do.
-        let _ = conn.send(&header(shared, system_id, component_id), msg);
-    };
-    while !shared.stop.load(Ordering::Relaxed) {
-        let now = clock.now();
-        if now.ns >= next_heartbeat {
-            next_heartbeat = now.ns + 1_000_000_000;
+    header: MavHeader,
+    msg: &MavMessage,
+) -> Result<usize, ::mavlink::error::MessageWriteError> {
+    let result = conn.send(&header, msg);
+    if !matches!(result, Ok(0)) {
+        shared.sent.fetch_add(1, Ordering::SeqCst);
+    }
+    result
+}
+
+/// The sender's schedule: heartbeat at 1 Hz, the setpoint stream at [`SETPOINT_RATE_HZ`], the
+/// stream requests when the flight controller appears and while the pose stays silent.
+#[derive(Debug)]
+struct Sender {
+    start: Timestamp,
+    next_heartbeat: i64,
+    next_setpoint: i64,
+    last_request: Option<i64>,
+}
+
+impl Sender {
+    fn new(start: Timestamp) -> Self {
+        Self {
+            start,
+            next_heartbeat: start.ns,
+            next_setpoint: start.ns,
+            last_request: None,
+        }
+    }
+
+    /// Sends what is due at `now`.
+    fn pump(
+        &mut self,
+        conn: &Connection,
+        shared: &Shared,
+        now: Timestamp,
+        (system_id, component_id): (u8, u8),
+        silence: Duration,
+    ) {
+        let setpoint_ns = (1e9 / SETPOINT_RATE_HZ) as i64;
+        let send = |msg: &MavMessage| {
+            // A send error shows up as silence (heartbeat age) on the other side; nothing to do.
+            let _ = send_counted(conn, shared, header(shared, system_id, component_id), msg);
+        };
+        if now.ns >= self.next_heartbeat {
+            self.next_heartbeat = now.ns + 1_000_000_000;
             send(&MavMessage::HEARTBEAT(HEARTBEAT_DATA {
                 custom_mode: 0,
                 mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
@@ -928,17 +1032,17 @@ fn send_loop(
             let age = t.pose.map(|p| now.ns - p.received.ns);
             (t.target.unwrap_or((1, 1)), age, t.heartbeat.is_some())
         };
-        if now.ns >= next_setpoint {
-            next_setpoint += setpoint_ns * (1 + (now.ns - next_setpoint) / setpoint_ns);
+        if now.ns >= self.next_setpoint {
+            self.next_setpoint += setpoint_ns * (1 + (now.ns - self.next_setpoint) / setpoint_ns);
             if let Some(sp) = *lock(&shared.setpoint) {
-                let boot_ms = u32::try_from((now.ns - start.ns) / 1_000_000).unwrap_or(0);
+                let boot_ms = u32::try_from((now.ns - self.start.ns) / 1_000_000).unwrap_or(0);
                 send(&setpoint_message(&sp, target, boot_ms));
             }
         }
         // Ask for the streams when the FC appears, and again while the pose stays silent.
         let silent = pose_age.is_none_or(|a| a > ns(silence));
-        if have_fc && silent && last_request.is_none_or(|t| now.ns - t > ns(silence)) {
-            last_request = Some(now.ns);
+        if have_fc && silent && self.last_request.is_none_or(|t| now.ns - t > ns(silence)) {
+            self.last_request = Some(now.ns);
             for (id, hz) in STREAMS {
                 send(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
                     param1: id as f32,
@@ -950,6 +1054,19 @@ fn send_loop(
                 }));
             }
         }
+    }
+}
+
+fn send_loop(
+    conn: &Connection,
+    shared: &Shared,
+    clock: &dyn Clock,
+    ids: (u8, u8),
+    silence: Duration,
+) {
+    let mut sender = Sender::new(clock.now());
+    while !shared.stop.load(Ordering::Relaxed) {
+        sender.pump(conn, shared, clock.now(), ids, silence);
         std::thread::sleep(Duration::from_millis(5));
     }
 }

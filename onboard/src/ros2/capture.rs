@@ -617,6 +617,8 @@ struct Shared {
     overflow: u64,
     stats: CaptureStats,
     closed: bool,
+    /// The stamp of the last frame queued.
+    last_queued: Option<Timestamp>,
 }
 
 type SharedQueue = Arc<(Mutex<Shared>, Condvar)>;
@@ -651,6 +653,11 @@ impl FrameReceiver {
     /// The oldest frame, if one is waiting.
     pub fn try_recv(&self) -> Option<CapturedFrame> {
         lock(&self.shared).frames.pop_front()
+    }
+
+    /// The stamp of the last frame queued (taken or not).
+    pub fn last_queued(&self) -> Option<Timestamp> {
+        lock(&self.shared).last_queued
     }
 
     /// The capture's counters, the channel's overflow included.
@@ -713,6 +720,7 @@ pub fn spawn(
                 {
                     let mut s = lock(&q);
                     while let Some(f) = camera.next_frame() {
+                        s.last_queued = Some(f.stamp);
                         s.frames.push_back(f);
                         any = true;
                         while s.frames.len() > s.capacity {

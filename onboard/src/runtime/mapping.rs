@@ -25,6 +25,9 @@ use crate::ros2::capture::FrameReceiver;
 use crate::uplink::{SharedMap, UplinkHandle};
 
 /// The body pose at a capture time.
+/// How long a frame waits for a pose newer than itself (robot clock and wall time).
+const POSE_WAIT: Duration = Duration::from_millis(120);
+
 pub type PoseLookup = Box<dyn Fn(Timestamp) -> Result<Isometry3<f64>, String> + Send>;
 /// The camera servo's angle at a capture time, radians.
 pub type AngleLookup = Box<dyn Fn(Timestamp) -> Result<f64, String> + Send>;
@@ -50,6 +53,10 @@ pub struct MappingStats {
     pub keyframes: u64,
     /// Capture time of the last frame integrated.
     pub last_frame: Option<Timestamp>,
+    /// The stamp of the last frame done with (integrated or not).
+    pub last_processed: Option<Timestamp>,
+    /// The stamp of a frame waiting for a pose newer than itself.
+    pub waiting_for_pose: Option<Timestamp>,
     /// The map version after it.
     pub map_version: u64,
     /// Frames integrated over the last second (of capture time).
@@ -77,6 +84,8 @@ pub struct MappingSetup {
     pub scan: Arc<Mutex<ScanShared>>,
     /// Where records go.
     pub recorder: Recorder,
+    /// The robot's clock: how long a frame waits for its pose.
+    pub clock: Arc<dyn gta_proto::clock::Clock>,
 }
 
 impl std::fmt::Debug for MappingSetup {
@@ -95,6 +104,11 @@ pub struct Mapper {
 
 impl Mapper {
     /// The counters so far.
+    /// The counters themselves, for a reader on another thread (the lockstep).
+    pub fn stats_handle(&self) -> Arc<Mutex<MappingStats>> {
+        self.stats.clone()
+    }
+
     pub fn stats(&self) -> MappingStats {
         *self.stats.lock().unwrap_or_else(PoisonError::into_inner)
     }
@@ -161,20 +175,35 @@ fn mapping_loop(
             };
             Ok((body, angle))
         };
+        // The pose after the frame may still be on its way: wait for it until the robot's clock
+        // is POSE_WAIT past the frame, and at least POSE_WAIT of wall time (a clock that stands
+        // still, a paused or lockstep simulator, waits with it).
         let mut looked = lookup(frame.stamp);
-        for _ in 0..12 {
-            if looked.is_ok() {
+        let wall_bound = crate::hal::WallDeadline::after(POSE_WAIT);
+        while looked.is_err() && !stop.load(Ordering::SeqCst) {
+            let late = setup.clock.now().ns - frame.stamp.ns > POSE_WAIT.as_nanos() as i64;
+            if late && wall_bound.passed() {
                 break;
             }
-            std::thread::sleep(Duration::from_millis(10));
+            stats
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .waiting_for_pose = Some(frame.stamp);
+            std::thread::sleep(Duration::from_millis(1));
             looked = lookup(frame.stamp);
         }
+        stats
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .waiting_for_pose = None;
         let (body, servo_rad) = match looked {
             Ok(p) => p,
             Err(e) => {
                 setup.recorder.with(|s| s.frame(&frame, None));
                 let mut s = stats.lock().unwrap_or_else(PoisonError::into_inner);
                 s.dropped += 1;
+                s.last_processed = Some(frame.stamp);
+                drop(s);
                 if last_error_logged.as_deref() != Some(e.as_str()) {
                     log(
                         &setup.recorder,
@@ -202,7 +231,11 @@ fn mapping_loop(
         let version = match result {
             Ok(r) => r.map_version,
             Err(e) => {
-                stats.lock().unwrap_or_else(PoisonError::into_inner).dropped += 1;
+                {
+                    let mut s = stats.lock().unwrap_or_else(PoisonError::into_inner);
+                    s.dropped += 1;
+                    s.last_processed = Some(frame.stamp);
+                }
                 log(
                     &setup.recorder,
                     frame.stamp,
@@ -258,6 +291,7 @@ fn mapping_loop(
         s.integrated += 1;
         s.keyframes += u64::from(sent);
         s.last_frame = Some(frame.stamp);
+        s.last_processed = Some(frame.stamp);
         s.map_version = version;
         s.rate_hz = recent.len() as f32;
     }

@@ -2,7 +2,11 @@
 //!
 //! Threads:
 //! - **clock** (with `--sim-time`): follows the simulator's `/clock` into the one [`Clock`]
-//!   everything reads (ROS's `use_sim_time`; the camera's stamps are simulation time);
+//!   everything reads (ROS's `use_sim_time`; the camera's stamps are simulation time). With
+//!   `--lockstep` there is no clock thread: the control loop steps the simulator itself
+//!   ([`crate::lockstep`]), one tick per loop while the robot has something to do, and the clock
+//!   is the time of the last tick; the flight controller's sender thread is replaced by a pump
+//!   each tick, and the uplink keeps the system clock (a real link);
 //! - **capture** ([`crate::ros2::capture::spawn`]): the ROS 2 camera into a bounded frame queue
 //!   (the oldest frame is dropped when the mapping is behind, and counted);
 //! - **mapping** ([`mapping`]): each frame's camera pose at its capture time (the pose buffer
@@ -55,6 +59,7 @@ pub use self::core::{Effects, NavRequest, Phase, Runtime, ScanWant, VehicleInput
 use self::vehicle::Vehicle;
 use crate::config::{AutopilotBackend, CameraBackend, Config, VehicleKind};
 use crate::hal::{Clock, SystemClock};
+use crate::lockstep::{Lockstep, LockstepClock};
 use crate::ros2;
 use crate::ros2::CapturedFrame;
 use crate::uplink::{self, UplinkConfig};
@@ -180,6 +185,9 @@ impl Recorder {
 pub struct RunOptions {
     /// Follow the simulator's `/clock` instead of the system clock.
     pub sim_time: bool,
+    /// With `sim_time`: step the simulator in lockstep through its control port at this
+    /// address ([`crate::lockstep`]) instead of following its `/clock`.
+    pub lockstep: Option<std::net::SocketAddr>,
     /// Set (by Ctrl-C) to land or hold and end the run.
     pub stop: Arc<AtomicBool>,
     /// Where records go (a sink installed here is used as it is).
@@ -210,6 +218,9 @@ pub enum RunError {
         /// What happened to the landing request.
         landing: String,
     },
+    /// The lockstep link to the simulator failed.
+    #[error("{0}")]
+    Lockstep(#[from] crate::lockstep::LockstepError),
     /// The simulation clock stopped (with `--sim-time`).
     #[error("no simulation clock (/clock) for {wall_s:.1} s of wall time: the simulator is gone")]
     ClockStopped {
@@ -283,8 +294,20 @@ fn wall_now() -> std::time::Instant {
     std::time::Instant::now()
 }
 
-fn run_clock(ctx: &ros2_client::Context, sim_time: bool) -> Result<RunClock, RunError> {
+fn run_clock(
+    ctx: &ros2_client::Context,
+    sim_time: bool,
+    lockstep: Option<&Arc<Lockstep>>,
+) -> Result<RunClock, RunError> {
     let stop = Arc::new(AtomicBool::new(false));
+    if let Some(ls) = lockstep {
+        return Ok(RunClock {
+            clock: Arc::new(LockstepClock(ls.clone())),
+            last_message: None,
+            thread: None,
+            stop,
+        });
+    }
     if !sim_time {
         return Ok(RunClock {
             clock: Arc::new(SystemClock::new()),
@@ -379,6 +402,14 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
                 .into(),
         ));
     }
+    if options.lockstep.is_some() && !(options.sim_time && config.robot.kind == VehicleKind::Drone)
+    {
+        return Err(RunError::Config(
+            "lockstep steps the simulated drone on simulation time: it needs --sim-time and a \
+             drone (the rover's Nav2 is not stepped yet)"
+                .into(),
+        ));
+    }
     if config.camera.backend != CameraBackend::Ros2 {
         return Err(RunError::Config(format!(
             "`run` takes the camera from ROS 2 only so far (camera.backend = {:?})",
@@ -388,7 +419,11 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     let rec = &options.recorder;
     let ctx = ros2::context_from_config(&config.ros2)
         .map_err(|e| start_err("the ROS 2 participant")(e.to_string()))?;
-    let run_clock = run_clock(&ctx, options.sim_time)?;
+    let lockstep = options
+        .lockstep
+        .map(|addr| Lockstep::connect(addr, CONTROL_PERIOD).map(Arc::new))
+        .transpose()?;
+    let run_clock = run_clock(&ctx, options.sim_time, lockstep.as_ref())?;
     let clock = run_clock.clock.clone();
     log(
         rec,
@@ -398,10 +433,10 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
             "starting {} ({:?}), {} time",
             config.robot.id,
             config.robot.kind,
-            if options.sim_time {
-                "simulation"
-            } else {
-                "system"
+            match (&lockstep, options.sim_time) {
+                (Some(_), _) => "simulation time in lockstep",
+                (None, true) => "simulation",
+                (None, false) => "system",
             }
         ),
     );
@@ -451,22 +486,90 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         ros2::node(&ctx, "gta_onboard").map_err(|e| start_err("the ROS 2 node")(e.to_string()))?;
     let camera = ros2::Ros2Camera::from_config(&mut node, &config.camera)
         .map_err(|e| start_err("the camera")(e.to_string()))?;
-    let (frames, capture) =
-        ros2::capture::spawn(camera, clock.clone(), 2, Duration::from_millis(5))
-            .map_err(|e| start_err("the capture thread")(e.to_string()))?;
+    let (frames, capture) = ros2::capture::spawn(
+        camera,
+        clock.clone(),
+        2,
+        Duration::from_millis(if lockstep.is_some() { 1 } else { 5 }),
+    )
+    .map_err(|e| start_err("the capture thread")(e.to_string()))?;
+    if lockstep.is_some() {
+        // Frames the simulator renders before DDS has matched our camera subscription are lost,
+        // and which those are depends on timing. A paused simulator republishes its /clock
+        // every half second: once one arrives (and a margin for the camera's topics, announced
+        // with it), the first step's frame will reach us.
+        drop(self::run_clock(&ctx, true, None)?);
+        std::thread::sleep(DISCOVERY_MARGIN);
+    }
+    let stepper = lockstep.map(|ls| {
+        let first = ls.first_carried();
+        Arc::new(Stepper {
+            lockstep: ls,
+            autopilot: std::sync::OnceLock::new(),
+            frames: frames.clone(),
+            mapping: std::sync::OnceLock::new(),
+            recorder: rec.clone(),
+            last_frame: Mutex::new(first.last_frame_ns),
+            last_sequence: Mutex::new(first.last_sequence),
+            timing: Mutex::new(TickTiming::default()),
+        })
+    });
 
     // The flight controller, or Nav2 and the odometry.
-    let mut vehicle: Box<dyn Vehicle> = match config.robot.kind {
-        VehicleKind::Drone => Box::new(vehicle::Drone::start(config, &clock, rec)?),
-        VehicleKind::Rover => Box::new(vehicle::Rover::start(config, &mut node, &clock, rec)?),
+    let mut vehicle: Box<dyn Vehicle> = match (config.robot.kind, &stepper) {
+        (VehicleKind::Drone, Some(st)) => {
+            let params = crate::mavlink::LinkParams {
+                lockstep: true,
+                ..crate::mavlink::LinkParams::default()
+            };
+            let drone = vehicle::Drone::connect(config, &clock, params)?;
+            let ap = drone.autopilot().clone();
+            let _ = st.autopilot.set(ap.clone());
+            let weak = Arc::downgrade(st);
+            let sleep_clock = clock.clone();
+            ap.set_sleeper(Box::new(move |d| {
+                let until = sleep_clock.now().ns + i64::try_from(d.as_nanos()).unwrap_or(0);
+                while let Some(st) = weak.upgrade()
+                    && sleep_clock.now().ns < until
+                {
+                    if st.tick().is_err() {
+                        break;
+                    }
+                }
+            }));
+            st.tick_until(
+                STARTUP_WAIT,
+                "the flight controller's heartbeat and pose",
+                || {
+                    let t = ap.telemetry();
+                    t.heartbeat.is_some() && t.pose.is_some()
+                },
+            )?;
+            log(
+                rec,
+                clock.now(),
+                Level::Info,
+                "flight controller ready (lockstep)",
+            );
+            Box::new(drone)
+        }
+        (VehicleKind::Drone, None) => Box::new(vehicle::Drone::start(config, &clock, rec)?),
+        (VehicleKind::Rover, _) => Box::new(vehicle::Rover::start(config, &mut node, &clock, rec)?),
     };
 
     // The first frame gives the intrinsics for the Hello.
     let mut first = None;
-    wait_until(STARTUP_WAIT, Duration::ZERO, || {
-        first = frames.recv_timeout(Duration::from_millis(100));
-        first.is_some() || options.stop.load(Ordering::SeqCst)
-    });
+    if let Some(st) = &stepper {
+        st.tick_until(STARTUP_WAIT, "a camera frame", || {
+            first = frames.try_recv();
+            first.is_some() || options.stop.load(Ordering::SeqCst)
+        })?;
+    } else {
+        wait_until(STARTUP_WAIT, Duration::ZERO, || {
+            first = frames.recv_timeout(Duration::from_millis(100));
+            first.is_some() || options.stop.load(Ordering::SeqCst)
+        });
+    }
     let Some(first) = first else {
         return Err(RunError::Start {
             what: "the camera",
@@ -496,7 +599,15 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     let up_config =
         UplinkConfig::from_server_config(&config.server, hello(config, &first.intrinsics))
             .map_err(|e| RunError::Config(e.to_string()))?;
-    let (up, mut commands) = uplink::start(up_config, map.clone(), clock.clone())
+    // In lockstep the link to the server keeps the system clock: it is a real link, and the
+    // simulation stands still while the robot waits for the server (its byte budget and state
+    // period would stand still with it).
+    let link_clock: Arc<dyn Clock> = if stepper.is_some() {
+        Arc::new(SystemClock::new())
+    } else {
+        clock.clone()
+    };
+    let (up, mut commands) = uplink::start(up_config, map.clone(), link_clock)
         .map_err(|e| start_err("the uplink")(e.to_string()))?;
     let up = Arc::new(up);
 
@@ -512,8 +623,18 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         uplink: up.clone(),
         scan: scan.clone(),
         recorder: rec.clone(),
+        clock: clock.clone(),
     })
     .map_err(|e| start_err("the mapping thread")(e.to_string()))?;
+    if let Some(st) = &stepper {
+        let _ = st.mapping.set(mapper.stats_handle());
+        // Until a frame is in the map (the pose after it comes with a later step, and the first
+        // frames can be older than the first pose), so that the robot connects with a map as it
+        // would on hardware.
+        st.tick_until(STARTUP_WAIT, "frame integrated into the map", || {
+            mapper.stats().integrated > 0
+        })?;
+    }
 
     // Control.
     let mut rt = Runtime::new(config);
@@ -523,18 +644,41 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     let notifier = crate::notify::Notifier::from_env();
     let _ = notifier.ready();
     let mut last_watchdog = clock.now();
+    let mut last_watchdog_wall = wall_now();
+    let mut last_status_wall = wall_now();
+    // Lockstep: whether the last tick left the robot with nothing to do (then nothing moves,
+    // and the loop waits for a command without ticking).
+    let mut idle = false;
     let result = loop {
         let now = clock.now();
-        if gta_proto::clock::duration_between(last_watchdog, now) >= Duration::from_secs(1) {
+        let watchdog_due = if stepper.is_some() {
+            last_watchdog_wall.elapsed() >= Duration::from_secs(1)
+        } else {
+            gta_proto::clock::duration_between(last_watchdog, now) >= Duration::from_secs(1)
+        };
+        if watchdog_due {
             let _ = notifier.watchdog();
             last_watchdog = now;
+            last_watchdog_wall = wall_now();
         }
         vehicle.poll(now, &mut rt, rec);
         let pose = vehicle.pose();
+        let mut commanded = false;
         while let Ok(cmd) = commands.try_recv() {
             rec.with(|s| s.command(now, &cmd));
             let m = map.read().unwrap_or_else(PoisonError::into_inner);
             rt.command(now, &cmd, pose.as_ref(), &m);
+            commanded = true;
+        }
+        if idle && !commanded {
+            if options.stop.load(Ordering::SeqCst) {
+                log(rec, now, Level::Info, "stopping");
+                release_lockstep(stepper.as_deref(), rec, &clock);
+                vehicle.shutdown(&rt, rec, &clock);
+                break Ok(());
+            }
+            std::thread::sleep(CONTROL_PERIOD);
+            continue;
         }
         let stats = mapper.stats();
         let vin = VehicleInputs {
@@ -582,6 +726,20 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
                     u.keyframes_dropped
                 ),
             );
+            if let Some(st) = &stepper {
+                let t =
+                    std::mem::take(&mut *st.timing.lock().unwrap_or_else(PoisonError::into_inner));
+                log(
+                    rec,
+                    now,
+                    Level::Info,
+                    &format!(
+                        "lockstep: {t}; {:.1} s of wall time since the last status",
+                        last_status_wall.elapsed().as_secs_f64()
+                    ),
+                );
+            }
+            last_status_wall = wall_now();
         }
         if up.is_finished() && !refusal_logged {
             refusal_logged = true;
@@ -598,6 +756,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
 
         if options.stop.load(Ordering::SeqCst) {
             log(rec, now, Level::Info, "stopping");
+            release_lockstep(stepper.as_deref(), rec, &clock);
             vehicle.shutdown(&rt, rec, &clock);
             break Ok(());
         }
@@ -615,7 +774,32 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
             log(rec, now, Level::Error, &err.to_string());
             break Err(err);
         }
-        std::thread::sleep(CONTROL_PERIOD);
+        match &stepper {
+            Some(st) if lockstep_busy(&rt) => {
+                idle = false;
+                if let Err(e) = st.tick() {
+                    log(rec, now, Level::Error, &e.to_string());
+                    break Err(e.into());
+                }
+            }
+            Some(_) => {
+                if !idle {
+                    log(
+                        rec,
+                        now,
+                        Level::Info,
+                        &format!(
+                            "lockstep: nothing to do ({:?}, action {:?}); the world waits",
+                            rt.phase(),
+                            rt.action()
+                        ),
+                    );
+                }
+                idle = true;
+                std::thread::sleep(CONTROL_PERIOD);
+            }
+            None => std::thread::sleep(CONTROL_PERIOD),
+        }
     };
     let alerts = rt.take_alerts();
     for a in &alerts {
@@ -690,5 +874,213 @@ fn publish(
     if let Some(g) = fx.topo {
         rec.with(|r| r.graph(now, &g));
         up.set_topo(g);
+    }
+}
+
+/// Lockstep: whether the robot has something to do that takes simulated time (an action
+/// running, a takeoff or a landing). Otherwise the world waits for its next command.
+fn lockstep_busy(rt: &Runtime) -> bool {
+    matches!(rt.phase(), Phase::TakingOff | Phase::Landing)
+        || matches!(rt.action(), Some((_, wire::ActionStatus::Running)))
+}
+
+/// Lockstep at shutdown: the simulator runs free again, so that a landing goes on.
+fn release_lockstep(stepper: Option<&Stepper>, rec: &Recorder, clock: &Arc<dyn Clock>) {
+    if let Some(st) = stepper
+        && let Err(e) = st.lockstep.release()
+    {
+        log(rec, clock.now(), Level::Warn, &format!("lockstep: {e}"));
+    }
+}
+
+/// Lockstep: how long after the simulator's first /clock the camera's topics are taken to be
+/// matched too (wall time).
+const DISCOVERY_MARGIN: Duration = Duration::from_millis(1500);
+
+/// At most this long (wall time) a lockstep tick waits to take in what the simulator sent.
+const TAKE_IN_WAIT: Duration = Duration::from_secs(2);
+
+/// The robot's side of the lockstep ([`crate::lockstep`]): each tick sends what is due to the
+/// flight controller, steps the simulator, and waits until the robot has taken in what the steps
+/// produced: the flight controller's messages read, and every camera frame that has its pose
+/// integrated into the map.
+struct Stepper {
+    lockstep: Arc<Lockstep>,
+    autopilot: std::sync::OnceLock<Arc<crate::mavlink::MavlinkAutopilot>>,
+    frames: ros2::capture::FrameReceiver,
+    mapping: std::sync::OnceLock<Arc<Mutex<mapping::MappingStats>>>,
+    recorder: Recorder,
+    /// The stamp of the last frame a tick rendered.
+    last_frame: Mutex<Option<i64>>,
+    /// The flight controller's last sequence number a tick reported.
+    last_sequence: Mutex<Option<u8>>,
+    /// Where the wall time of the ticks went.
+    timing: Mutex<TickTiming>,
+}
+
+/// Where the wall time of the lockstep ticks went (for the status line).
+#[derive(Debug, Default, Clone, Copy)]
+struct TickTiming {
+    ticks: u64,
+    /// Asking the simulator and its steps.
+    stepping: Duration,
+    /// Waiting for the flight controller's messages, the camera frame, the mapping.
+    waits: [Duration; 3],
+}
+
+impl std::fmt::Display for TickTiming {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let n = self.ticks.max(1) as f64;
+        let ms = |d: Duration| d.as_secs_f64() * 1e3 / n;
+        write!(
+            f,
+            "{} ticks, per tick {:.1} ms stepping, {:.1} ms for the flight controller, {:.1} ms for the frame, {:.1} ms for the mapping",
+            self.ticks,
+            ms(self.stepping),
+            ms(self.waits[0]),
+            ms(self.waits[1]),
+            ms(self.waits[2])
+        )
+    }
+}
+
+impl Stepper {
+    /// One tick of simulated time.
+    fn tick(&self) -> Result<(), crate::lockstep::LockstepError> {
+        let ap = self.autopilot.get();
+        if let Some(ap) = ap {
+            ap.pump();
+        }
+        let t0 = wall_now();
+        let carried = self
+            .lockstep
+            .tick(ap.and_then(|a| a.last_sent_sequence()))?;
+        let stepped = t0.elapsed();
+        let deadline = wall_now() + TAKE_IN_WAIT;
+        let mut missing = None;
+        let mut waited = [Duration::ZERO; 3];
+        let mut wait = |i: usize, what: &'static str, done: &mut dyn FnMut() -> bool| {
+            let start = wall_now();
+            while !done() {
+                if wall_now() >= deadline {
+                    missing.get_or_insert(what);
+                    break;
+                }
+                std::thread::sleep(Duration::from_micros(200));
+            }
+            waited[i] += start.elapsed();
+        };
+        // The flight controller's messages are waited for when it sent any in this tick (what it
+        // sent before we listened is lost for good).
+        let new_seq = carried.last_sequence.filter(|s| {
+            let mut last = self
+                .last_sequence
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            let new = *last != Some(*s);
+            *last = Some(*s);
+            new
+        });
+        if let (Some(ap), Some(seq)) = (ap, new_seq) {
+            wait(0, "the flight controller's messages", &mut || {
+                ap.last_fc_sequence() == Some(seq)
+            });
+        }
+        // A frame is waited for once: the tick that rendered it.
+        let new_frame = carried.last_frame_ns.filter(|f| {
+            let mut last = self
+                .last_frame
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            let new = last.is_none_or(|l| *f > l);
+            *last = Some(*f);
+            new
+        });
+        if let Some(frame_ns) = new_frame {
+            wait(1, "the camera frame", &mut || {
+                self.frames.last_queued().is_some_and(|t| t.ns >= frame_ns)
+            });
+            wait(2, "the mapping", &mut || self.mapping_caught_up(frame_ns));
+        }
+        {
+            let mut t = self.timing.lock().unwrap_or_else(PoisonError::into_inner);
+            t.ticks += 1;
+            t.stepping += stepped;
+            for (total, w) in t.waits.iter_mut().zip(waited) {
+                *total += w;
+            }
+        }
+        if let Some(what) = missing {
+            log(
+                &self.recorder,
+                self.lockstep_now(),
+                Level::Warn,
+                &format!(
+                    "lockstep: {what} did not arrive within {} s of wall time; going on without",
+                    TAKE_IN_WAIT.as_secs()
+                ),
+            );
+        }
+        Ok(())
+    }
+
+    /// Whether the mapping is done with every frame up to `frame_ns` that it can integrate: all
+    /// of them, but for one still waiting for a pose newer than itself that the flight
+    /// controller has not sent yet (it comes with the next tick). True before the mapping runs.
+    fn mapping_caught_up(&self, frame_ns: i64) -> bool {
+        let Some(stats) = self.mapping.get() else {
+            return true;
+        };
+        let s = *stats.lock().unwrap_or_else(PoisonError::into_inner);
+        let pose_ns = self
+            .autopilot
+            .get()
+            .and_then(|a| a.pose())
+            .map_or(i64::MIN, |p| i64::from(p.time_boot_ms) * 1_000_000);
+        s.last_processed.is_some_and(|t| t.ns >= frame_ns)
+            || s.waiting_for_pose.is_some_and(|t| pose_ns < t.ns)
+    }
+
+    /// Waits (wall time, at most [`TAKE_IN_WAIT`]) until the mapping has caught up with the
+    /// frames the robot has: what a decision looks at must not depend on thread timing.
+    fn settle(&self) {
+        let Some(frame_ns) = *self
+            .last_frame
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+        else {
+            return;
+        };
+        let until = wall_now() + TAKE_IN_WAIT;
+        while !self.mapping_caught_up(frame_ns) && wall_now() < until {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+
+    fn lockstep_now(&self) -> Timestamp {
+        LockstepClock(self.lockstep.clone()).now()
+    }
+
+    /// Ticks until `done`, at most `limit` of wall time.
+    fn tick_until(
+        &self,
+        limit: Duration,
+        what: &'static str,
+        mut done: impl FnMut() -> bool,
+    ) -> Result<(), RunError> {
+        let until = wall_now() + limit;
+        loop {
+            self.settle();
+            if done() {
+                return Ok(());
+            }
+            if wall_now() >= until {
+                return Err(RunError::Start {
+                    what: "the lockstep",
+                    message: format!("no {what} within {} s", limit.as_secs()),
+                });
+            }
+            self.tick()?;
+        }
     }
 }

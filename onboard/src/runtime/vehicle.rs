@@ -73,14 +73,31 @@ impl Drone {
         clock: &Arc<dyn Clock>,
         rec: &Recorder,
     ) -> Result<Self, RunError> {
-        let ap = Arc::new(
-            MavlinkAutopilot::connect(&config.autopilot, clock.clone(), LinkParams::default())
-                .map_err(|e| start_err("the flight controller link")(e.to_string()))?,
-        );
-        ap.wait_ready(STARTUP_WAIT)
+        let me = Self::connect(config, clock, LinkParams::default())?;
+        me.ap
+            .wait_ready(STARTUP_WAIT)
             .map_err(|e| start_err("the flight controller")(e.to_string()))?;
         log(rec, clock.now(), Level::Info, "flight controller ready");
+        Ok(me)
+    }
+
+    /// Opens the link to the flight controller without waiting for it (lockstep: the caller
+    /// steps the simulator until it is there).
+    pub fn connect(
+        config: &Config,
+        clock: &Arc<dyn Clock>,
+        params: LinkParams,
+    ) -> Result<Self, RunError> {
+        let ap = Arc::new(
+            MavlinkAutopilot::connect(&config.autopilot, clock.clone(), params)
+                .map_err(|e| start_err("the flight controller link")(e.to_string()))?,
+        );
         Ok(Self { ap })
+    }
+
+    /// The flight controller.
+    pub fn autopilot(&self) -> &Arc<MavlinkAutopilot> {
+        &self.ap
     }
 }
 

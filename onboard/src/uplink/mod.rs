@@ -532,6 +532,13 @@ impl Bucket {
     }
 }
 
+/// When the last state went out, and the action progress it carried.
+#[derive(Debug, Default)]
+struct StateSent {
+    at: Option<Timestamp>,
+    action: Option<(Option<u64>, i32)>,
+}
+
 /// Per-session map state.
 #[derive(Debug, Default)]
 struct MapLink {
@@ -771,7 +778,7 @@ impl Runner {
             next_seq: 1,
             ..MapLink::default()
         };
-        let mut last_state: Option<Timestamp> = None;
+        let mut last_state = StateSent::default();
         let mut tick = tokio::time::interval(Duration::from_millis(10));
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let shared = self.shared.clone();
@@ -880,7 +887,7 @@ impl Runner {
         link: &mut MapLink,
         bucket: &mut Bucket,
         msg_seq: &mut u64,
-        last_state: &mut Option<Timestamp>,
+        last_state: &mut StateSent,
         tx: &mpsc::Sender<Uplink>,
     ) -> Result<(), String> {
         loop {
@@ -891,14 +898,25 @@ impl Runner {
             }
             let body = {
                 let mut q = lock(&self.shared.queues);
-                let state_due =
-                    last_state.is_none_or(|t| duration_between(t, now) >= self.config.state_period);
+                // Every state_period, and at once when the action's progress changed (the server
+                // takes a finished move from the state: it must not wait a period for it, nor
+                // for ever when the clock stands still, as in lockstep).
+                let state_due = last_state
+                    .at
+                    .is_none_or(|t| duration_between(t, now) >= self.config.state_period)
+                    || q.state.as_ref().is_some_and(|st| {
+                        last_state.action != Some((st.action_command_id, st.action_status))
+                    });
                 if let Some(a) = q.acks.pop_front() {
                     Some(uplink::Body::CommandAck(a))
                 } else if let Some(a) = q.alerts.pop_front() {
                     Some(uplink::Body::Alert(a))
                 } else if state_due && q.state.is_some() {
-                    *last_state = Some(now);
+                    last_state.at = Some(now);
+                    last_state.action = q
+                        .state
+                        .as_ref()
+                        .map(|st| (st.action_command_id, st.action_status));
                     let queued: usize = q.keyframes.iter().map(prost::Message::encoded_len).sum();
                     let sessions = lock(&self.shared.stats).sessions;
                     let stats = wire::LinkStats {

@@ -93,6 +93,11 @@ pub struct MissionConfig {
     pub max_time_s: f64,
     /// Let the world run while the brain thinks (as on hardware).
     pub realtime_reasoning: bool,
+    /// The robot steps the simulator (drone only): `gta-sim serve` starts paused and moves only
+    /// when `gta-onboard run --lockstep` asks, after taking in everything the last steps
+    /// produced, so the same episode flies the same however loaded the machine is; the world
+    /// stands still whenever the robot waits for the brain.
+    pub lockstep: bool,
     /// Start nothing: with everything up, print the operator console's URL and wait for an
     /// episode someone starts there (the web console, issue 7) to end, or for Ctrl-C. The
     /// oracle block for the episode is written to `oracle.json` in the episode folder. Once the
@@ -441,6 +446,14 @@ pub fn run(
         "gta-offboard up: link {link_addr}, operator http://{operator_addr}"
     )));
 
+    if config.lockstep && (config.vehicle != Vehicle::Drone || config.realtime_reasoning) {
+        return Err(MissionError::Setup(
+            "lockstep steps the simulated drone (not the rover yet), and the world it steps \
+             cannot also run on while the brain thinks (--realtime-reasoning)"
+                .into(),
+        ));
+    }
+
     // The simulator.
     let mavlink_port = free_udp_port()?;
     let mut sim = {
@@ -449,7 +462,15 @@ pub fn run(
             .args(["--vehicle", config.vehicle.name()])
             .args(["--episode", &config.episode_id.to_string()])
             .args(["--control", "tcp:127.0.0.1:0"])
-            .args(["--speed", &config.speed.to_string()])
+            // in lockstep it starts paused; the robot steps it (and a resume runs it at SPEED)
+            .args([
+                "--speed",
+                &if config.lockstep {
+                    "0".to_owned()
+                } else {
+                    config.speed.to_string()
+                },
+            ])
             .args(["--camera", &config.camera])
             .args(["--ros-domain", &config.ros_domain.to_string()])
             .arg("--report")
@@ -550,6 +571,9 @@ pub fn run(
             // the simulator's /clock is the robot's clock (ROS's use_sim_time)
             .arg("--sim-time")
             .env("GTA_ROBOT_TOKEN", &robot_token);
+        if config.lockstep {
+            c.args(["--lockstep", &control_addr]);
+        }
         Proc::spawn("gta-onboard", c, &out.join("onboard.log"))?
     };
 
@@ -597,7 +621,12 @@ pub fn run(
     if config.brain == Brain::Oracle {
         body["oracle"] = json!({ "reference_path": reference_robot, "goal": goal_robot });
     }
-    if config.realtime_reasoning {
+    if config.lockstep {
+        progress(Progress::Note(
+            "time: lockstep: the robot steps the world, which stands still while the brain thinks"
+                .into(),
+        ));
+    } else if config.realtime_reasoning {
         progress(Progress::Note(
             "time: the world runs on while the brain thinks (--realtime-reasoning)".into(),
         ));
@@ -832,6 +861,10 @@ pub fn run(
             "usage": episode_json["usage"],
             "cost_usd": episode_json["cost_usd"],
             "link": link,
+            "time": {
+                "lockstep": config.lockstep,
+                "realtime_reasoning": config.realtime_reasoning,
+            },
             "metrics": metrics,
         }))
         .unwrap_or_default(),

@@ -76,9 +76,10 @@ impl CameraTopics {
     /// Publishes a frame (a lost sample is not an error: the streams are best effort).
     pub fn publish(&self, frame: &RgbdFrame, info: &camera::CameraInfo) {
         let (color, depth, info) = Self::messages(frame, info);
+        // The info first: a receiver checks the images against it.
+        let _ = self.info.publish(info);
         let _ = self.color.publish(color);
         let _ = self.depth.publish(depth);
-        let _ = self.info.publish(info);
     }
 }
 

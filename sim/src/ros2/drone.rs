@@ -44,6 +44,7 @@ pub struct DroneRos {
     tf: Publisher<TfMessage>,
     camera: Option<RgbdCamera>,
     frames: u64,
+    last_frame_ns: Option<i64>,
 }
 
 impl std::fmt::Debug for DroneRos {
@@ -95,12 +96,18 @@ impl DroneRos {
             tf,
             camera,
             frames: 0,
+            last_frame_ns: None,
         })
     }
 
     /// Camera frames published so far.
     pub fn frames(&self) -> u64 {
         self.frames
+    }
+
+    /// The stamp of the last camera frame published (ns of simulation time).
+    pub fn last_frame_ns(&self) -> Option<i64> {
+        self.last_frame_ns
     }
 
     /// Before a physics step: the camera frame due at the current time, if any.
@@ -116,6 +123,7 @@ impl DroneRos {
         let frame = cam.render(sim.physics_mut(), &pose, now_ns)?;
         self.node.publish_camera(&frame, &cam.camera_info());
         self.frames += 1;
+        self.last_frame_ns = Some(now_ns);
         Ok(())
     }
 
