@@ -6,7 +6,9 @@
 //! - Step / Rollouts: the point `lookahead_m` ahead along the reference path from the point of
 //!   the path nearest to the robot ([`super::StepContext::position`]), as a BEV move
 //!   ([`crate::render::bev::BevTransform::world_to_uv`]); `stop` within `stop_radius_m` of the
-//!   goal.
+//!   goal with at most that much of the path left from its point nearest to the robot (a goal
+//!   behind a wall is near as the crow flies, not along the path: the success radius is
+//!   geodesic).
 //! - Checklist: one item. Propose: that move as the only candidate.
 
 use std::time::Duration;
@@ -52,9 +54,6 @@ impl OracleBrain {
 
     /// [`OracleBrain::target`] with another lookahead.
     fn target_within(&self, position: [f64; 3], lookahead_m: f64) -> Option<[f64; 2]> {
-        if dist2(position, self.goal) <= self.stop_radius_m {
-            return None;
-        }
         // The nearest point of the path: segment index and arc length there.
         let mut best = (f64::INFINITY, 0.0);
         let mut s0 = 0.0;
@@ -63,8 +62,9 @@ impl OracleBrain {
             .windows(2)
             .map(|w| (w[0], w[1], dist2(w[0], w[1])))
             .collect();
+        let near_goal = dist2(position, self.goal) <= self.stop_radius_m;
         if segs.is_empty() {
-            return Some([self.goal[0], self.goal[1]]);
+            return (!near_goal).then_some([self.goal[0], self.goal[1]]);
         }
         for &(a, b, len) in &segs {
             let t = if len > 1e-9 {
@@ -80,6 +80,9 @@ impl OracleBrain {
                 best = (d, s0 + t * len);
             }
             s0 += len;
+        }
+        if near_goal && s0 - best.1 <= self.stop_radius_m {
+            return None;
         }
         // Walk `lookahead` further along the path, less what it takes to get back onto it.
         let ahead = (lookahead_m - best.0).max(0.0);
@@ -320,6 +323,30 @@ mod tests {
             "{t:?}"
         );
         assert!(t[1] < 8.0);
+    }
+
+    /// Episode 501 stopped at its start: the goal was 1.7 m away through a wall, 5.9 m along
+    /// the path. Near the goal counts only with the path's end near too.
+    #[test]
+    fn does_not_stop_beside_a_goal_behind_a_wall() {
+        // Out of the room eastwards, along the corridor and back west to a goal just north of
+        // the start (behind the wall between them).
+        let o = OracleBrain::new(
+            &[
+                [0.0, 0.0, 0.0],
+                [3.0, 0.0, 0.0],
+                [3.0, 1.5, 0.0],
+                [0.0, 1.5, 0.0],
+            ],
+            [0.0, 1.5, 0.0],
+            2.0,
+            1.6,
+        );
+        let t = o
+            .target([0.0, 0.0, 0.0])
+            .expect("a move, not stop, at the start");
+        assert!(t[0] > 1.9 && t[1].abs() < 1e-9, "along the path: {t:?}");
+        assert_eq!(o.target([0.5, 1.5, 0.0]), None, "at the path's end");
     }
 
     #[tokio::test]
