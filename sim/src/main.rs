@@ -149,9 +149,17 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct RunArgs {
-    /// The benchmark episode (seed · 100 + k).
+    /// The benchmark episode (seed · 100 + k), or an episode of --episodes.
     #[arg(long, default_value_t = gta_sim::mission::DEFAULT_EPISODE)]
     episode: u64,
+    /// An episode file (R2R-CE layout, as `gta-sim episodes` writes: seeded houses, or mesh
+    /// scenes whose `scene_id` names an OBJ file) to take --episode from instead of the shipped
+    /// benchmark.
+    #[arg(long)]
+    episodes: Option<PathBuf>,
+    /// Where the OBJ files that --episodes names are (default: beside the episode file).
+    #[arg(long, requires = "episodes")]
+    scenes: Option<PathBuf>,
     /// The vehicle.
     #[arg(long, value_enum, default_value_t = VehicleArg::Drone)]
     vehicle: VehicleArg,
@@ -604,6 +612,8 @@ fn mission(args: &RunArgs) -> Result<()> {
     });
     let config = MissionConfig {
         episode_id: args.episode,
+        episodes_file: args.episodes.clone(),
+        scenes_dir: args.scenes.clone(),
         vehicle,
         autopilot: match args.autopilot {
             AutopilotArg::Px4 => "px4".into(),
@@ -1283,8 +1293,9 @@ struct EvalArgs {
     /// report.html.
     #[arg(long)]
     out: PathBuf,
-    /// Episodes in the R2R-CE layout whose ids are benchmark ids (default: the shipped
-    /// benchmark).
+    /// An episode file in the R2R-CE layout with numeric ids (`gta-sim episodes` writes them:
+    /// seeded houses, or mesh scenes whose `scene_id` names an OBJ file found beside it);
+    /// default: the shipped benchmark.
     #[arg(long)]
     episodes: Option<PathBuf>,
     /// Only this episode group (single-room, multi-room, long-horizon, object-goal).
@@ -1375,6 +1386,8 @@ fn evaluate(args: &EvalArgs) -> Result<()> {
     let config = EvalConfig {
         mission: MissionConfig {
             episode_id: 0,
+            episodes_file: args.episodes.clone(),
+            scenes_dir: None,
             vehicle: match args.vehicle {
                 VehicleArg::Drone => Vehicle::Drone,
                 VehicleArg::Rover => Vehicle::Rover,

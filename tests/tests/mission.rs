@@ -33,6 +33,7 @@ const DOMAIN_OPENAI: u16 = 213;
 const DOMAIN_ROVER: u16 = 214;
 const DOMAIN_LINK_CUT: u16 = 215;
 const DOMAIN_LOCKSTEP: u16 = 216;
+const DOMAIN_MESH: u16 = 217;
 
 /// The missions' camera stream.
 const CAMERA: &str = "160x120@15";
@@ -132,15 +133,13 @@ struct Mission {
     truth: Vec<(f64, [f64; 3])>,
 }
 
-/// The oracle brain on episode 101 with `vehicle` (`args` pick it), scored on the truth: SR 1,
-/// SPL above `min_spl`, NE under 3 m.
+/// The oracle brain on episode 101 (unless `args` name another) with `vehicle` (`args` pick
+/// it), scored on the truth: SR 1, SPL above `min_spl`, NE under 3 m.
 fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) -> Mission {
     let _one = mission_lock();
     let out = scratch(name);
     let domain = domain.to_string();
     let mut all = vec![
-        "--episode",
-        "101",
         "--brain",
         "oracle",
         "--ros-domain",
@@ -148,6 +147,9 @@ fn oracle(name: &str, args: &[&str], domain: u16, min_spl: f64) -> Mission {
         "--max-time-s",
         "240",
     ];
+    if !args.contains(&"--episode") {
+        all.extend(["--episode", "101"]);
+    }
     all.extend_from_slice(args);
     let (stdout, stderr, ok) = run(&all, &out, &[]);
     assert!(
@@ -299,6 +301,56 @@ fn the_same_episode_twice_in_lockstep_flies_the_same_trajectory_within_1_cm() {
         worst.0,
         worst.1
     );
+}
+
+/// An episode of an episode file on a mesh scene (`gta-sim episodes --mesh` on the two-room OBJ
+/// of `sim/tests/data`; the file names the OBJ beside it): `gta-sim run --episodes FILE
+/// --episode 2` serves the mesh, starts the drone at the episode's start, and scores the run on
+/// the mesh's truth.
+#[test]
+fn the_oracle_drone_flies_an_episode_of_a_mesh_scene_episode_file() {
+    let dir = scratch("mesh-episodes");
+    std::fs::create_dir_all(&dir).expect("scratch");
+    let data = workspace::root().join("sim/tests/data");
+    for f in ["two_rooms.obj", "two_rooms.mtl", "two_rooms.gta.json"] {
+        std::fs::copy(data.join(f), dir.join(f)).expect("copy the mesh scene");
+    }
+    let episodes = dir.join("episodes.json");
+    let made = Command::new(workspace::debug_path("gta-sim"))
+        .args(["episodes", "--mesh"])
+        .arg(dir.join("two_rooms.obj"))
+        .args(["--count", "3", "--out"])
+        .arg(&episodes)
+        .output()
+        .expect("gta-sim episodes");
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let file = read_json(&episodes);
+    let third = &file["episodes"][2];
+    assert_eq!(third["scene_id"], "two_rooms.obj", "{third:#}");
+    let text = third["instruction"]["instruction_text"]
+        .as_str()
+        .expect("an instruction")
+        .to_owned();
+    let path = episodes.to_string_lossy().into_owned();
+    let m = oracle(
+        "mesh",
+        &["--episodes", &path, "--episode", "2", "--lockstep"],
+        DOMAIN_MESH,
+        0.5,
+    );
+    assert!(m.stdout.contains(&text), "{}", m.stdout);
+    assert!(
+        m.metrics["scene_id"]
+            .as_str()
+            .is_some_and(|s| s.ends_with("two_rooms.obj")),
+        "{:#}",
+        m.metrics
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The rover behind the emulated Nav2 over ROS 2: the floor its level camera sees at grazing

@@ -93,7 +93,7 @@ pub fn episodes_of(file: &EpisodeFile) -> Result<Vec<EvalEpisode>, String> {
                 EpisodeId::Number(n) => *n,
                 EpisodeId::Text(t) => {
                     return Err(format!(
-                        "episode {t:?}: gta-sim eval runs benchmark episodes (numeric ids)"
+                        "episode {t:?}: gta-sim eval runs episodes with numeric ids"
                     ));
                 }
             };

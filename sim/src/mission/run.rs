@@ -69,8 +69,13 @@ impl Brain {
 /// What to run.
 #[derive(Debug, Clone)]
 pub struct MissionConfig {
-    /// The benchmark episode (`seed · 100 + k`).
+    /// The benchmark episode (`seed · 100 + k`), or the episode of `episodes_file`.
     pub episode_id: u64,
+    /// An episode file (R2R-CE layout: seeded houses or mesh scenes) to take the episode from
+    /// instead of the shipped benchmark.
+    pub episodes_file: Option<PathBuf>,
+    /// Where the mesh scenes that `episodes_file` names are (default: beside it).
+    pub scenes_dir: Option<PathBuf>,
     /// The vehicle.
     pub vehicle: Vehicle,
     /// The drone's flight controller: `px4` or `ardupilot`.
@@ -289,8 +294,31 @@ fn path_str(p: &Path) -> String {
     p.to_string_lossy().into_owned()
 }
 
-/// The episode, from the shipped benchmark.
-fn load_episode(id: u64) -> Result<Episode, MissionError> {
+/// The episode: from `config.episodes_file` (a mesh `scene_id` resolved to its file), else from
+/// the shipped benchmark.
+fn load_episode(config: &MissionConfig) -> Result<Episode, MissionError> {
+    let id = config.episode_id;
+    if let Some(path) = &config.episodes_file {
+        let file: EpisodeFile = crate::episode::load(path)
+            .map_err(|e| MissionError::Setup(format!("the episode file: {e}")))?;
+        let mut episode = file
+            .episodes
+            .into_iter()
+            .find(|e| e.episode_id == crate::episode::EpisodeId::Number(id))
+            .ok_or_else(|| {
+                MissionError::Setup(format!("{} has no episode {id}", path.display()))
+            })?;
+        if crate::world::mesh_scene::is_mesh_scene_id(&episode.scene_id) {
+            episode.scene_id = crate::world::mesh_scene::resolve(
+                &episode.scene_id,
+                Some(path),
+                config.scenes_dir.as_deref(),
+            )
+            .display()
+            .to_string();
+        }
+        return Ok(episode);
+    }
     benchmark::episode(id).ok_or_else(|| {
         MissionError::Setup(format!(
             "there is no benchmark episode {id} (ids are seed · 100 + k, seeds {}..={}, k < {})",
@@ -307,7 +335,7 @@ pub fn run(
     progress: &mut dyn FnMut(Progress),
     interrupted: &dyn Fn() -> bool,
 ) -> Result<MissionResult, MissionError> {
-    let episode = load_episode(config.episode_id)?;
+    let episode = load_episode(config)?;
     let instruction = episode.instruction.instruction_text.clone();
     let goal_world = habitat_to_world(
         episode
@@ -461,7 +489,14 @@ pub fn run(
         c.arg("serve")
             .args(["--vehicle", config.vehicle.name()])
             .args(["--episode", &config.episode_id.to_string()])
-            .args(["--control", "tcp:127.0.0.1:0"])
+            .args(["--control", "tcp:127.0.0.1:0"]);
+        if let Some(file) = &config.episodes_file {
+            c.arg("--episodes").arg(file);
+            if let Some(dir) = &config.scenes_dir {
+                c.arg("--scenes").arg(dir);
+            }
+        }
+        c
             // in lockstep it starts paused; the robot steps it (and a resume runs it at SPEED)
             .args([
                 "--speed",
