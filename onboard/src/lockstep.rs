@@ -155,6 +155,13 @@ impl Lockstep {
         self.first
     }
 
+    /// The simulation time of the last tick.
+    pub fn now(&self) -> Timestamp {
+        Timestamp {
+            ns: self.now_ns.load(Ordering::SeqCst),
+        }
+    }
+
     /// Physics steps per tick.
     pub fn physics_steps(&self) -> u64 {
         self.physics_steps
@@ -222,9 +229,7 @@ pub struct LockstepClock(pub Arc<Lockstep>);
 
 impl Clock for LockstepClock {
     fn now(&self) -> Timestamp {
-        Timestamp {
-            ns: self.0.now_ns.load(Ordering::SeqCst),
-        }
+        self.0.now()
     }
 }
 

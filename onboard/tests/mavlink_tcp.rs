@@ -36,6 +36,18 @@ fn write(stream: &mut TcpStream, seq: &mut u8, msg: &MavMessage) {
     stream.write_all(&buf).unwrap();
 }
 
+/// A PX4 flight controller's heartbeat in AUTO.LOITER, disarmed.
+fn px4_loiter_heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: (4 << 16) | (3 << 24),
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        system_status: MavState::MAV_STATE_STANDBY,
+        mavlink_version: 3,
+    })
+}
+
 #[test]
 fn tcp_link_telemetry_heartbeat_stream_requests_a_refused_arm_and_an_unanswered_command() {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
@@ -58,18 +70,7 @@ fn tcp_link_telemetry_heartbeat_stream_requests_a_refused_arm_and_an_unanswered_
         .unwrap();
     let mut seq = 0;
     // The flight controller: heartbeat in AUTO.LOITER, one pose.
-    write(
-        &mut stream,
-        &mut seq,
-        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-            custom_mode: (4 << 16) | (3 << 24),
-            mavtype: MavType::MAV_TYPE_QUADROTOR,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            system_status: MavState::MAV_STATE_STANDBY,
-            mavlink_version: 3,
-        }),
-    );
+    write(&mut stream, &mut seq, &px4_loiter_heartbeat());
     write(
         &mut stream,
         &mut seq,
@@ -228,18 +229,7 @@ fn lockstep_sends_only_when_pumped_names_sequence_numbers_and_files_poses_at_fc_
 
     // The flight controller: a heartbeat and two poses 100 ms apart (its boot time).
     let mut seq = 40;
-    write(
-        &mut stream,
-        &mut seq,
-        &MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-            custom_mode: (4 << 16) | (3 << 24),
-            mavtype: MavType::MAV_TYPE_QUADROTOR,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
-            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-            system_status: MavState::MAV_STATE_STANDBY,
-            mavlink_version: 3,
-        }),
-    );
+    write(&mut stream, &mut seq, &px4_loiter_heartbeat());
     for (ms, x) in [(1000, 0.0), (1100, 1.0)] {
         write(
             &mut stream,

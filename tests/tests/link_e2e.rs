@@ -100,6 +100,17 @@ fn config(s: &Setup, addr: std::net::SocketAddr) -> UplinkConfig {
     c
 }
 
+/// The Link server on a free loopback port with `s`'s credentials and tokens.
+async fn serve(s: &Setup) -> link::RunningServer {
+    link::serve(
+        "127.0.0.1:0".parse().expect("addr"),
+        &s.creds,
+        ServerConfig::new(s.tokens.clone()),
+    )
+    .await
+    .expect("serve")
+}
+
 /// Waits until the mirror of drone1 has the map's version and hash.
 async fn synced(hub: &link::Hub, map: &SharedMap) {
     let (version, hash) = {
@@ -122,13 +133,7 @@ async fn synced(hub: &link::Hub, map: &SharedMap) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn map_streams_in_deltas_and_a_goto_reaches_the_robot() {
     let s = setup();
-    let server = link::serve(
-        "127.0.0.1:0".parse().expect("addr"),
-        &s.creds,
-        ServerConfig::new(s.tokens.clone()),
-    )
-    .await
-    .expect("serve");
+    let server = serve(&s).await;
     let map = shared_map();
     let (up, mut commands) = uplink::start(
         config(&s, server.addr),
@@ -253,13 +258,7 @@ async fn map_streams_in_deltas_and_a_goto_reaches_the_robot() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_wrong_token_or_version_is_refused_and_a_wrong_fingerprint_refuses_the_server() {
     let s = setup();
-    let server = link::serve(
-        "127.0.0.1:0".parse().expect("addr"),
-        &s.creds,
-        ServerConfig::new(s.tokens.clone()),
-    )
-    .await
-    .expect("serve");
+    let server = serve(&s).await;
 
     let mut bad_token = config(&s, server.addr);
     bad_token.token = "0".repeat(64);
@@ -336,13 +335,7 @@ async fn the_byte_budget_bounds_the_uplink_and_the_flush_matches() {
     const RATE: u64 = 100_000;
     const BURST: u64 = 10_000;
     let s = setup();
-    let server = link::serve(
-        "127.0.0.1:0".parse().expect("addr"),
-        &s.creds,
-        ServerConfig::new(s.tokens.clone()),
-    )
-    .await
-    .expect("serve");
+    let server = serve(&s).await;
     let map = shared_map();
     let mut c = config(&s, server.addr);
     c.budget = Budget {
@@ -428,13 +421,7 @@ async fn the_byte_budget_bounds_the_uplink_and_the_flush_matches() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_restart_is_followed_by_reconnect_and_resync() {
     let s = setup();
-    let server = link::serve(
-        "127.0.0.1:0".parse().expect("addr"),
-        &s.creds,
-        ServerConfig::new(s.tokens.clone()),
-    )
-    .await
-    .expect("serve");
+    let server = serve(&s).await;
     let addr = server.addr;
     let map = shared_map();
     let (up, _c) =
@@ -474,13 +461,7 @@ async fn a_server_restart_is_followed_by_reconnect_and_resync() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_finished_action_goes_up_at_once_even_on_a_clock_that_stands_still() {
     let s = setup();
-    let server = link::serve(
-        "127.0.0.1:0".parse().expect("addr"),
-        &s.creds,
-        ServerConfig::new(s.tokens.clone()),
-    )
-    .await
-    .expect("serve");
+    let server = serve(&s).await;
     let map = shared_map();
     let frozen = Arc::new(gta_onboard::hal::ManualClock::new(
         wire::Timestamp::from_ns(1_000_000_000),

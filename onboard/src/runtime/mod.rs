@@ -670,13 +670,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
             rt.command(now, &cmd, pose.as_ref(), &m);
             commanded = true;
         }
-        if idle && !commanded {
-            if options.stop.load(Ordering::SeqCst) {
-                log(rec, now, Level::Info, "stopping");
-                release_lockstep(stepper.as_deref(), rec, &clock);
-                vehicle.shutdown(&rt, rec, &clock);
-                break Ok(());
-            }
+        if idle && !commanded && !options.stop.load(Ordering::SeqCst) {
             std::thread::sleep(CONTROL_PERIOD);
             continue;
         }
@@ -893,6 +887,14 @@ fn release_lockstep(stepper: Option<&Stepper>, rec: &Recorder, clock: &Arc<dyn C
     }
 }
 
+/// `new` when it differs from what `last` holds (which then holds it).
+fn changed<T: Copy + PartialEq>(last: &Mutex<Option<T>>, new: Option<T>) -> Option<T> {
+    let mut last = last.lock().unwrap_or_else(PoisonError::into_inner);
+    let new = new.filter(|v| *last != Some(*v))?;
+    *last = Some(new);
+    Some(new)
+}
+
 /// Lockstep: how long after the simulator's first /clock the camera's topics are taken to be
 /// matched too (wall time).
 const DISCOVERY_MARGIN: Duration = Duration::from_millis(1500);
@@ -972,31 +974,13 @@ impl Stepper {
         };
         // The flight controller's messages are waited for when it sent any in this tick (what it
         // sent before we listened is lost for good).
-        let new_seq = carried.last_sequence.filter(|s| {
-            let mut last = self
-                .last_sequence
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner);
-            let new = *last != Some(*s);
-            *last = Some(*s);
-            new
-        });
-        if let (Some(ap), Some(seq)) = (ap, new_seq) {
+        if let (Some(ap), Some(seq)) = (ap, changed(&self.last_sequence, carried.last_sequence)) {
             wait(0, "the flight controller's messages", &mut || {
                 ap.last_fc_sequence() == Some(seq)
             });
         }
         // A frame is waited for once: the tick that rendered it.
-        let new_frame = carried.last_frame_ns.filter(|f| {
-            let mut last = self
-                .last_frame
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner);
-            let new = last.is_none_or(|l| *f > l);
-            *last = Some(*f);
-            new
-        });
-        if let Some(frame_ns) = new_frame {
+        if let Some(frame_ns) = changed(&self.last_frame, carried.last_frame_ns) {
             wait(1, "the camera frame", &mut || {
                 self.frames.last_queued().is_some_and(|t| t.ns >= frame_ns)
             });
@@ -1013,7 +997,7 @@ impl Stepper {
         if let Some(what) = missing {
             log(
                 &self.recorder,
-                self.lockstep_now(),
+                self.lockstep.now(),
                 Level::Warn,
                 &format!(
                     "lockstep: {what} did not arrive within {} s of wall time; going on without",
@@ -1055,10 +1039,6 @@ impl Stepper {
         while !self.mapping_caught_up(frame_ns) && wall_now() < until {
             std::thread::sleep(Duration::from_micros(200));
         }
-    }
-
-    fn lockstep_now(&self) -> Timestamp {
-        LockstepClock(self.lockstep.clone()).now()
     }
 
     /// Ticks until `done`, at most `limit` of wall time.
