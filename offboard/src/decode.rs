@@ -82,6 +82,9 @@ pub struct DecodeConfig {
     /// step then plans on a drone-aware grid ([`NavGrid::from_flight`]) and the waypoint is at
     /// this height. `None` for a ground robot.
     pub flight_height_m: Option<f64>,
+    /// A move shorter than this, aimed further away, is refused ([`DecodeError::NoProgress`]),
+    /// metres: the nearest reachable floor is where the robot already stands.
+    pub min_move_m: f64,
 }
 
 impl DecodeConfig {
@@ -96,6 +99,7 @@ impl DecodeConfig {
             target_height_m: 0.0,
             geofence: None,
             flight_height_m: None,
+            min_move_m: 0.25,
         }
     }
 
@@ -241,6 +245,23 @@ pub enum DecodeError {
         /// The limit, metres.
         d_max_m: f64,
     },
+    /// Aimed away from the robot, but the nearest floor a move can reach near it is where the
+    /// robot stands: a move there goes nowhere.
+    #[error(
+        "the point (u={u:.0}, v={v:.0}) of view {view} is {aimed_m:.1} m away, but the nearest floor a move can reach near it is only {reach_m:.2} m from you (what lies beyond is an obstacle or not observed): pick another point"
+    )]
+    NoProgress {
+        /// The view.
+        view: ViewRef,
+        /// Its u.
+        u: f64,
+        /// Its v.
+        v: f64,
+        /// How far the aimed point is, metres.
+        aimed_m: f64,
+        /// How far the reachable floor is, metres.
+        reach_m: f64,
+    },
     /// Outside the geofence.
     #[error("the point (u={u:.0}, v={v:.0}) of view {view} lies outside the allowed area")]
     OutsideGeofence {
@@ -381,6 +402,16 @@ pub fn decode_move(
     };
     let r = inputs.robot;
     let distance_m = (target[0] - r.x).hypot(target[1] - r.y);
+    let aimed_m = (aimed[0] - r.x).hypot(aimed[1] - r.y);
+    if distance_m < config.min_move_m && aimed_m > config.min_move_m {
+        return Err(DecodeError::NoProgress {
+            view,
+            u,
+            v,
+            aimed_m,
+            reach_m: distance_m,
+        });
+    }
     if distance_m > config.d_max_m {
         return Err(DecodeError::TooFar {
             view,
@@ -564,6 +595,34 @@ mod tests {
             e.to_string().contains("no floor the robot can stand on"),
             "{e}"
         );
+    }
+
+    /// Benchmark episode 902 (drone): beyond a doorway the flight band was unobserved, every
+    /// aimed point snapped back to where the robot hovered, and 30 steps "reached" a point 2 cm
+    /// away. Such a move is refused, saying so.
+    #[test]
+    fn a_move_that_snaps_back_onto_the_robot_is_refused_as_no_progress() {
+        let s = scene();
+        let config = DecodeConfig::ground();
+        let aim = bev_move(&s, 3.5, 2.0);
+        let w = decode_move(&inputs(&s), &aim, &config).unwrap();
+        // Now standing where that move ended, aim at the table again.
+        let there = DecodeInputs {
+            robot: Point3::new(w.target_m[0], w.target_m[1], 0.3),
+            ..inputs(&s)
+        };
+        let e = decode_move(&there, &aim, &config).unwrap_err();
+        let DecodeError::NoProgress {
+            aimed_m, reach_m, ..
+        } = e
+        else {
+            panic!("{e}");
+        };
+        assert!(aimed_m > 0.25 && reach_m < 0.25, "{e}");
+        assert!(e.to_string().contains("pick another point"), "{e}");
+        // A point really close by, aimed as close, is an ordinary short move.
+        let near = bev_move(&s, w.target_m[0] - 0.1, w.target_m[1]);
+        assert!(decode_move(&there, &near, &config).is_ok());
     }
 
     #[test]
