@@ -17,7 +17,10 @@
 //!
 //! The robot's [`Clock`] is the time of the last answer. Between ticks nothing moves, so a
 //! robot with nothing to do (an action finished, the server thinking) simply stops asking and
-//! the world waits with it.
+//! the world waits with it. A robot holding for a lost server link has nothing to do either:
+//! in lockstep its safety timers on simulated time (the link-loss landing among them) stand
+//! still until the link is back; the flight controller's own failsafes likewise. Lockstep is
+//! for evaluation; fault tests of those timers run without it.
 //!
 //! # Protocol
 //! One line per request on the TCP control port, one JSON line per reply (`gta-sim`'s
