@@ -185,6 +185,12 @@ pub struct EpisodeResult {
     /// Wall-clock seconds the mission took.
     #[serde(default)]
     pub wall_s: f64,
+    /// Of them, the server's steps waiting for the model.
+    #[serde(default)]
+    pub brain_s: f64,
+    /// Of them, the server's steps doing their own work (renders, prompt, decoding).
+    #[serde(default)]
+    pub overhead_s: f64,
 }
 
 /// Reads a results file; a missing file is empty, a torn last line (a killed run) is skipped.
@@ -262,6 +268,11 @@ pub struct EvalSummary {
     pub by_group: BTreeMap<String, Summary>,
     /// Median wall-clock seconds per episode (scored ones).
     pub median_wall_s: Option<f64>,
+    /// The share of the scored episodes' wall time the server's steps spent on their own work
+    /// (renders, prompt, decoding): the decision overhead.
+    pub decision_overhead_share: Option<f64>,
+    /// The share of it they spent waiting for the model.
+    pub brain_share: Option<f64>,
 }
 
 /// Summarises results: [`metrics::summarise`] overall and per group over the scored ones.
@@ -289,6 +300,10 @@ pub fn summarise(results: &[EpisodeResult]) -> EvalSummary {
             f64::midpoint(walls[n / 2 - 1], walls[n / 2])
         }
     });
+    let wall: f64 = scored.iter().map(|r| r.wall_s).sum();
+    let share = |f: fn(&EpisodeResult) -> f64| {
+        (wall > 0.0).then(|| scored.iter().map(|r| f(r)).sum::<f64>() / wall)
+    };
     let failed_ids: Vec<String> = results
         .iter()
         .filter(|r| r.metrics.is_none())
@@ -302,6 +317,8 @@ pub fn summarise(results: &[EpisodeResult]) -> EvalSummary {
         overall: metrics::summarise(&metrics_of(&scored)),
         by_group,
         median_wall_s,
+        decision_overhead_share: share(|r| r.overhead_s),
+        brain_share: share(|r| r.brain_s),
     }
 }
 
@@ -344,6 +361,15 @@ pub fn summary_markdown(summary: &EvalSummary) -> String {
     }
     if let Some(w) = summary.median_wall_s {
         let _ = writeln!(md, "Median wall time per episode: {w:.1} s.");
+    }
+    if let (Some(o), Some(b)) = (summary.decision_overhead_share, summary.brain_share) {
+        let _ = writeln!(
+            md,
+            "Of the wall time, the server's decisions spent {:.1} % on their own work (renders, \
+             prompt, decoding) and {:.1} % waiting for the model.",
+            100.0 * o,
+            100.0 * b
+        );
     }
     md
 }
@@ -671,6 +697,8 @@ fn run_one(
         metrics: None,
         folder,
         wall_s,
+        brain_s: 0.0,
+        overhead_s: 0.0,
     };
     match outcome {
         Ok(r) => Some(EpisodeResult {
@@ -678,6 +706,8 @@ fn run_one(
             reason: r.reason,
             steps: r.steps,
             metrics: Some(r.metrics),
+            brain_s: r.brain_s,
+            overhead_s: r.overhead_s,
             ..base
         }),
         Err(MissionError::Interrupted) => None,
@@ -719,6 +749,8 @@ mod tests {
             metrics: m,
             folder: format!("episodes/{id}"),
             wall_s: id as f64,
+            brain_s: 1.0,
+            overhead_s: 2.0,
         }
     }
 
@@ -853,6 +885,9 @@ mod tests {
         assert_eq!(s.by_group.len(), 2);
         assert_eq!((s.scored, s.failed), (3, 1));
         assert_eq!(s.median_wall_s, Some(101.0));
+        // Over the three scored (100 + 101 + 102 s of wall time): 3 × 2 s own work, 3 × 1 s model.
+        assert!((s.decision_overhead_share.unwrap() - 6.0 / 303.0).abs() < 1e-12);
+        assert!((s.brain_share.unwrap() - 3.0 / 303.0).abs() < 1e-12);
         let overall = s.overall.as_ref().unwrap();
         assert!((overall.success - 2.0 / 3.0).abs() < 1e-12);
     }

@@ -209,6 +209,10 @@ pub struct MissionResult {
     pub steps: usize,
     /// The VLN-CE metrics.
     pub metrics: EpisodeMetrics,
+    /// Seconds the server's steps spent waiting for the model (the brain), in all.
+    pub brain_s: f64,
+    /// Seconds the server's steps spent on their own work (renders, prompt, decoding), in all.
+    pub overhead_s: f64,
     /// The episode folder.
     pub out_dir: PathBuf,
 }
@@ -908,11 +912,18 @@ pub fn run(
         &out.join("transcript.html"),
         &transcript(&episode_json, &instruction, has_picture),
     )?;
+    let step_s = |key: &str| -> f64 {
+        episode_json["steps"].as_array().map_or(0.0, |steps| {
+            steps.iter().filter_map(|st| st[key].as_f64()).sum::<f64>() * 1e-3
+        })
+    };
     Ok(MissionResult {
         status,
         reason: episode_json["reason"].as_str().map(str::to_owned),
         steps: episode_json["steps"].as_array().map_or(0, Vec::len),
         metrics,
+        brain_s: step_s("brain_ms"),
+        overhead_s: step_s("overhead_ms"),
         out_dir: out,
     })
 }
