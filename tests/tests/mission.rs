@@ -279,10 +279,33 @@ fn the_same_episode_twice_in_lockstep_flies_the_same_trajectory_within_1_cm() {
             .collect()
     };
     assert_eq!(steps(&a), steps(&b), "the same steps");
-    assert!(a.truth.len() > 100, "{} samples", a.truth.len());
-    assert_eq!(a.truth.len(), b.truth.len(), "the same duration");
+    // The episode ends where the robot last had nothing to do; after that it lets the simulator
+    // run free to land, on wall time, so only the episode itself is compared.
+    let end = |m: &Mission| -> f64 {
+        m.robot_log
+            .lines()
+            .rev()
+            .filter(|l| l.contains("lockstep: nothing to do"))
+            .find_map(|l| l.split_once('[')?.1.split_once(']')?.0.parse::<f64>().ok())
+            .expect("the robot went idle at the end")
+    };
+    let (end_a, end_b) = (end(&a), end(&b));
+    assert!(
+        (end_a - end_b).abs() < 1e-9,
+        "the episodes end at {end_a} s and {end_b} s"
+    );
+    let within = |m: &Mission| -> Vec<(f64, [f64; 3])> {
+        m.truth
+            .iter()
+            .copied()
+            .filter(|(t, _)| *t <= end_a)
+            .collect()
+    };
+    let (ta_all, tb_all) = (within(&a), within(&b));
+    assert!(ta_all.len() > 100, "{} samples", ta_all.len());
+    assert_eq!(ta_all.len(), tb_all.len(), "the same duration");
     let mut worst = (0.0_f64, 0.0);
-    for ((ta, pa), (tb, pb)) in a.truth.iter().zip(&b.truth) {
+    for ((ta, pa), (tb, pb)) in ta_all.iter().zip(&tb_all) {
         assert!((ta - tb).abs() < 1e-9, "samples at {ta} s and {tb} s");
         let d = (0..3).map(|i| (pa[i] - pb[i]).powi(2)).sum::<f64>().sqrt();
         if d > worst.0 {
@@ -296,8 +319,8 @@ fn the_same_episode_twice_in_lockstep_flies_the_same_trajectory_within_1_cm() {
         worst.1
     );
     eprintln!(
-        "lockstep: {} samples, at most {:.4} m apart (at {:.1} s)",
-        a.truth.len(),
+        "lockstep: {} samples to the end at {end_a:.3} s, at most {:.4} m apart (at {:.1} s)",
+        ta_all.len(),
         worst.0,
         worst.1
     );
