@@ -330,11 +330,15 @@ impl Runtime {
     }
 
     fn held(&self) -> bool {
-        self.operator_hold
-            || self
-                .last_decision
-                .as_ref()
-                .is_some_and(|d| d.response != Response::Proceed)
+        self.operator_hold || self.safety_held()
+    }
+
+    /// Whether the safety supervisor's last decision holds the robot (not only the operator's
+    /// `Hold`).
+    pub fn safety_held(&self) -> bool {
+        self.last_decision
+            .as_ref()
+            .is_some_and(|d| d.response != Response::Proceed)
     }
 
     /// The flight phase.
@@ -645,6 +649,8 @@ impl Runtime {
                 self.cancel_scan(now, Failure::Cancelled, &replaced);
                 self.cancel_pending(now, &replaced);
                 self.supervisor_command = Some(safety::Command::NewGoal);
+                // A new goal is the instruction to go on: it replaces what a `Hold` held.
+                self.operator_hold = false;
                 self.accept(id);
                 if !drone {
                     self.cancel_nav(now, Failure::Cancelled, &replaced);
@@ -690,6 +696,8 @@ impl Runtime {
                 self.cancel_nav(now, Failure::Cancelled, &text);
                 self.cancel_scan(now, Failure::Cancelled, &text);
                 self.cancel_pending(now, &text);
+                // Like a new goal, a scan replaces what a `Hold` held.
+                self.operator_hold = false;
                 self.accept(id);
                 if !drone || self.phase == Phase::Airborne {
                     self.start_scan(now, id, pose);

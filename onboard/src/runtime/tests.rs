@@ -419,6 +419,32 @@ fn a_rover_goto_becomes_a_nav2_goal_whose_result_ends_the_action() {
     assert_eq!(fx.nav, None);
 }
 
+/// The server holds the robot after a failed move, then sends the next one: the new goal is
+/// the instruction to go on, not a goal that waits for a `Resume`.
+#[test]
+fn a_new_goal_after_a_hold_goes_without_a_resume() {
+    let map = open_map();
+    let mut rt = Runtime::new(&rover_config(true));
+    let p = pose(0.0, 0.0, 0.0, 0.0);
+    rt.command(
+        t(0.0),
+        &downlink::Body::Hold(gta_proto::wire::Hold { command_id: 1 }),
+        Some(&p),
+        &map,
+    );
+    let fx = rt.tick(t(0.0), &rover_inputs(t(0.0), p, Some(0.0)), &map);
+    assert_eq!(fx.state.unwrap().mode(), ControlMode::Holding);
+    rt.command(t(0.5), &rover_goto(2, 2.0, 0.0), Some(&p), &map);
+    let fx = rt.tick(t(0.5), &rover_inputs(t(0.5), p, Some(0.0)), &map);
+    assert!(fx.acks[0].accepted, "{:?}", fx.acks);
+    assert!(
+        matches!(fx.nav, Some(NavRequest::Goal { x, .. }) if (x - 2.0).abs() < 0.11),
+        "{:?}",
+        fx.nav
+    );
+    assert_eq!(rt.action(), Some((2, ActionStatus::Running)));
+}
+
 #[test]
 fn a_rover_hold_cancels_the_nav2_goal_and_resume_sends_it_again_and_an_abort_fails_with_nav2s_error()
  {
