@@ -17,10 +17,11 @@
 //!
 //! The robot's [`Clock`] is the time of the last answer. Between ticks nothing moves, so a
 //! robot with nothing to do (an action finished, the server thinking) simply stops asking and
-//! the world waits with it. A robot holding for a lost server link has nothing to do either:
-//! in lockstep its safety timers on simulated time (the link-loss landing among them) stand
-//! still until the link is back; the flight controller's own failsafes likewise. Lockstep is
-//! for evaluation; fault tests of those timers run without it.
+//! the world waits with it; so it does while the server holds the robot. A robot whose safety
+//! supervisor holds its action (a lost server link, a stale sensor) is not done with it and
+//! goes on ticking, so its safety timers on simulated time (the link-loss landing among them)
+//! run on as they would on hardware, only as fast as the robot ticks: a link lost for some
+//! seconds of wall time can be more seconds of simulated time.
 //!
 //! # Protocol
 //! One line per request on the TCP control port, one JSON line per reply (`gta-sim`'s
@@ -69,7 +70,7 @@ pub enum LockstepError {
 /// What the simulator's links had carried at the end of a tick.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
 pub struct Carried {
-    /// `MAVLink` messages it had received from us.
+    /// `MAVLink` messages (drone) or ROS 2 requests (rover) it had received from us.
     pub messages_received: u64,
     /// The sequence number of the last `MAVLink` message it sent us.
     #[serde(default)]
@@ -77,6 +78,28 @@ pub struct Carried {
     /// The stamp of its last camera frame (ns).
     #[serde(default)]
     pub last_frame_ns: Option<i64>,
+    /// The stamp of its last odometry (rover; ns).
+    #[serde(default)]
+    pub last_odom_ns: Option<i64>,
+    /// The stamp of its last servo state (rover; ns).
+    #[serde(default)]
+    pub last_servo_ns: Option<i64>,
+    /// What its Nav2 last sent about a goal (rover).
+    #[serde(default)]
+    pub nav: Option<NavSent>,
+}
+
+/// What the simulator's Nav2 last sent about one goal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+pub struct NavSent {
+    /// The goal: the first 64 bits of its UUID (big-endian).
+    pub goal: u64,
+    /// The stamp of its last feedback (ns).
+    #[serde(default)]
+    pub feedback_ns: Option<i64>,
+    /// Whether its result was sent.
+    #[serde(default)]
+    pub result: bool,
 }
 
 #[derive(Debug, serde::Deserialize)]
@@ -200,11 +223,20 @@ impl Lockstep {
     }
 
     /// One tick: once the simulator has received our `MAVLink` message numbered `last_sent`
-    /// (`None`: we sent none yet), [`Self::physics_steps`] physics steps. Returns what its links
-    /// had carried by then; the clock reads the new time.
-    pub fn tick(&self, last_sent: Option<u8>) -> Result<Carried, LockstepError> {
+    /// (`None`: we sent none yet) and taken in `requests` of our ROS 2 requests (counted from
+    /// the start; `None`: we send none), [`Self::physics_steps`] physics steps. Returns what its
+    /// links had carried by then; the clock reads the new time.
+    pub fn tick(
+        &self,
+        last_sent: Option<u8>,
+        requests: Option<u64>,
+    ) -> Result<Carried, LockstepError> {
         let after = last_sent.map_or_else(|| "-".to_owned(), |s| s.to_string());
-        let reply = self.request(&format!("lockstep {} {after}", self.physics_steps))?;
+        let line = match requests {
+            Some(r) => format!("lockstep {} {after} {r}", self.physics_steps),
+            None => format!("lockstep {} {after}", self.physics_steps),
+        };
+        let reply = self.request(&line)?;
         if !reply.paused {
             return Err(LockstepError::Refused {
                 addr: self.addr,
@@ -270,26 +302,45 @@ mod tests {
             r#"{"ok":true,"sim_time_ns":0,"paused":true,"lockstep":{"messages_received":0}}"#,
             r#"{"ok":true,"sim_time_ns":2000000,"paused":true,"lockstep":{"messages_received":0}}"#,
             r#"{"ok":true,"sim_time_ns":28000000,"paused":true,"lockstep":{"messages_received":5,"last_sequence":9,"last_frame_ns":26000000}}"#,
-            r#"{"ok":true,"sim_time_ns":28000000,"paused":false}"#,
+            r#"{"ok":true,"sim_time_ns":54000000,"paused":true,"lockstep":{"messages_received":3,"last_odom_ns":40000000,"nav":{"goal":77,"feedback_ns":50000000,"result":false}}}"#,
+            r#"{"ok":true,"sim_time_ns":54000000,"paused":false}"#,
         ]);
         let ls = Arc::new(Lockstep::connect(addr, Duration::from_millis(25)).unwrap());
         let clock = LockstepClock(ls.clone());
         assert_eq!(clock.now().ns, 2_000_000);
         assert_eq!(ls.physics_steps(), 13, "25 ms in steps of 2 ms");
-        let carried = ls.tick(Some(5)).unwrap();
+        let carried = ls.tick(Some(5), None).unwrap();
         assert_eq!(
             carried,
             Carried {
                 messages_received: 5,
                 last_sequence: Some(9),
                 last_frame_ns: Some(26_000_000),
+                ..Carried::default()
             }
         );
         assert_eq!(clock.now().ns, 28_000_000);
+        // A rover's tick names its ROS 2 requests; the answer, what Nav2 sent.
+        let carried = ls.tick(None, Some(3)).unwrap();
+        assert_eq!(carried.last_odom_ns, Some(40_000_000));
+        assert_eq!(
+            carried.nav,
+            Some(NavSent {
+                goal: 77,
+                feedback_ns: Some(50_000_000),
+                result: false
+            })
+        );
         ls.release().unwrap();
         assert_eq!(
             asked.join().unwrap(),
-            ["pause", "lockstep 1 -", "lockstep 13 5", "resume"]
+            [
+                "pause",
+                "lockstep 1 -",
+                "lockstep 13 5",
+                "lockstep 13 - 3",
+                "resume"
+            ]
         );
     }
 
@@ -303,9 +354,9 @@ mod tests {
         ]);
         let ls = Lockstep::connect(addr, Duration::from_millis(1)).unwrap();
         assert_eq!(ls.physics_steps(), 1);
-        let e = ls.tick(None).unwrap_err().to_string();
+        let e = ls.tick(None, None).unwrap_err().to_string();
         assert!(e.contains("send pause first"), "{e}");
-        let e = ls.tick(None).unwrap_err().to_string();
+        let e = ls.tick(None, None).unwrap_err().to_string();
         assert!(e.contains("runs free"), "{e}");
         let e = Lockstep::connect("10.0.0.1:9".parse().unwrap(), Duration::from_millis(1))
             .unwrap_err()

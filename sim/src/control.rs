@@ -16,10 +16,14 @@
 //! - `step N`: while paused, run exactly N physics steps back to back (with everything due at
 //!   them: telemetry, `/clock`, camera), then reply with the new time; the simulator stays
 //!   paused. Refused while running.
-//! - `lockstep N SEQ`: while paused, first wait (answering the links, at most
+//! - `lockstep N SEQ [REQUESTS]`: while paused, first wait (answering the links, at most
 //!   [`LOCKSTEP_INPUT_WAIT`] of wall time) until the robot's `MAVLink` message with sequence
-//!   number SEQ has arrived (`-`: the robot has sent nothing yet), then `step N`. The reply's `lockstep` record says what the steps sent: the
-//!   sequence number of the last `MAVLink` message and the stamp of the last camera frame. A
+//!   number SEQ has arrived (`-`: the robot has sent nothing yet) and, for a rover, until the
+//!   simulator has taken in REQUESTS of the robot's ROS 2 requests (Nav2 goals, cancels, result
+//!   requests, servo commands, counted from the start), then `step N`. The reply's `lockstep`
+//!   record says what the steps sent: the sequence number of the last `MAVLink` message, the
+//!   stamps of the last camera frame, odometry and servo state, and what Nav2 last sent about a
+//!   goal (its feedback's stamp, whether its result). A
 //!   robot that steps the simulator this way (`gta-onboard run --lockstep`, as PX4's SITL
 //!   lockstep) knows every message it sent was applied before the steps, and can wait until it
 //!   has taken in everything they produced before its next decision: the same episode runs the
@@ -59,19 +63,26 @@ pub enum Request {
     Resume,
     /// While paused: this many physics steps, then reply.
     Step(u64),
-    /// While paused: once the robot's `MAVLink` message numbered `after` has arrived (or after
+    /// While paused: once the robot's `MAVLink` message numbered `after` has arrived and the
+    /// simulator has taken in `requests` of the robot's ROS 2 requests (or after
     /// [`LOCKSTEP_INPUT_WAIT`]), `n` physics steps, then reply.
     Lockstep {
         /// Physics steps.
         n: u64,
         /// The sequence number of the robot's last message (`None`: it sent none yet).
         after: Option<u8>,
+        /// How many requests the robot has sent over ROS 2 from the start (Nav2 goals, cancels,
+        /// result requests, servo commands; `None`: none to wait for).
+        requests: Option<u64>,
     },
     /// Only the status.
     Status,
     /// Real time × this (`f64::INFINITY`: as fast as possible).
     SetSpeed(f64),
 }
+
+/// A request's command and its arguments as text.
+type Words = (String, Option<String>, Option<String>, Option<String>);
 
 impl std::str::FromStr for Request {
     type Err = ControlError;
@@ -81,7 +92,7 @@ impl std::str::FromStr for Request {
     fn from_str(line: &str) -> Result<Self, Self::Err> {
         let line = line.trim();
         let bad = |why: &str| ControlError::BadRequest(format!("{line:?}: {why}"));
-        let (cmd, arg, arg2): (String, Option<String>, Option<String>) = if line.starts_with('{') {
+        let (cmd, arg, arg2, arg3): Words = if line.starts_with('{') {
             let v: serde_json::Value =
                 serde_json::from_str(line).map_err(|e| bad(&e.to_string()))?;
             let cmd = v
@@ -93,20 +104,24 @@ impl std::str::FromStr for Request {
                 |a: &serde_json::Value| a.as_str().map_or_else(|| a.to_string(), str::to_owned);
             let arg = v.get("n").or_else(|| v.get("speed")).map(text);
             let arg2 = v.get("after").map(text);
-            (cmd, arg, arg2)
+            let arg3 = v.get("requests").map(text);
+            (cmd, arg, arg2, arg3)
         } else {
             let mut words = line.split_whitespace();
             let cmd = words.next().ok_or_else(|| bad("empty"))?.to_owned();
             let arg = words.next().map(str::to_owned);
-            let arg2 = if cmd == "lockstep" {
-                words.next().map(str::to_owned)
+            let (arg2, arg3) = if cmd == "lockstep" {
+                (
+                    words.next().map(str::to_owned),
+                    words.next().map(str::to_owned),
+                )
             } else {
-                None
+                (None, None)
             };
             if words.next().is_some() {
                 return Err(bad("too many words"));
             }
-            (cmd, arg, arg2)
+            (cmd, arg, arg2, arg3)
         };
         if cmd == "lockstep" {
             let n = arg
@@ -125,7 +140,13 @@ impl std::str::FromStr for Request {
                     ));
                 }
             };
-            return Ok(Self::Lockstep { n, after });
+            let requests = match arg3.as_deref() {
+                None | Some("-" | "null") => None,
+                Some(count) => Some(count.parse::<u64>().map_err(|_| {
+                    bad("the robot's count of ROS 2 requests is a whole number, or -")
+                })?),
+            };
+            return Ok(Self::Lockstep { n, after, requests });
         }
         let no_arg = |r: Self| match arg {
             None => Ok(r),
@@ -153,7 +174,8 @@ impl std::str::FromStr for Request {
                 }
             }
             _ => Err(bad(
-                "unknown request (pause, resume, step N, lockstep N SEQ, status, set_speed X)",
+                "unknown request (pause, resume, step N, lockstep N SEQ [REQUESTS], status, \
+                 set_speed X)",
             )),
         }
     }
@@ -201,7 +223,8 @@ pub struct Status {
 /// have taken in before it decides again.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 pub struct LockstepInfo {
-    /// `MAVLink` messages received from the robot, from the start.
+    /// `MAVLink` messages (drone) or ROS 2 requests (rover) received from the robot, from the
+    /// start.
     pub messages_received: u64,
     /// The sequence number of the robot's last `MAVLink` message received (none yet: absent).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -212,6 +235,28 @@ pub struct LockstepInfo {
     /// The stamp of the last camera frame published (ns of simulation time; none yet: absent).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub last_frame_ns: Option<i64>,
+    /// The stamp of the last odometry published (rover; ns).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_odom_ns: Option<i64>,
+    /// The stamp of the last servo state published (rover; ns).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_servo_ns: Option<i64>,
+    /// What the Nav2 action server last sent about a goal (rover).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub nav: Option<NavSent>,
+}
+
+/// What the emulated Nav2 last sent the robot about one goal: its feedback and whether its
+/// result, so that a robot in lockstep waits for them if it still follows that goal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+pub struct NavSent {
+    /// The goal: the first 64 bits of its UUID (big-endian), as a decimal number.
+    pub goal: u64,
+    /// The stamp of its last feedback (ns; none sent: absent).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub feedback_ns: Option<i64>,
+    /// Whether its result was sent.
+    pub result: bool,
 }
 
 /// At most this long (wall time) a `lockstep` request waits for the robot's messages before it
@@ -318,6 +363,16 @@ pub trait Steppable {
     }
 }
 
+/// A `lockstep` request waiting for the robot's messages.
+#[derive(Debug)]
+struct Awaiting {
+    n: u64,
+    after: Option<u8>,
+    requests: Option<u64>,
+    until: std::time::Instant,
+    reply: Reply,
+}
+
 /// The loop's side of the control: pause state, speed, the wall-clock pacer and the requests
 /// waiting.
 #[derive(Debug)]
@@ -328,8 +383,9 @@ pub struct Controller {
     pacer: Pacer,
     /// Steps left of a `step N` and whom to answer.
     stepping: Option<(u64, Reply)>,
-    /// A `lockstep N SEQ` waiting for the robot's message: N, SEQ, until when, whom to answer.
-    awaiting: Option<(u64, Option<u8>, std::time::Instant, Reply)>,
+    /// A `lockstep N SEQ REQUESTS` waiting for the robot's messages: N, SEQ, REQUESTS, until
+    /// when, whom to answer.
+    awaiting: Option<Awaiting>,
 }
 
 impl Controller {
@@ -408,9 +464,14 @@ impl Controller {
                     "a step request is still running".into(),
                 ))
             }
-            Request::Lockstep { n, after } => {
-                let until = crate::clock::wall_now() + LOCKSTEP_INPUT_WAIT;
-                self.awaiting = Some((n, after, until, reply));
+            Request::Lockstep { n, after, requests } => {
+                self.awaiting = Some(Awaiting {
+                    n,
+                    after,
+                    requests,
+                    until: crate::clock::wall_now() + LOCKSTEP_INPUT_WAIT,
+                    reply,
+                });
                 return;
             }
             Request::Step(n) => {
@@ -446,26 +507,36 @@ pub fn run<S: Steppable>(
         if until_ns.is_some_and(|u| sim.now_ns() >= u) {
             break;
         }
-        if let Some((n, after, until, reply)) = controller.awaiting.take() {
+        if let Some(a) = controller.awaiting.take() {
             sim.idle()?;
-            let last = sim.lockstep_info().and_then(|i| i.last_robot_sequence);
-            let waiting = after.is_some() && last != after;
-            if waiting && crate::clock::wall_now() < until {
-                controller.awaiting = Some((n, after, until, reply));
+            let info = sim.lockstep_info().unwrap_or_default();
+            let last = info.last_robot_sequence;
+            let waiting_seq = a.after.is_some() && last != a.after;
+            let waiting_requests = a.requests.is_some_and(|r| info.messages_received < r);
+            if (waiting_seq || waiting_requests) && crate::clock::wall_now() < a.until {
+                controller.awaiting = Some(a);
                 std::thread::sleep(Duration::from_micros(100));
                 continue;
             }
-            if let (true, Some(seq)) = (waiting, after) {
+            if let (true, Some(seq)) = (waiting_seq, a.after) {
                 eprintln!(
                     "gta-sim: lockstep: the robot's MAVLink message {seq} did not arrive \
                      within {} ms (the last was {last:?}); stepping anyway",
                     LOCKSTEP_INPUT_WAIT.as_millis()
                 );
             }
-            if n == 0 {
-                let _ = reply.send(Ok(controller.status(sim)));
+            if let (true, Some(r)) = (waiting_requests, a.requests) {
+                eprintln!(
+                    "gta-sim: lockstep: {} of the robot's {r} ROS 2 requests arrived within {} \
+                     ms; stepping anyway",
+                    info.messages_received,
+                    LOCKSTEP_INPUT_WAIT.as_millis()
+                );
+            }
+            if a.n == 0 {
+                let _ = a.reply.send(Ok(controller.status(sim)));
             } else {
-                controller.stepping = Some((n, reply));
+                controller.stepping = Some((a.n, a.reply));
             }
             continue;
         }
@@ -614,18 +685,40 @@ mod tests {
             "lockstep 13 200".parse::<Request>(),
             Ok(Request::Lockstep {
                 n: 13,
-                after: Some(200)
+                after: Some(200),
+                requests: None,
             })
         );
         assert_eq!(
             "lockstep 13 -".parse::<Request>(),
-            Ok(Request::Lockstep { n: 13, after: None })
+            Ok(Request::Lockstep {
+                n: 13,
+                after: None,
+                requests: None,
+            })
+        );
+        assert_eq!(
+            "lockstep 13 - 42".parse::<Request>(),
+            Ok(Request::Lockstep {
+                n: 13,
+                after: None,
+                requests: Some(42),
+            })
         );
         assert_eq!(
             r#"{"cmd":"lockstep","n":13,"after":7}"#.parse::<Request>(),
             Ok(Request::Lockstep {
                 n: 13,
-                after: Some(7)
+                after: Some(7),
+                requests: None,
+            })
+        );
+        assert_eq!(
+            r#"{"cmd":"lockstep","n":13,"after":null,"requests":5}"#.parse::<Request>(),
+            Ok(Request::Lockstep {
+                n: 13,
+                after: None,
+                requests: Some(5),
             })
         );
         assert_eq!(
@@ -644,7 +737,8 @@ mod tests {
             "lockstep 13",
             "lockstep 13 -1",
             "lockstep 13 256",
-            "lockstep 1 2 3",
+            "lockstep 1 2 3 4",
+            "lockstep 1 - -3",
         ] {
             assert!(
                 matches!(bad.parse::<Request>(), Err(ControlError::BadRequest(_))),
@@ -668,6 +762,7 @@ mod tests {
                 last_robot_sequence: Some(3),
                 last_sequence: Some(255),
                 last_frame_ns: None,
+                ..LockstepInfo::default()
             }),
         };
         let v: serde_json::Value = serde_json::from_str(&s.to_json_line()).unwrap();

@@ -199,7 +199,7 @@ struct RunArgs {
     /// hardware). Default: the simulator is paused during each model request.
     #[arg(long)]
     realtime_reasoning: bool,
-    /// The robot steps the simulator in lockstep (drone only): the world moves only when
+    /// The robot steps the simulator in lockstep: the world moves only when
     /// gta-onboard has taken in everything the last steps produced, so the same episode flies
     /// the same however loaded the machine is (as fast as the robot keeps up; --speed then only
     /// applies once the robot lets go at its shutdown).
@@ -1347,7 +1347,7 @@ struct EvalArgs {
     /// Let the world run while the brain thinks.
     #[arg(long)]
     realtime_reasoning: bool,
-    /// The robot steps the simulator in lockstep (drone only; see `gta-sim run --lockstep`).
+    /// The robot steps the simulator in lockstep (see `gta-sim run --lockstep`).
     #[arg(long, conflicts_with = "realtime_reasoning")]
     lockstep: bool,
 }

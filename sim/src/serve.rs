@@ -668,6 +668,7 @@ impl Steppable for Server {
                 .ros
                 .as_ref()
                 .and_then(crate::ros2::drone::DroneRos::last_frame_ns),
+            ..control::LockstepInfo::default()
         })
     }
 }

@@ -36,6 +36,8 @@ struct Sim {
     child: Child,
     start: [f64; 3],
     report: std::path::PathBuf,
+    /// The control port, when started with `--control`.
+    control: Option<String>,
 }
 
 impl Sim {
@@ -57,24 +59,34 @@ impl Sim {
                 &domain.to_string(),
                 "--camera",
                 "off",
-                "--speed",
-                "4",
                 "--duration-s",
                 "400",
                 "--report",
             ])
             .arg(&report)
+            .args(if extra.contains(&"--speed") {
+                &[][..]
+            } else {
+                &["--speed", "4"][..]
+            })
             .args(extra)
             .stdout(Stdio::piped())
             .spawn()
             .expect("starting gta-sim serve");
         let stdout = child.stdout.take().unwrap();
+        let wants_control = extra.contains(&"--control");
         let mut start = None;
+        let mut control = None;
         for line in BufReader::new(stdout).lines() {
             let line = line.unwrap();
             if let Some(rest) = line.strip_prefix("start pose world ") {
                 let w: Vec<&str> = rest.split_whitespace().collect();
                 start = Some([w[1], w[3], w[5]].map(|v| v.parse::<f64>().unwrap()));
+            }
+            if let Some(rest) = line.strip_prefix("control listening tcp:") {
+                control = rest.split_whitespace().next().map(str::to_owned);
+            }
+            if start.is_some() && (control.is_some() || !wants_control) {
                 break;
             }
         }
@@ -82,6 +94,7 @@ impl Sim {
             child,
             start: start.expect("gta-sim serve printed no start pose"),
             report,
+            control,
         }
     }
 
@@ -353,4 +366,101 @@ fn ros2_humble_layout_is_selectable_and_a_humble_client_reads_its_result() {
     let report = sim.stop();
     let goals = report["goals"].as_array().unwrap();
     assert_eq!(goals.last().unwrap()["status"], "succeeded", "{goals:?}");
+}
+
+/// Lockstep with a rover (`lockstep N SEQ REQUESTS`): the paused simulator takes in the robot's
+/// ROS 2 requests before it steps, handles them at the first step, and names what it sent: the
+/// odometry's stamp and, for the goal, its feedback and its result.
+#[test]
+fn ros2_a_rover_in_lockstep_takes_the_requests_in_before_it_steps_and_names_what_it_sent() {
+    use std::io::Write as _;
+    let d = domain(3);
+    let sim = Sim::start_with(
+        d,
+        "lockstep",
+        &["--speed", "0", "--control", "tcp:127.0.0.1:0"],
+    );
+    let stream = std::net::TcpStream::connect(sim.control.as_deref().unwrap()).unwrap();
+    let mut writer = stream.try_clone().unwrap();
+    let mut reader = BufReader::new(stream);
+    let mut ask = |line: &str| -> serde_json::Value {
+        writeln!(writer, "{line}").unwrap();
+        let mut answer = String::new();
+        reader.read_line(&mut answer).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&answer).unwrap();
+        assert_eq!(v["ok"], true, "{line}: {v}");
+        v
+    };
+    let ros = client(d);
+    // Paused, it publishes nothing: step until the odometry arrives (the participants have
+    // matched), then let the action's endpoints match too.
+    let first = ask("lockstep 25 -");
+    assert_eq!(first["lockstep"]["messages_received"], 0, "{first}");
+    assert_eq!(first["lockstep"]["last_odom_ns"], 40_000_000, "{first}");
+    poll("/odom", 20.0, || {
+        ask("lockstep 25 -");
+        ros.latest_odom()
+    });
+    std::thread::sleep(Duration::from_millis(500));
+
+    let (goal_world, _) = start_and_goal(sim.start);
+    let start = start_on_ground(sim.start[0], sim.start[1], 0.0, 0.0);
+    let goal = odom_from_world(&start, goal_world);
+    let (req, id) = ros
+        .client
+        .send_goal(NavigateToPoseGoal {
+            pose: PoseStamped {
+                header: Header::new(0, "map"),
+                pose: Pose {
+                    position: Point {
+                        x: goal[0],
+                        y: goal[1],
+                        z: 0.0,
+                    },
+                    orientation: Quaternion::from_yaw(0.0),
+                },
+            },
+            behavior_tree: String::new(),
+        })
+        .unwrap();
+    // One request sent: the tick waits until it is in, and the steps answer it.
+    let t = ask("lockstep 13 - 1");
+    assert_eq!(t["lockstep"]["messages_received"], 1, "{t}");
+    let answer = poll("the goal's answer", 5.0, || {
+        ros.client.receive_goal_response(req).ok().flatten()
+    });
+    assert!(answer.accepted);
+    let result_req = ros.client.request_result(id).unwrap();
+    let key = id.uuid.as_u64_pair().0;
+    let mut feedback_seen = false;
+    let mut ended = None;
+    for _ in 0..4000 {
+        let t = ask("lockstep 13 - 2");
+        assert_eq!(t["lockstep"]["messages_received"], 2, "{t}");
+        assert!(
+            t["lockstep"]["last_odom_ns"].as_i64().unwrap()
+                > t["sim_time_ns"].as_i64().unwrap() - 20_000_001,
+            "the odometry of the last 20 ms: {t}"
+        );
+        let nav = &t["lockstep"]["nav"];
+        if nav.is_object() {
+            assert_eq!(nav["goal"].as_u64(), Some(key), "{t}");
+            feedback_seen |= nav["feedback_ns"].is_i64();
+            if nav["result"] == true {
+                ended = Some(t);
+                break;
+            }
+        }
+    }
+    let ended = ended.expect("the goal never ended");
+    assert!(
+        feedback_seen,
+        "no feedback named before the result: {ended}"
+    );
+    let (status, _) = poll("the result", 5.0, || {
+        ros.client.receive_result(result_req).ok().flatten()
+    });
+    assert_eq!(status, GoalStatusEnum::Succeeded);
+    let report = sim.stop();
+    assert_eq!(report["goals"].as_array().unwrap().len(), 1, "{report}");
 }

@@ -259,9 +259,31 @@ fn the_oracle_drone_rides_out_a_5_s_link_cut_and_still_reaches_the_goal() {
 /// within 1 cm of each other all the way.
 #[test]
 fn the_same_episode_twice_in_lockstep_flies_the_same_trajectory_within_1_cm() {
-    let args = ["--autopilot", "px4", "--lockstep"];
-    let a = oracle("lockstep-a", &args, DOMAIN_LOCKSTEP, 0.5);
-    let b = oracle("lockstep-b", &args, DOMAIN_LOCKSTEP, 0.5);
+    same_twice_in_lockstep(
+        "lockstep",
+        &["--autopilot", "px4", "--lockstep"],
+        DOMAIN_LOCKSTEP,
+    );
+}
+
+/// The rover in lockstep: each tick names the requests the robot sent over ROS 2 (its Nav2
+/// goals, result requests, servo commands), which the simulator takes in before it steps, and
+/// the robot waits for the odometry, servo state and Nav2 answers the steps produced. Twice the
+/// same episode drives the same trajectory.
+#[test]
+fn the_same_rover_episode_twice_in_lockstep_drives_the_same_trajectory_within_1_cm() {
+    same_twice_in_lockstep(
+        "rover-lockstep",
+        &["--vehicle", "rover", "--lockstep"],
+        DOMAIN_ROVER,
+    );
+}
+
+/// Runs the oracle mission of `args` twice and asserts the same steps and the same true
+/// trajectory within 1 cm up to where the episode ended.
+fn same_twice_in_lockstep(name: &str, args: &[&str], domain: u16) {
+    let a = oracle(&format!("{name}-a"), args, domain, 0.5);
+    let b = oracle(&format!("{name}-b"), args, domain, 0.5);
     for m in [&a, &b] {
         assert!(m.stdout.contains("time: lockstep"), "{}", m.stdout);
         assert_eq!(m.metrics["time"]["lockstep"], true, "{:#}", m.metrics);
@@ -271,11 +293,17 @@ fn the_same_episode_twice_in_lockstep_flies_the_same_trajectory_within_1_cm() {
             m.robot_log
         );
     }
+    // The same steps with the same outcomes. (Where a move points in the BEV's [0, 1000] grid
+    // is left out: the grid spans what the server's mirror had explored, and its pose history
+    // is sampled on the server's clock, not the simulation's.)
     let steps = |m: &Mission| -> Vec<String> {
         m.stdout
             .lines()
             .filter(|l| l.starts_with("step "))
-            .map(str::to_owned)
+            .map(|l| match (l.find(" to ("), l.find(") in view")) {
+                (Some(i), Some(j)) if i < j => format!("{}{}", &l[..i], &l[j + 1..]),
+                _ => l.to_owned(),
+            })
             .collect()
     };
     assert_eq!(steps(&a), steps(&b), "the same steps");

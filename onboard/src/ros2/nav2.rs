@@ -166,6 +166,8 @@ enum State {
         since: Timestamp,
         first: Timestamp,
         tries: u32,
+        /// [`Nav2Client::requests_sent`] once this goal's last request was sent.
+        sent_as: u64,
     },
     Active {
         id: GoalId,
@@ -180,7 +182,10 @@ pub struct Nav2Client {
     params: Nav2Params,
     state: State,
     feedback: Option<Nav2Feedback>,
+    /// The stamp of the last feedback's pose (ns).
+    feedback_ns: Option<i64>,
     last_heard: Option<Timestamp>,
+    requests_sent: u64,
 }
 
 impl std::fmt::Debug for Nav2Client {
@@ -190,6 +195,7 @@ impl std::fmt::Debug for Nav2Client {
             .field("state", &self.state)
             .field("feedback", &self.feedback)
             .field("last_heard", &self.last_heard)
+            .field("requests_sent", &self.requests_sent)
             .finish_non_exhaustive()
     }
 }
@@ -261,7 +267,9 @@ impl Nav2Client {
             params,
             state: State::Idle,
             feedback: None,
+            feedback_ns: None,
             last_heard: None,
+            requests_sent: 0,
         })
     }
 
@@ -290,6 +298,26 @@ impl Nav2Client {
         self.feedback.as_ref()
     }
 
+    /// Requests sent from the start: goals (resent ones too), cancels, result requests.
+    pub fn requests_sent(&self) -> u64 {
+        self.requests_sent
+    }
+
+    /// Lockstep: whether the client still waits for something the simulator's Nav2 sent by the
+    /// end of the last tick: the answer to a goal sent before it (the simulator answered every
+    /// request it took in, and it took in the first `ticked` of ours), or, for the goal it
+    /// follows, the feedback and the result `nav` names.
+    pub fn lockstep_pending(&self, ticked: u64, nav: Option<&crate::lockstep::NavSent>) -> bool {
+        match &self.state {
+            State::Idle => false,
+            State::Sending { sent_as, .. } => *sent_as <= ticked,
+            State::Active { id, .. } => nav.is_some_and(|n| {
+                n.goal == id.uuid.as_u64_pair().0
+                    && (n.result || n.feedback_ns.is_some_and(|f| self.feedback_ns < Some(f)))
+            }),
+        }
+    }
+
     /// Sends a goal: position `(x, y)` and heading `yaw` in the goal frame, at `now` (the
     /// client's clock, for the answer timeout). A goal in flight is replaced (Nav2 aborts it).
     pub fn send_goal(&mut self, x: f64, y: f64, yaw: f64, now: Timestamp) -> Result<(), Nav2Error> {
@@ -307,7 +335,9 @@ impl Nav2Client {
             behavior_tree: String::new(),
         };
         let (req, id) = each!(&self.client, c => c.send_goal(goal.clone())).map_err(dds)?;
+        self.requests_sent += 1;
         self.feedback = None;
+        self.feedback_ns = None;
         self.state = State::Sending {
             goal,
             req,
@@ -315,6 +345,7 @@ impl Nav2Client {
             since: now,
             first: now,
             tries: 1,
+            sent_as: self.requests_sent,
         };
         Ok(())
     }
@@ -328,11 +359,13 @@ impl Nav2Client {
                 // Not answered yet: cancel it by id (should Nav2 accept it after all) and stop
                 // waiting for it.
                 each!(&self.client, c => c.cancel_goal(*id)).map_err(dds)?;
+                self.requests_sent += 1;
                 self.state = State::Idle;
                 Ok(true)
             }
             State::Active { id, cancel, .. } => {
                 let req = each!(&self.client, c => c.cancel_goal(*id)).map_err(dds)?;
+                self.requests_sent += 1;
                 *cancel = Some(req);
                 Ok(true)
             }
@@ -353,12 +386,14 @@ impl Nav2Client {
             since,
             first,
             tries,
+            sent_as,
         } = &mut self.state
         {
             match each!(&self.client, c => c.receive_goal_response(*req)) {
                 Ok(Some(r)) if r.accepted => {
                     self.last_heard = Some(now);
                     let result = each!(&self.client, c => c.request_result(*id)).map_err(dds)?;
+                    self.requests_sent += 1;
                     self.state = State::Active {
                         id: *id,
                         result,
@@ -390,10 +425,12 @@ impl Nav2Client {
                         }
                         let (r, i) =
                             each!(&self.client, c => c.send_goal(goal.clone())).map_err(dds)?;
+                        self.requests_sent += 1;
                         *req = r;
                         *id = i;
                         *since = now;
                         *tries += 1;
+                        *sent_as = self.requests_sent;
                     }
                     return Ok(events);
                 }
@@ -407,6 +444,7 @@ impl Nav2Client {
                 *cancel = None;
             }
             while let Ok(Some(f)) = each!(&self.client, c => c.receive_feedback(id)) {
+                self.feedback_ns = Some(f.current_pose.header.stamp.to_ns());
                 let f = feedback_of(&f);
                 self.last_heard = Some(now);
                 self.feedback = Some(f);

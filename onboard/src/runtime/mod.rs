@@ -59,7 +59,7 @@ pub use self::core::{Effects, NavRequest, Phase, Runtime, ScanWant, VehicleInput
 use self::vehicle::Vehicle;
 use crate::config::{AutopilotBackend, CameraBackend, Config, VehicleKind};
 use crate::hal::{Clock, SystemClock};
-use crate::lockstep::{Lockstep, LockstepClock};
+use crate::lockstep::{Carried, Lockstep, LockstepClock};
 use crate::ros2;
 use crate::ros2::CapturedFrame;
 use crate::uplink::{self, UplinkConfig};
@@ -402,12 +402,9 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
                 .into(),
         ));
     }
-    if options.lockstep.is_some() && !(options.sim_time && config.robot.kind == VehicleKind::Drone)
-    {
+    if options.lockstep.is_some() && !options.sim_time {
         return Err(RunError::Config(
-            "lockstep steps the simulated drone on simulation time: it needs --sim-time and a \
-             drone (the rover's Nav2 is not stepped yet)"
-                .into(),
+            "lockstep steps the simulator on simulation time: it needs --sim-time".into(),
         ));
     }
     if config.camera.backend != CameraBackend::Ros2 {
@@ -506,11 +503,15 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         Arc::new(Stepper {
             lockstep: ls,
             autopilot: std::sync::OnceLock::new(),
+            rover: std::sync::OnceLock::new(),
+            ticked: std::sync::atomic::AtomicU64::new(0),
             frames: frames.clone(),
             mapping: std::sync::OnceLock::new(),
             recorder: rec.clone(),
             last_frame: Mutex::new(first.last_frame_ns),
             last_sequence: Mutex::new(first.last_sequence),
+            last_odom: Mutex::new(first.last_odom_ns),
+            last_servo: Mutex::new(first.last_servo_ns),
             timing: Mutex::new(TickTiming::default()),
         })
     });
@@ -554,7 +555,21 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
             Box::new(drone)
         }
         (VehicleKind::Drone, None) => Box::new(vehicle::Drone::start(config, &clock, rec)?),
-        (VehicleKind::Rover, _) => Box::new(vehicle::Rover::start(config, &mut node, &clock, rec)?),
+        (VehicleKind::Rover, Some(st)) => {
+            let rover = vehicle::Rover::connect(config, &mut node, &clock)?;
+            let _ = st.rover.set(rover.sync());
+            st.tick_until(STARTUP_WAIT, "odometry", || rover.has_pose())?;
+            log(
+                rec,
+                clock.now(),
+                Level::Info,
+                "odometry arriving (lockstep)",
+            );
+            Box::new(rover)
+        }
+        (VehicleKind::Rover, None) => {
+            Box::new(vehicle::Rover::start(config, &mut node, &clock, rec)?)
+        }
     };
 
     // The first frame gives the intrinsics for the Hello.
@@ -771,9 +786,12 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         match &stepper {
             Some(st) if lockstep_busy(&rt) => {
                 idle = false;
-                if let Err(e) = st.tick() {
-                    log(rec, now, Level::Error, &e.to_string());
-                    break Err(e.into());
+                match st.tick() {
+                    Ok(carried) => st.vehicle_take_in(vehicle.as_mut(), &carried),
+                    Err(e) => {
+                        log(rec, now, Level::Error, &e.to_string());
+                        break Err(e.into());
+                    }
                 }
             }
             Some(_) => {
@@ -872,10 +890,18 @@ fn publish(
 }
 
 /// Lockstep: whether the robot has something to do that takes simulated time (an action
-/// running, a takeoff or a landing). Otherwise the world waits for its next command.
+/// running, or held by the safety supervisor; a takeoff or a landing). Otherwise the world
+/// waits for its next command. An action the supervisor holds ticks: what holds it (a lost
+/// link, a stale sensor, an obstacle) clears or escalates on simulated time, and would never do
+/// either in a world that stood still. One the server holds waits for the server, as the world
+/// does while it thinks.
 fn lockstep_busy(rt: &Runtime) -> bool {
     matches!(rt.phase(), Phase::TakingOff | Phase::Landing)
-        || matches!(rt.action(), Some((_, wire::ActionStatus::Running)))
+        || match rt.action() {
+            Some((_, wire::ActionStatus::Running)) => true,
+            Some((_, wire::ActionStatus::Held)) => rt.safety_held(),
+            _ => false,
+        }
 }
 
 /// Lockstep at shutdown: the simulator runs free again, so that a landing goes on.
@@ -904,11 +930,15 @@ const TAKE_IN_WAIT: Duration = Duration::from_secs(2);
 
 /// The robot's side of the lockstep ([`crate::lockstep`]): each tick sends what is due to the
 /// flight controller, steps the simulator, and waits until the robot has taken in what the steps
-/// produced: the flight controller's messages read, and every camera frame that has its pose
-/// integrated into the map.
+/// produced: the flight controller's messages read (a rover: its odometry and servo state, and
+/// after the tick, in the control loop, Nav2's answers), and every camera frame that has its
+/// pose integrated into the map.
 struct Stepper {
     lockstep: Arc<Lockstep>,
     autopilot: std::sync::OnceLock<Arc<crate::mavlink::MavlinkAutopilot>>,
+    rover: std::sync::OnceLock<vehicle::RoverSync>,
+    /// The rover's ROS 2 requests the last tick said it had sent.
+    ticked: std::sync::atomic::AtomicU64,
     frames: ros2::capture::FrameReceiver,
     mapping: std::sync::OnceLock<Arc<Mutex<mapping::MappingStats>>>,
     recorder: Recorder,
@@ -916,6 +946,9 @@ struct Stepper {
     last_frame: Mutex<Option<i64>>,
     /// The flight controller's last sequence number a tick reported.
     last_sequence: Mutex<Option<u8>>,
+    /// The stamps of the rover's last odometry and servo state a tick reported.
+    last_odom: Mutex<Option<i64>>,
+    last_servo: Mutex<Option<i64>>,
     /// Where the wall time of the ticks went.
     timing: Mutex<TickTiming>,
 }
@@ -926,8 +959,9 @@ struct TickTiming {
     ticks: u64,
     /// Asking the simulator and its steps.
     stepping: Duration,
-    /// Waiting for the flight controller's messages, the camera frame, the mapping.
-    waits: [Duration; 3],
+    /// Waiting for the flight controller's messages (a rover's odometry), the camera frame, the
+    /// mapping, Nav2's answers.
+    waits: [Duration; 4],
 }
 
 impl std::fmt::Display for TickTiming {
@@ -936,31 +970,36 @@ impl std::fmt::Display for TickTiming {
         let ms = |d: Duration| d.as_secs_f64() * 1e3 / n;
         write!(
             f,
-            "{} ticks, per tick {:.1} ms stepping, {:.1} ms for the flight controller, {:.1} ms for the frame, {:.1} ms for the mapping",
+            "{} ticks, per tick {:.1} ms stepping, {:.1} ms for the autopilot's state, {:.1} ms for the frame, {:.1} ms for the mapping, {:.1} ms for Nav2",
             self.ticks,
             ms(self.stepping),
             ms(self.waits[0]),
             ms(self.waits[1]),
-            ms(self.waits[2])
+            ms(self.waits[2]),
+            ms(self.waits[3])
         )
     }
 }
 
 impl Stepper {
-    /// One tick of simulated time.
-    fn tick(&self) -> Result<(), crate::lockstep::LockstepError> {
+    /// One tick of simulated time; returns the simulator's account of it.
+    fn tick(&self) -> Result<Carried, crate::lockstep::LockstepError> {
         let ap = self.autopilot.get();
         if let Some(ap) = ap {
             ap.pump();
         }
+        let requests = self.rover.get().map(vehicle::RoverSync::requests);
+        if let Some(r) = requests {
+            self.ticked.store(r, std::sync::atomic::Ordering::SeqCst);
+        }
         let t0 = wall_now();
         let carried = self
             .lockstep
-            .tick(ap.and_then(|a| a.last_sent_sequence()))?;
+            .tick(ap.and_then(|a| a.last_sent_sequence()), requests)?;
         let stepped = t0.elapsed();
         let deadline = wall_now() + TAKE_IN_WAIT;
         let mut missing = None;
-        let mut waited = [Duration::ZERO; 3];
+        let mut waited = [Duration::ZERO; 4];
         let mut wait = |i: usize, what: &'static str, done: &mut dyn FnMut() -> bool| {
             let start = wall_now();
             while !done() {
@@ -979,6 +1018,13 @@ impl Stepper {
                 ap.last_fc_sequence() == Some(seq)
             });
         }
+        if let Some(rover) = self.rover.get() {
+            let odom = changed(&self.last_odom, carried.last_odom_ns);
+            let servo = changed(&self.last_servo, carried.last_servo_ns);
+            wait(0, "the odometry and servo state", &mut || {
+                rover.has_state(odom, servo)
+            });
+        }
         // A frame is waited for once: the tick that rendered it.
         if let Some(frame_ns) = changed(&self.last_frame, carried.last_frame_ns) {
             wait(1, "the camera frame", &mut || {
@@ -995,32 +1041,58 @@ impl Stepper {
             }
         }
         if let Some(what) = missing {
-            log(
-                &self.recorder,
-                self.lockstep.now(),
-                Level::Warn,
-                &format!(
-                    "lockstep: {what} did not arrive within {} s of wall time; going on without",
-                    TAKE_IN_WAIT.as_secs()
-                ),
-            );
+            self.warn_missing(what);
         }
-        Ok(())
+        Ok(carried)
+    }
+
+    fn warn_missing(&self, what: &str) {
+        log(
+            &self.recorder,
+            self.lockstep.now(),
+            Level::Warn,
+            &format!(
+                "lockstep: {what} did not arrive within {} s of wall time; going on without",
+                TAKE_IN_WAIT.as_secs()
+            ),
+        );
+    }
+
+    /// After a tick, in the control loop: waits (wall time, at most [`TAKE_IN_WAIT`]) until
+    /// `vehicle` has taken in what its autopilot sent during the tick (a rover's Nav2 answers).
+    fn vehicle_take_in(&self, vehicle: &mut dyn Vehicle, carried: &Carried) {
+        let ticked = self.ticked.load(std::sync::atomic::Ordering::SeqCst);
+        let start = wall_now();
+        let deadline = start + TAKE_IN_WAIT;
+        let mut complete = vehicle.lockstep_take_in(self.lockstep.now(), carried, ticked);
+        while !complete && wall_now() < deadline {
+            std::thread::sleep(Duration::from_micros(200));
+            complete = vehicle.lockstep_take_in(self.lockstep.now(), carried, ticked);
+        }
+        self.timing
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .waits[3] += start.elapsed();
+        if !complete {
+            self.warn_missing("Nav2's answer");
+        }
     }
 
     /// Whether the mapping is done with every frame up to `frame_ns` that it can integrate: all
-    /// of them, but for one still waiting for a pose newer than itself that the flight
-    /// controller has not sent yet (it comes with the next tick). True before the mapping runs.
+    /// of them, but for one still waiting for a pose (a rover: or a servo angle) newer than
+    /// itself that the simulator has not sent yet (it comes with the next tick). True before the
+    /// mapping runs.
     fn mapping_caught_up(&self, frame_ns: i64) -> bool {
         let Some(stats) = self.mapping.get() else {
             return true;
         };
         let s = *stats.lock().unwrap_or_else(PoisonError::into_inner);
-        let pose_ns = self
-            .autopilot
-            .get()
-            .and_then(|a| a.pose())
-            .map_or(i64::MIN, |p| i64::from(p.time_boot_ms) * 1_000_000);
+        let pose_ns = match (self.autopilot.get(), self.rover.get()) {
+            (Some(ap), _) => ap.pose().map(|p| i64::from(p.time_boot_ms) * 1_000_000),
+            (None, Some(rover)) => rover.state_ns(),
+            (None, None) => None,
+        }
+        .unwrap_or(i64::MIN);
         s.last_processed.is_some_and(|t| t.ns >= frame_ns)
             || s.waiting_for_pose.is_some_and(|t| pose_ns < t.ns)
     }

@@ -10,7 +10,7 @@
 //!   [`Runtime`]; the servo commanded on `/servo/command`. Its autopilot heartbeat for the
 //!   supervisor is the odometry (and Nav2's own answers).
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -53,6 +53,17 @@ pub trait Vehicle {
     fn lost(&self, now: Timestamp, rec: &Recorder) -> Option<RunError>;
     /// Ends a run on the stop flag (a flying drone lands first; a rover stops).
     fn shutdown(&mut self, rt: &Runtime, rec: &Recorder, clock: &Arc<dyn Clock>);
+    /// Lockstep, after a tick: takes in what the autopilot sent during it (for [`Self::poll`])
+    /// and says whether it is all here: `carried` is the simulator's account of the tick,
+    /// `ticked` how many of our requests the tick said we had sent.
+    fn lockstep_take_in(
+        &mut self,
+        _now: Timestamp,
+        _carried: &crate::lockstep::Carried,
+        _ticked: u64,
+    ) -> bool {
+        true
+    }
 }
 
 /// The drone: the flight controller over MAVLink.
@@ -210,10 +221,54 @@ pub struct Rover {
     feed: Arc<Mutex<Feed>>,
     servo_enabled: bool,
     nav: Nav2Client,
+    /// What Nav2 said that [`Vehicle::poll`] has not handed on yet.
+    heard: Vec<Result<Nav2Event, String>>,
     servo: Option<Publisher<Float64>>,
     last_servo: Option<(f64, Timestamp)>,
+    servo_sent: u64,
+    /// Requests sent over ROS 2 from the start (Nav2's and the servo's), for the lockstep.
+    requests: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
+}
+
+/// What a lockstep tick reads of the rover from another thread: the stamps of its newest
+/// odometry and servo state, and how many requests it has sent.
+#[derive(Debug, Clone)]
+pub struct RoverSync {
+    feed: Arc<Mutex<Feed>>,
+    servo_enabled: bool,
+    requests: Arc<AtomicU64>,
+}
+
+impl RoverSync {
+    /// Up to when (ns) both the pose and the servo angle (if used) are known: the older of the
+    /// newest odometry and the newest servo state.
+    pub fn state_ns(&self) -> Option<i64> {
+        let f = lock(&self.feed);
+        let pose = f.poses.latest().map(|s| s.stamp.ns);
+        if self.servo_enabled {
+            pose.min(f.angles.latest().map(|s| s.stamp.ns))
+        } else {
+            pose
+        }
+    }
+
+    /// Whether the rover has taken in the odometry and servo state up to these stamps (a servo
+    /// it does not use is not waited for).
+    pub fn has_state(&self, odom_ns: Option<i64>, servo_ns: Option<i64>) -> bool {
+        let f = lock(&self.feed);
+        let newer = |have: Option<i64>, want: Option<i64>| {
+            want.is_none_or(|w| have.is_some_and(|h| h >= w))
+        };
+        newer(f.poses.latest().map(|s| s.stamp.ns), odom_ns)
+            && (!self.servo_enabled || newer(f.angles.latest().map(|s| s.stamp.ns), servo_ns))
+    }
+
+    /// Requests sent over ROS 2 from the start.
+    pub fn requests(&self) -> u64 {
+        self.requests.load(Ordering::SeqCst)
+    }
 }
 
 impl std::fmt::Debug for Rover {
@@ -246,6 +301,42 @@ impl Rover {
         node: &mut Node,
         clock: &Arc<dyn Clock>,
         rec: &Recorder,
+    ) -> Result<Self, RunError> {
+        let rover = Self::connect(config, node, clock)?;
+        if !super::wait_until(STARTUP_WAIT, Duration::from_millis(10), || rover.has_pose()) {
+            return Err(RunError::Start {
+                what: "the odometry",
+                message: format!(
+                    "no message on {} within {} s",
+                    config.autopilot.odom_topic,
+                    STARTUP_WAIT.as_secs()
+                ),
+            });
+        }
+        log(rec, clock.now(), Level::Info, "odometry arriving");
+        Ok(rover)
+    }
+
+    /// Whether a pose has arrived.
+    pub fn has_pose(&self) -> bool {
+        lock(&self.feed).received.is_some()
+    }
+
+    /// What a lockstep tick reads of the rover.
+    pub fn sync(&self) -> RoverSync {
+        RoverSync {
+            feed: self.feed.clone(),
+            servo_enabled: self.servo_enabled,
+            requests: self.requests.clone(),
+        }
+    }
+
+    /// Like [`Self::start`] without waiting for the first pose (in lockstep the simulator
+    /// publishes it only once stepped).
+    pub fn connect(
+        config: &Config,
+        node: &mut Node,
+        clock: &Arc<dyn Clock>,
     ) -> Result<Self, RunError> {
         let servo_enabled = config.servo.enabled && config.servo.pwm.is_none();
         let mut source = Ros2Pose::new(
@@ -306,29 +397,33 @@ impl Rover {
                 })
                 .map_err(|e| start_err("the pose thread")(e.to_string()))?
         };
-        let rover = Self {
+        Ok(Self {
             feed,
             servo_enabled,
             nav,
+            heard: Vec::new(),
             servo,
             last_servo: None,
+            servo_sent: 0,
+            requests: Arc::new(AtomicU64::new(0)),
             stop,
             thread: Some(thread),
-        };
-        if !super::wait_until(STARTUP_WAIT, Duration::from_millis(10), || {
-            lock(&rover.feed).received.is_some()
-        }) {
-            return Err(RunError::Start {
-                what: "the odometry",
-                message: format!(
-                    "no message on {} within {} s",
-                    config.autopilot.odom_topic,
-                    STARTUP_WAIT.as_secs()
-                ),
-            });
+        })
+    }
+
+    /// Counts the requests sent so far for the lockstep.
+    fn count_requests(&self) {
+        self.requests
+            .store(self.nav.requests_sent() + self.servo_sent, Ordering::SeqCst);
+    }
+
+    /// Takes Nav2's answers off DDS into [`Self::heard`].
+    fn hear(&mut self, now: Timestamp) {
+        match self.nav.poll(now) {
+            Ok(events) => self.heard.extend(events.into_iter().map(Ok)),
+            Err(e) => self.heard.push(Err(e.to_string())),
         }
-        log(rec, clock.now(), Level::Info, "odometry arriving");
-        Ok(rover)
+        self.count_requests();
     }
 
     fn send_servo(&mut self, now: Timestamp, angle: f64) {
@@ -339,9 +434,12 @@ impl Rover {
             .last_servo
             .is_none_or(|(a, t)| (a - angle).abs() > 1e-6 || now.ns - t.ns >= SERVO_REPEAT_NS);
         if due {
-            let _ = p.publish(Float64 { data: angle });
+            if p.publish(Float64 { data: angle }).is_ok() {
+                self.servo_sent += 1;
+            }
             self.last_servo = Some((angle, now));
         }
+        self.count_requests();
     }
 }
 
@@ -366,20 +464,31 @@ impl Vehicle for Rover {
     }
 
     fn poll(&mut self, now: Timestamp, rt: &mut Runtime, rec: &Recorder) {
-        match self.nav.poll(now) {
-            Ok(events) => {
-                for e in &events {
-                    if let Nav2Event::Done(o) = e {
+        self.hear(now);
+        for heard in std::mem::take(&mut self.heard) {
+            match heard {
+                Ok(e) => {
+                    if let Nav2Event::Done(o) = &e {
                         log(rec, now, Level::Info, &format!("Nav2 goal ended: {o:?}"));
                     }
-                    rt.nav_event(now, e);
+                    rt.nav_event(now, &e);
+                }
+                Err(e) => {
+                    log(rec, now, Level::Error, &format!("Nav2: {e}"));
+                    rt.nav_error(now, &e);
                 }
             }
-            Err(e) => {
-                log(rec, now, Level::Error, &format!("Nav2: {e}"));
-                rt.nav_error(now, &e.to_string());
-            }
         }
+    }
+
+    fn lockstep_take_in(
+        &mut self,
+        now: Timestamp,
+        carried: &crate::lockstep::Carried,
+        ticked: u64,
+    ) -> bool {
+        self.hear(now);
+        !self.nav.lockstep_pending(ticked, carried.nav.as_ref())
     }
 
     fn inputs(&self, _now: Timestamp, rt: &Runtime) -> VehicleInputs {
@@ -451,6 +560,7 @@ impl Vehicle for Rover {
         if let Some(a) = fx.servo_rad {
             self.send_servo(now, a);
         }
+        self.count_requests();
     }
 
     fn lost(&self, _now: Timestamp, _rec: &Recorder) -> Option<RunError> {

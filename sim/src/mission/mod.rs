@@ -17,7 +17,7 @@
 //! Time while the brain thinks: with `realtime_reasoning` off (the default) the server pauses
 //! the simulator over its control port before each model request and resumes it after the
 //! answer, so a slow model does not let the world move on; with it on, the robot holds in real
-//! time, as on hardware. With `lockstep` (drone only) the simulator starts paused and the robot
+//! time, as on hardware. With `lockstep` the simulator starts paused and the robot
 //! steps it (`gta-onboard run --lockstep`, [`crate::control`]): each tick it waits until it has
 //! taken in what the steps produced (the flight controller's messages, the camera frame in its
 //! map) and the world stands still whenever the robot has nothing to do, the brain thinking

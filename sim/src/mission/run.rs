@@ -478,10 +478,10 @@ pub fn run(
         "gta-offboard up: link {link_addr}, operator http://{operator_addr}"
     )));
 
-    if config.lockstep && (config.vehicle != Vehicle::Drone || config.realtime_reasoning) {
+    if config.lockstep && config.realtime_reasoning {
         return Err(MissionError::Setup(
-            "lockstep steps the simulated drone (not the rover yet), and the world it steps \
-             cannot also run on while the brain thinks (--realtime-reasoning)"
+            "in lockstep the robot steps the world, which cannot also run on while the brain \
+             thinks (--realtime-reasoning)"
                 .into(),
         ));
     }

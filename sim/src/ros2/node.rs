@@ -12,9 +12,12 @@
 //! - the action `/navigate_to_pose` `nav2_msgs/action/NavigateToPose` (services reliable and
 //!   volatile, status transient-local), in the [`Distro`]'s result layout.
 
-use ros2_client::action::{ActionServer, GoalId, GoalInfo, GoalStatusEnum, SendGoalResponse};
+use ros2_client::action::{
+    ActionServer, GetResultRequest, GoalId, GoalInfo, GoalStatusEnum, SendGoalRequest,
+    SendGoalResponse,
+};
 use ros2_client::action_msgs::{
-    CancelGoalResponse, CancelGoalResponseEnum, GoalStatus, GoalStatusArray,
+    CancelGoalRequest, CancelGoalResponse, CancelGoalResponseEnum, GoalStatus, GoalStatusArray,
 };
 use ros2_client::builtin_interfaces::Time as RosTime;
 use ros2_client::{Context, Node, NodeName, NodeOptions, RmwRequestId, ServiceMapping};
@@ -91,6 +94,25 @@ pub enum ActionEvent {
     Cancel,
 }
 
+/// What the robot sent that the node has taken off DDS but not handled yet: a simulator in
+/// lockstep takes requests in while it waits for them, and handles them at its next step, as it
+/// would have without lockstep.
+#[derive(Default)]
+struct Inbox {
+    goals: Vec<(RmwRequestId, SendGoalRequest<NavigateToPoseGoal>)>,
+    cancels: Vec<(RmwRequestId, CancelGoalRequest)>,
+    results: Vec<(RmwRequestId, GetResultRequest)>,
+    servo: Option<f64>,
+    cmd_vel: Option<Twist>,
+    /// Requests taken in from the start.
+    taken: u64,
+}
+
+/// The goal key of the lockstep record: the first 64 bits of the goal's UUID.
+pub fn goal_key(id: &GoalId) -> u64 {
+    id.uuid.as_u64_pair().0
+}
+
 /// The rover's node: its publishers, subscriptions and the action server.
 pub struct RoverNode {
     node: Node,
@@ -104,6 +126,8 @@ pub struct RoverNode {
     nav: NavServer,
     goals: Vec<GoalRecord>,
     waiting_results: Vec<(RmwRequestId, GoalId)>,
+    inbox: Inbox,
+    nav_sent: Option<crate::control::NavSent>,
 }
 
 impl std::fmt::Debug for RoverNode {
@@ -188,7 +212,63 @@ impl RoverNode {
             nav,
             goals: Vec::new(),
             waiting_results: Vec::new(),
+            inbox: Inbox::default(),
+            nav_sent: None,
         })
+    }
+
+    /// Takes what the robot sent off DDS without handling it (see [`Inbox`]); the next
+    /// [`RoverNode::poll_action`], [`RoverNode::take_servo_command`] and
+    /// [`RoverNode::take_cmd_vel`] handle it.
+    pub fn take_in(&mut self) {
+        let inbox = &mut self.inbox;
+        while let Ok(Some(g)) = each!(&self.nav, s => s.receive_goal()) {
+            inbox.goals.push(g);
+            inbox.taken += 1;
+        }
+        while let Ok(Some(c)) = each!(&self.nav, s => s.receive_cancel_request()) {
+            inbox.cancels.push(c);
+            inbox.taken += 1;
+        }
+        while let Ok(Some(r)) = each!(&self.nav, s => s.receive_result_request()) {
+            inbox.results.push(r);
+            inbox.taken += 1;
+        }
+        while let Ok(Some((m, _))) = self.servo_command.take() {
+            inbox.servo = Some(m.data);
+            inbox.taken += 1;
+        }
+        while let Ok(Some((m, _))) = self.cmd_vel.take() {
+            inbox.cmd_vel = Some(m);
+            inbox.taken += 1;
+        }
+    }
+
+    /// The robot's requests taken in from the start (goals, cancels, result requests, servo
+    /// commands, `/cmd_vel`).
+    pub fn requests_taken(&self) -> u64 {
+        self.inbox.taken
+    }
+
+    /// What the action server last sent the robot about a goal (its feedback, its result).
+    pub fn nav_sent(&self) -> Option<crate::control::NavSent> {
+        self.nav_sent
+    }
+
+    fn note_sent(&mut self, goal: &GoalId, feedback_ns: Option<i64>, result: bool) {
+        let key = goal_key(goal);
+        let n = match self.nav_sent {
+            Some(n) if n.goal == key => self.nav_sent.insert(n),
+            _ => self.nav_sent.insert(crate::control::NavSent {
+                goal: key,
+                feedback_ns: None,
+                result: false,
+            }),
+        };
+        if feedback_ns.is_some() {
+            n.feedback_ns = feedback_ns;
+        }
+        n.result |= result;
     }
 
     /// The executing goal's record, if any.
@@ -239,6 +319,7 @@ impl RoverNode {
         for (req, goal) in waiting {
             if goal == id {
                 each!(&self.nav, s => send_result(s, req, status, error_code, error_msg));
+                self.note_sent(&id, None, true);
             } else {
                 self.waiting_results.push((req, goal));
             }
@@ -254,8 +335,9 @@ impl RoverNode {
     /// `Canceling`; the caller stops and calls [`RoverNode::finish`] with `Canceled`), result
     /// requests (answered now for finished goals, later for the executing one).
     pub fn poll_action(&mut self, now_ns: i64) -> Vec<ActionEvent> {
+        self.take_in();
         let mut events = Vec::new();
-        while let Ok(Some((req, goal))) = each!(&self.nav, s => s.receive_goal()) {
+        for (req, goal) in std::mem::take(&mut self.inbox.goals) {
             if self.has_goal() {
                 self.finish(GoalStatusEnum::Aborted, 0, "preempted by a new goal");
             }
@@ -279,7 +361,7 @@ impl RoverNode {
             self.publish_statuses();
             events.push(ActionEvent::Goal(goal.goal));
         }
-        while let Ok(Some((req, cancel))) = each!(&self.nav, s => s.receive_cancel_request()) {
+        for (req, cancel) in std::mem::take(&mut self.inbox.cancels) {
             let mirror: Option<CancelRequestMirror> = {
                 use ros2_client::dds::rustdds::no_key::DeserializerAdapter as _;
                 use ros2_client::dds::rustdds::{CDRDeserializerAdapter, RepresentationIdentifier};
@@ -317,7 +399,7 @@ impl RoverNode {
                 events.push(ActionEvent::Cancel);
             }
         }
-        while let Ok(Some((req, r))) = each!(&self.nav, s => s.receive_result_request()) {
+        for (req, r) in std::mem::take(&mut self.inbox.results) {
             match self.goals.iter().find(|g| g.info.goal_id == r.goal_id) {
                 Some(g)
                     if matches!(
@@ -329,6 +411,7 @@ impl RoverNode {
                 {
                     let (status, code, msg) = (g.status, g.error_code, g.error_msg.clone());
                     each!(&self.nav, s => send_result(s, req, status, code, &msg));
+                    self.note_sent(&r.goal_id, None, true);
                 }
                 Some(_) => self.waiting_results.push((req, r.goal_id)),
                 None => {
@@ -345,24 +428,19 @@ impl RoverNode {
             return;
         };
         let _ = each!(&self.nav, s => s.send_feedback(id, feedback.clone()));
+        self.note_sent(&id, Some(feedback.current_pose.header.stamp.to_ns()), false);
     }
 
     /// The newest servo command waiting (rad), if any.
-    pub fn take_servo_command(&self) -> Option<f64> {
-        let mut last = None;
-        while let Ok(Some((m, _))) = self.servo_command.take() {
-            last = Some(m.data);
-        }
-        last
+    pub fn take_servo_command(&mut self) -> Option<f64> {
+        self.take_in();
+        self.inbox.servo.take()
     }
 
     /// The newest `/cmd_vel` waiting, if any.
-    pub fn take_cmd_vel(&self) -> Option<Twist> {
-        let mut last = None;
-        while let Ok(Some((m, _))) = self.cmd_vel.take() {
-            last = Some(m);
-        }
-        last
+    pub fn take_cmd_vel(&mut self) -> Option<Twist> {
+        self.take_in();
+        self.inbox.cmd_vel.take()
     }
 
     /// Publishes `/clock`.

@@ -146,6 +146,10 @@ pub struct RoverServer {
     goals: Vec<GoalOutcome>,
     frames: u64,
     trajectory: Vec<TruthSample>,
+    /// The stamps of the last camera frame, odometry and servo state published (ns).
+    last_frame_ns: Option<i64>,
+    last_odom_ns: Option<i64>,
+    last_servo_ns: Option<i64>,
 }
 
 impl std::fmt::Debug for RoverServer {
@@ -235,6 +239,9 @@ impl RoverServer {
             goals: Vec::new(),
             frames: 0,
             trajectory: Vec::new(),
+            last_frame_ns: None,
+            last_odom_ns: None,
+            last_servo_ns: None,
         })
     }
 
@@ -322,6 +329,7 @@ impl RoverServer {
         let mut twist_cov = TwistWithCovariance::default();
         twist_cov.twist.linear.x = s.forward_mps();
         twist_cov.twist.angular.z = s.angular_velocity.z;
+        self.last_odom_ns = Some(now_ns);
         self.node.publish_odom(Odometry {
             header: Header::new(now_ns, "odom"),
             child_frame_id: "base_link".into(),
@@ -366,6 +374,7 @@ impl RoverServer {
         let frame = cam.render(self.sim.physics_mut(), &pose, now_ns)?;
         self.node.publish_camera(&frame, &cam.camera_info());
         self.frames += 1;
+        self.last_frame_ns = Some(now_ns);
         Ok(())
     }
 
@@ -426,6 +435,7 @@ impl RoverServer {
         }
         if due(now_ns, step_ns, 50 * MS) {
             let s = self.sim.state();
+            self.last_servo_ns = Some(now_ns);
             self.node.publish_servo_state(JointState {
                 header: Header::new(now_ns, "base_link"),
                 name: vec![rover::SERVO.to_owned()],
@@ -513,7 +523,9 @@ impl Steppable for RoverServer {
         RoverServer::step(self)
     }
 
+    /// Paused: take the robot's requests in (they are handled at the next step).
     fn idle(&mut self) -> Result<(), Error> {
+        self.node.take_in();
         Ok(())
     }
 
@@ -533,6 +545,17 @@ impl Steppable for RoverServer {
     fn pose(&self) -> ([f64; 3], f64) {
         let s = self.sim.state();
         (s.position.into(), s.yaw_rad())
+    }
+
+    fn lockstep_info(&self) -> Option<control::LockstepInfo> {
+        Some(control::LockstepInfo {
+            messages_received: self.node.requests_taken(),
+            last_frame_ns: self.last_frame_ns,
+            last_odom_ns: self.last_odom_ns,
+            last_servo_ns: self.last_servo_ns,
+            nav: self.node.nav_sent(),
+            ..control::LockstepInfo::default()
+        })
     }
 }
 
