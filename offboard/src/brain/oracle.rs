@@ -9,8 +9,13 @@
 //!   goal with at most that much of the path left from its point nearest to the robot (a goal
 //!   behind a wall is near as the crow flies, not along the path: the success radius is
 //!   geodesic).
+//! - A robot that has not moved since the last move (the move failed: Nav2 found the point
+//!   occupied, the way blocked) gets a point half as far ahead each time, and after
+//!   [`STUCK_STOP`] such steps a stop: a perfect model does not send the same failing move
+//!   forty times.
 //! - Checklist: one item. Propose: that move as the only candidate.
 
+use std::sync::{Mutex, PoisonError};
 use std::time::Duration;
 
 use serde_json::json;
@@ -18,13 +23,27 @@ use serde_json::json;
 use super::{Brain, BrainError, BrainFuture, ChatReply, ChatRequest, Purpose, Usage};
 
 /// The oracle (privileged: reads the reference path; simulation only).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug)]
 pub struct OracleBrain {
     path: Vec<[f64; 3]>,
     goal: [f64; 3],
     lookahead_m: f64,
     stop_radius_m: f64,
+    /// The last step's move: from where, and how many steps in a row the robot had not moved.
+    last: Mutex<Option<LastMove>>,
 }
+
+#[derive(Debug, Clone, Copy)]
+struct LastMove {
+    from: [f64; 3],
+    stuck: u32,
+}
+
+/// A robot within this of where it was at the last move has not moved (m).
+const STUCK_M: f64 = 0.15;
+
+/// After this many steps in a row without moving, the oracle stops.
+pub const STUCK_STOP: u32 = 4;
 
 impl OracleBrain {
     /// An oracle following `reference_path` (world metres) to `goal`; the goal is appended to the
@@ -44,7 +63,24 @@ impl OracleBrain {
             goal,
             lookahead_m,
             stop_radius_m,
+            last: Mutex::new(None),
         }
+    }
+
+    /// How many steps in a row (this one included) the robot has not moved since the move
+    /// before, counted at the first answer of each step (`first`), and noted for the next.
+    fn stuck(&self, position: [f64; 3], first: bool) -> u32 {
+        let mut last = self.last.lock().unwrap_or_else(PoisonError::into_inner);
+        let stuck = match *last {
+            Some(l) if !first => return l.stuck,
+            Some(l) if dist2(l.from, position) < STUCK_M => l.stuck + 1,
+            _ => 0,
+        };
+        *last = Some(LastMove {
+            from: position,
+            stuck,
+        });
+        stuck
     }
 
     /// The point it aims at from `position` (world x, y), or `None` for stop.
@@ -125,8 +161,22 @@ impl OracleBrain {
             .iter()
             .filter(|m| m.role == super::Role::Assistant)
             .count();
-        let lookahead_m = self.lookahead_m / f64::from(1u32 << refusals.min(4));
-        let Some(target) = self.target_within(ctx.position, lookahead_m) else {
+        // A robot that has not moved since the last step's move: that move failed.
+        let stuck = if request.purpose == Purpose::Propose {
+            0
+        } else {
+            self.stuck(ctx.position, refusals == 0)
+        };
+        let halvings = (u32::try_from(refusals).unwrap_or(u32::MAX))
+            .saturating_add(stuck)
+            .min(4);
+        let lookahead_m = self.lookahead_m / f64::from(1u32 << halvings);
+        let target = if stuck >= STUCK_STOP {
+            None
+        } else {
+            self.target_within(ctx.position, lookahead_m)
+        };
+        let Some(target) = target else {
             let done = json!([{"done": true, "item": "Follow the instruction to its goal and stop there"}]);
             // The same shape ends a proposal and a step.
             return Ok(json!({
@@ -294,6 +344,34 @@ mod tests {
         req.messages
             .push(Message::text(Role::User, "that point is unobserved"));
         assert_eq!(move_uv(&o.answer(&req).unwrap()).0, 300.0);
+    }
+
+    #[test]
+    fn a_robot_that_does_not_move_gets_shorter_moves_then_a_stop() {
+        let o = OracleBrain::new(
+            &[[1.0, 5.0, 0.0], [9.0, 5.0, 0.0]],
+            [9.0, 5.0, 0.0],
+            4.0,
+            0.5,
+        );
+        let req = request(Purpose::Step, [1.0, 5.0, 0.0]);
+        // 4 m, then (the move failed: still there) 2 m, 1 m, 0.5 m ahead, then stop.
+        for u in [500.0, 300.0, 200.0, 150.0] {
+            assert_eq!(move_uv(&o.answer(&req).unwrap()).0, u);
+        }
+        let stop = parse_step_answer(&o.answer(&req).unwrap()).unwrap();
+        assert_eq!(stop.action, Action::Stop);
+        // Once it moves, full length again.
+        let o = OracleBrain::new(
+            &[[1.0, 5.0, 0.0], [9.0, 5.0, 0.0]],
+            [9.0, 5.0, 0.0],
+            4.0,
+            0.5,
+        );
+        assert_eq!(move_uv(&o.answer(&req).unwrap()).0, 500.0);
+        assert_eq!(move_uv(&o.answer(&req).unwrap()).0, 300.0);
+        let moved = request(Purpose::Step, [2.0, 5.0, 0.0]);
+        assert_eq!(move_uv(&o.answer(&moved).unwrap()).0, 600.0);
     }
 
     #[test]
