@@ -37,6 +37,31 @@ fn write(stream: &mut TcpStream, seq: &mut u8, msg: &MavMessage) {
 }
 
 /// A PX4 flight controller's heartbeat in AUTO.LOITER, disarmed.
+/// The flight controller's pose: a level ATTITUDE_QUATERNION at `ms.0` and a
+/// LOCAL_POSITION_NED at `ms.1` (boot time, ms) at `ned` (m).
+fn write_pose(stream: &mut TcpStream, seq: &mut u8, ms: (u32, u32), ned: [f32; 3]) {
+    write(
+        stream,
+        seq,
+        &MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+            time_boot_ms: ms.0,
+            q1: 1.0,
+            ..ATTITUDE_QUATERNION_DATA::DEFAULT
+        }),
+    );
+    write(
+        stream,
+        seq,
+        &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            time_boot_ms: ms.1,
+            x: ned[0],
+            y: ned[1],
+            z: ned[2],
+            ..LOCAL_POSITION_NED_DATA::DEFAULT
+        }),
+    );
+}
+
 fn px4_loiter_heartbeat() -> MavMessage {
     MavMessage::HEARTBEAT(HEARTBEAT_DATA {
         custom_mode: (4 << 16) | (3 << 24),
@@ -71,26 +96,7 @@ fn tcp_link_telemetry_heartbeat_stream_requests_a_refused_arm_and_an_unanswered_
     let mut seq = 0;
     // The flight controller: heartbeat in AUTO.LOITER, one pose.
     write(&mut stream, &mut seq, &px4_loiter_heartbeat());
-    write(
-        &mut stream,
-        &mut seq,
-        &MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
-            time_boot_ms: 1000,
-            q1: 1.0,
-            ..ATTITUDE_QUATERNION_DATA::DEFAULT
-        }),
-    );
-    write(
-        &mut stream,
-        &mut seq,
-        &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
-            time_boot_ms: 1010,
-            x: 1.0,
-            y: 2.0,
-            z: -3.0,
-            ..LOCAL_POSITION_NED_DATA::DEFAULT
-        }),
-    );
+    write_pose(&mut stream, &mut seq, (1000, 1010), [1.0, 2.0, -3.0]);
     let t = ap.wait_ready(Duration::from_secs(5)).unwrap();
     assert_eq!(t.mode(), Some(FlightMode::Hold));
     assert!(!t.armed());
@@ -231,24 +237,7 @@ fn lockstep_sends_only_when_pumped_names_sequence_numbers_and_files_poses_at_fc_
     let mut seq = 40;
     write(&mut stream, &mut seq, &px4_loiter_heartbeat());
     for (ms, x) in [(1000, 0.0), (1100, 1.0)] {
-        write(
-            &mut stream,
-            &mut seq,
-            &MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
-                time_boot_ms: ms,
-                q1: 1.0,
-                ..ATTITUDE_QUATERNION_DATA::DEFAULT
-            }),
-        );
-        write(
-            &mut stream,
-            &mut seq,
-            &MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
-                time_boot_ms: ms,
-                x,
-                ..LOCAL_POSITION_NED_DATA::DEFAULT
-            }),
-        );
+        write_pose(&mut stream, &mut seq, (ms, ms), [x, 0.0, 0.0]);
     }
     let last = seq.wrapping_sub(1);
     for _ in 0..500 {
