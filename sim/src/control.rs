@@ -570,6 +570,62 @@ pub const KEEPALIVE: Duration = Duration::from_millis(500);
 /// How often the TCP threads look at their stop flag.
 const POLL: Duration = Duration::from_millis(50);
 
+/// A client of the TCP control port (`gta-sim serve --control tcp:127.0.0.1:PORT`): one request
+/// line out, one reply line back (the module docs' protocol), for scripts and tests that pause,
+/// step or read the truth of a running simulator.
+#[derive(Debug)]
+pub struct TcpClient {
+    writer: TcpStream,
+    reader: BufReader<TcpStream>,
+}
+
+impl TcpClient {
+    /// Connects to the control port at `addr`; a reply may take `timeout` (a long `step N`).
+    pub fn connect(addr: SocketAddr, timeout: Duration) -> io::Result<Self> {
+        let stream = TcpStream::connect_timeout(&addr, Duration::from_secs(5))?;
+        let _ = stream.set_nodelay(true);
+        stream.set_read_timeout(Some(timeout))?;
+        Ok(Self {
+            writer: stream.try_clone()?,
+            reader: BufReader::new(stream),
+        })
+    }
+
+    /// Sends `request` (`step 500`, `status`, …) and returns the reply as it came, a refusal
+    /// (`"ok":false`) included.
+    pub fn ask(&mut self, request: &str) -> io::Result<serde_json::Value> {
+        self.writer.write_all(request.trim().as_bytes())?;
+        self.writer.write_all(b"\n")?;
+        self.writer.flush()?;
+        let mut line = String::new();
+        if self.reader.read_line(&mut line)? == 0 {
+            return Err(io::Error::new(
+                io::ErrorKind::UnexpectedEof,
+                "the simulator closed its control port",
+            ));
+        }
+        serde_json::from_str(&line).map_err(|e| {
+            io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("a reply that is not JSON ({e}): {line:?}"),
+            )
+        })
+    }
+
+    /// [`TcpClient::ask`], with a refusal as an error naming the request and the reason.
+    pub fn ok(&mut self, request: &str) -> io::Result<serde_json::Value> {
+        let v = self.ask(request)?;
+        if v["ok"] == true {
+            Ok(v)
+        } else {
+            Err(io::Error::other(format!(
+                "{request}: refused: {}",
+                v["error"].as_str().unwrap_or("no reason given")
+            )))
+        }
+    }
+}
+
 /// Serves the line protocol (module docs) on `listener` (loopback), one thread per connection,
 /// until `stop` is set; each request goes to `handle`.
 pub fn serve_tcp(

@@ -14,11 +14,12 @@
     reason = "test helpers: a failure there is the test failing"
 )]
 
-use std::io::{BufRead as _, BufReader, Write as _};
-use std::net::{SocketAddr, TcpStream};
+use std::io::{BufRead as _, BufReader};
+use std::net::SocketAddr;
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use gta_sim::control::TcpClient;
 use gta_sim::ros2::msgs::Clock;
 use gta_sim::ros2::node::{self, loopback_context, reliable_qos, topics};
 use ros2_client::{NodeName, NodeOptions, Subscription};
@@ -74,37 +75,20 @@ impl Sim {
     }
 }
 
-/// One connection speaking the line protocol.
-struct Control {
-    writer: TcpStream,
-    reader: BufReader<TcpStream>,
-}
+/// One connection speaking the line protocol (gta-sim's client); a failure is the test failing.
+struct Control(TcpClient);
 
 impl Control {
     fn connect(addr: SocketAddr) -> Self {
-        let stream = TcpStream::connect(addr).unwrap();
-        stream
-            .set_read_timeout(Some(Duration::from_mins(1)))
-            .unwrap();
-        Self {
-            writer: stream.try_clone().unwrap(),
-            reader: BufReader::new(stream),
-        }
+        Self(TcpClient::connect(addr, Duration::from_mins(1)).unwrap())
     }
 
     fn ask(&mut self, request: &str) -> serde_json::Value {
-        self.writer
-            .write_all(format!("{request}\n").as_bytes())
-            .unwrap();
-        let mut line = String::new();
-        self.reader.read_line(&mut line).unwrap();
-        serde_json::from_str(&line).unwrap_or_else(|e| panic!("{line:?}: {e}"))
+        self.0.ask(request).unwrap()
     }
 
     fn ok(&mut self, request: &str) -> serde_json::Value {
-        let v = self.ask(request);
-        assert_eq!(v["ok"], true, "{request}: {v}");
-        v
+        self.0.ok(request).unwrap()
     }
 }
 

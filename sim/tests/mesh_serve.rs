@@ -18,12 +18,13 @@
 )]
 
 use std::fmt::Write as _;
-use std::io::{BufRead as _, BufReader, Write as _};
-use std::net::{SocketAddr, TcpStream, UdpSocket};
+use std::io::{BufRead as _, BufReader};
+use std::net::{SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::time::Duration;
 
+use gta_sim::control::TcpClient;
 use gta_sim::mavlink_fc;
 use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage, MavResult};
 
@@ -172,32 +173,16 @@ fn printed_start(printed: &str) -> [f64; 4] {
 }
 
 /// One connection speaking the control line protocol.
-struct Control {
-    writer: TcpStream,
-    reader: BufReader<TcpStream>,
-}
+/// The control port (gta-sim's client); a failure is the test failing.
+struct Control(TcpClient);
 
 impl Control {
     fn connect(addr: SocketAddr) -> Self {
-        let stream = TcpStream::connect(addr).unwrap();
-        stream
-            .set_read_timeout(Some(Duration::from_mins(1)))
-            .unwrap();
-        Self {
-            writer: stream.try_clone().unwrap(),
-            reader: BufReader::new(stream),
-        }
+        Self(TcpClient::connect(addr, Duration::from_mins(1)).unwrap())
     }
 
     fn ok(&mut self, request: &str) -> serde_json::Value {
-        self.writer
-            .write_all(format!("{request}\n").as_bytes())
-            .unwrap();
-        let mut line = String::new();
-        self.reader.read_line(&mut line).unwrap();
-        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
-        assert_eq!(v["ok"], true, "{request}: {v}");
-        v
+        self.0.ok(request).unwrap()
     }
 }
 

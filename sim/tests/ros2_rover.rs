@@ -12,6 +12,7 @@ use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use gta_sim::control::TcpClient;
 use gta_sim::ros2::msgs::{
     Header, NavResult, NavigateToPoseFeedback, NavigateToPoseGoal, NavigateToPoseResultHumble,
     NavigateToPoseResultJazzy, Odometry, Point, Pose, PoseStamped, Quaternion,
@@ -373,24 +374,15 @@ fn ros2_humble_layout_is_selectable_and_a_humble_client_reads_its_result() {
 /// odometry's stamp and, for the goal, its feedback and its result.
 #[test]
 fn ros2_a_rover_in_lockstep_takes_the_requests_in_before_it_steps_and_names_what_it_sent() {
-    use std::io::Write as _;
     let d = domain(3);
     let sim = Sim::start_with(
         d,
         "lockstep",
         &["--speed", "0", "--control", "tcp:127.0.0.1:0"],
     );
-    let stream = std::net::TcpStream::connect(sim.control.as_deref().unwrap()).unwrap();
-    let mut writer = stream.try_clone().unwrap();
-    let mut reader = BufReader::new(stream);
-    let mut ask = |line: &str| -> serde_json::Value {
-        writeln!(writer, "{line}").unwrap();
-        let mut answer = String::new();
-        reader.read_line(&mut answer).unwrap();
-        let v: serde_json::Value = serde_json::from_str(&answer).unwrap();
-        assert_eq!(v["ok"], true, "{line}: {v}");
-        v
-    };
+    let addr = sim.control.as_deref().unwrap().parse().unwrap();
+    let mut control = TcpClient::connect(addr, Duration::from_secs(30)).unwrap();
+    let mut ask = |line: &str| control.ok(line).unwrap();
     let ros = client(d);
     // Paused, it publishes nothing: step until the odometry arrives (the participants have
     // matched), then let the action's endpoints match too.
