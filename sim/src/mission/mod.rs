@@ -19,10 +19,11 @@
 //! answer, so a slow model does not let the world move on; with it on, the robot holds in real
 //! time, as on hardware. With `lockstep` the simulator starts paused and the robot
 //! steps it (`gta-onboard run --lockstep`, [`crate::control`]): each tick it waits until it has
-//! taken in what the steps produced (the flight controller's messages, the camera frame in its
-//! map) and the world stands still whenever the robot has nothing to do, the brain thinking
-//! included. The same episode then flies the same however loaded the machine is (measured: two
-//! runs of episode 101 within 1 mm), and faster than real time where the machine allows.
+//! taken in what the steps produced (the flight controller's messages, or the rover's odometry,
+//! servo state and Nav2 answers; the camera frame in its map) and the world stands still
+//! whenever the robot has nothing to do, the brain thinking included. The same episode then
+//! runs the same however loaded the machine is (measured: episode 101 twice, drone and rover,
+//! 0.0 mm apart), and faster than real time where the machine allows.
 
 pub mod eval;
 pub mod http;

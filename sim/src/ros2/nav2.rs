@@ -225,7 +225,10 @@ impl Navigator {
         if g.nearest_free(from, self.grid.snap_m()).is_none() {
             return Err(AbortReason::StartOccupied);
         }
-        let path = field.path_from(from).ok_or(AbortReason::NoValidPath)?;
+        let path = field
+            .path_from(from)
+            .or_else(|| escape(&field, from))
+            .ok_or(AbortReason::NoValidPath)?;
         Ok(path.into_iter().map(Vector2::from).collect())
     }
 
@@ -405,6 +408,32 @@ fn project(a: Vector2<f64>, b: Vector2<f64>, p: Vector2<f64>) -> (Vector2<f64>, 
     (a + ab * t, t)
 }
 
+/// How far from the rover the planner looks for a start when no path starts where it stands (m).
+const ESCAPE_M: f64 = 0.3;
+
+/// A path from `from` when none starts there: the rover pushed against an obstacle stands in its
+/// inflation margin, in a free cell cut off from the goal. Like Nav2's planners, which start
+/// from a cell in the inflation layer, plan from the nearest point around it (rings of 5 cm to
+/// [`ESCAPE_M`], 16 directions) that reaches the goal, the shortest way on at the nearest ring.
+fn escape(field: &DistanceField<'_>, from: [f64; 2]) -> Option<Vec<[f64; 2]>> {
+    const STEP_M: f64 = 0.05;
+    let rings = (ESCAPE_M / STEP_M).round() as u32;
+    (1..=rings).find_map(|ring| {
+        let r = f64::from(ring) * STEP_M;
+        (0..16)
+            .filter_map(|k| {
+                let a = f64::from(k) * std::f64::consts::TAU / 16.0;
+                let p = [from[0] + r * a.cos(), from[1] + r * a.sin()];
+                Some((field.distance_from(p)?, field.path_from(p)?))
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, mut path)| {
+                path.insert(0, from);
+                path
+            })
+    })
+}
+
 /// The segment nearest `p` among the next few from `from` (the rover only moves forward along
 /// the path).
 fn closest_segment(path: &[Vector2<f64>], from: usize, p: Vector2<f64>) -> usize {
@@ -571,6 +600,32 @@ mod tests {
             Err(AbortReason::GoalOutsideMap)
         );
         assert!(!nav.is_active());
+    }
+
+    /// Benchmark episode 1101: the rover, pushed against the bathroom's furniture, stands in a
+    /// free cell the planner's field does not reach. Nav2 plans out of the inflation layer.
+    #[test]
+    fn a_rover_standing_where_no_path_starts_plans_out_of_it() {
+        let scene = generate_house(11);
+        let grid = NavGrid::new(&scene, Vehicle::Rover);
+        let at = [4.652_539, 1.974_749];
+        let goal = [4.281_042, 3.916_201];
+        let g = grid.grid();
+        let field = DistanceField::new(g, goal, g.cell_m()).unwrap();
+        assert!(field.path_from(at).is_none(), "no path starts there");
+        let mut nav = Navigator::new(grid, NavParams::default());
+        let pose = Pose2 {
+            x: at[0],
+            y: at[1],
+            yaw: -3.05,
+        };
+        nav.start(goal, None, &pose, 0.0).unwrap();
+        let path = nav.path();
+        assert_eq!(path[0], at);
+        assert!(
+            (Vector2::from(path[1]) - Vector2::from(at)).norm() <= ESCAPE_M + 1e-9,
+            "{path:?}"
+        );
     }
 
     #[test]
