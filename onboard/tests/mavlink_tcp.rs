@@ -37,8 +37,8 @@ fn write(stream: &mut TcpStream, seq: &mut u8, msg: &MavMessage) {
 }
 
 /// A PX4 flight controller's heartbeat in AUTO.LOITER, disarmed.
-/// The flight controller's pose: a level ATTITUDE_QUATERNION at `ms.0` and a
-/// LOCAL_POSITION_NED at `ms.1` (boot time, ms) at `ned` (m).
+/// The flight controller's pose: a level `ATTITUDE_QUATERNION` at `ms.0` and a
+/// `LOCAL_POSITION_NED` at `ms.1` (boot time, ms) at `ned` (m).
 fn write_pose(stream: &mut TcpStream, seq: &mut u8, ms: (u32, u32), ned: [f32; 3]) {
     write(
         stream,
