@@ -213,6 +213,10 @@ pub struct Status {
     pub position: [f64; 3],
     /// The vehicle's heading (rad, counter-clockwise from +x).
     pub yaw_rad: f64,
+    /// The camera servo's angle (rad, counter-clockwise seen from above, 0 facing forward;
+    /// absent without a servo).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub servo_rad: Option<f64>,
     /// What the links have carried, for a robot in lockstep (absent for a simulator without
     /// them).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -357,6 +361,10 @@ pub trait Steppable {
     fn steps(&self) -> u64;
     /// The vehicle's world position and heading.
     fn pose(&self) -> ([f64; 3], f64);
+    /// The camera servo's angle (`None`: no servo).
+    fn servo_rad(&self) -> Option<f64> {
+        None
+    }
     /// What the links have carried (`None`: nothing a robot could step in lockstep with).
     fn lockstep_info(&self) -> Option<LockstepInfo> {
         None
@@ -428,6 +436,7 @@ impl Controller {
             speed: self.speed,
             position,
             yaw_rad,
+            servo_rad: sim.servo_rad(),
             lockstep: sim.lockstep_info(),
         }
     }
@@ -813,6 +822,7 @@ mod tests {
             speed: f64::INFINITY,
             position: [1.0, 2.0, 3.0],
             yaw_rad: 0.5,
+            servo_rad: None,
             lockstep: Some(LockstepInfo {
                 messages_received: 9,
                 last_robot_sequence: Some(3),
@@ -829,5 +839,6 @@ mod tests {
         assert_eq!(v["lockstep"]["messages_received"], 9);
         assert_eq!(v["lockstep"]["last_sequence"], 255);
         assert!(v["lockstep"].get("last_frame_ns").is_none());
+        assert!(v.get("servo_rad").is_none(), "no servo: no key");
     }
 }

@@ -292,6 +292,11 @@ struct ServeArgs {
     /// for the drone off unless --ros-domain is given).
     #[arg(long)]
     camera: Option<String>,
+    /// Rover: put the camera servo on an emulated sysfs PWM channel in this folder
+    /// (`pwmchip0/pwm0`, 0.5–2.5 ms over ±π, gta-onboard's `[servo.pwm]` defaults with
+    /// `sysfs_root` set to it): the servo follows the channel's duty cycle, not /servo/command.
+    #[arg(long, value_name = "DIR")]
+    servo_pwm: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -1005,6 +1010,10 @@ fn serve(args: &ServeArgs) -> Result<()> {
     if matches!(args.vehicle, VehicleArg::Rover) {
         return serve_rover(args);
     }
+    anyhow::ensure!(
+        args.servo_pwm.is_none(),
+        "--servo-pwm: the drone has no camera servo (it yaws for the scan)"
+    );
     let autopilot = match args.autopilot {
         AutopilotArg::Px4 => Autopilot::Px4,
         AutopilotArg::Ardupilot => Autopilot::ArduPilot,
@@ -1223,6 +1232,7 @@ fn serve_rover(args: &ServeArgs) -> Result<()> {
     let options = RoverOptions {
         distro,
         camera: camera_arg(camera_text)?,
+        servo_pwm: args.servo_pwm.clone(),
         ..RoverOptions::default()
     };
     let context = loopback_context(domain).context("making the DDS participant")?;

@@ -10,6 +10,10 @@
 //! with its recording closed; the simulator saw no collision. The same scenario with a `GoTo`
 //! to a point of floor the robot's own validation accepts on the mirror, reached through Nav2
 //! per the simulator's truth within 0.3 m, is `rover_goes_to_an_observed_point_through_nav2`.
+//! With the servo on sysfs PWM (`[servo.pwm]`, the simulator playing the PWM channel in a
+//! temporary folder and turning its servo to the duty cycle the robot writes) the scan also
+//! turns the simulator's servo through the 4 angles, and the robot leaves it at 0 on exit:
+//! `rover_scans_with_its_servo_on_sysfs_pwm`.
 //!
 //! DDS domain 228: inside the range gta-sim's own unit tests pick from (220..=231), which run
 //! in another test binary (cargo runs test binaries one after another).
@@ -21,6 +25,7 @@
     reason = "test code: a failed unwrap is a failed test"
 )]
 
+use std::f64::consts::FRAC_PI_2;
 use std::io::{BufRead, BufReader, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
@@ -99,13 +104,24 @@ impl Control {
         }
     }
 
-    /// The rover's true world position (x, y) and heading.
-    fn truth(&mut self) -> [f64; 3] {
+    fn status(&mut self) -> serde_json::Value {
         self.writer.write_all(b"status\n").unwrap();
         let mut line = String::new();
         self.reader.read_line(&mut line).unwrap();
         let v: serde_json::Value = serde_json::from_str(&line).unwrap();
         assert_eq!(v["ok"], true, "{v}");
+        v
+    }
+
+    /// The true servo angle.
+    fn servo_rad(&mut self) -> f64 {
+        let v = self.status();
+        v["servo_rad"].as_f64().unwrap()
+    }
+
+    /// The rover's true world position (x, y) and heading.
+    fn truth(&mut self) -> [f64; 3] {
+        let v = self.status();
         let p = &v["position"];
         [
             p[0].as_f64().unwrap(),
@@ -131,9 +147,18 @@ fn wrap_deg(a: f64) -> f64 {
 }
 
 /// The sim-rover config with this test's domain, server pin and recording folder.
-fn robot_config(dir: &Path, server: SocketAddr, fingerprint: &str) -> (PathBuf, Config) {
+fn robot_config(
+    dir: &Path,
+    server: SocketAddr,
+    fingerprint: &str,
+    pwm: Option<&Path>,
+) -> (PathBuf, Config) {
     let text = std::fs::read_to_string(root().join("onboard/config/sim-rover.toml")).unwrap();
     let mut c = Config::from_toml_str(&text).unwrap();
+    c.servo.pwm = pwm.map(|root| gta_onboard::servo::PwmConfig {
+        sysfs_root: root.to_owned(),
+        ..gta_onboard::servo::PwmConfig::default()
+    });
     c.server.address = server.to_string();
     c.server.fingerprint = Some(fingerprint.to_owned());
     c.ros2.domain_id = Some(DOMAIN);
@@ -192,7 +217,14 @@ static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 #[test]
 fn rover_maps_scans_with_its_servo_refuses_a_wall_and_stops_on_ctrl_c() {
-    scenario(false);
+    scenario(false, false);
+}
+
+/// The same with the servo on sysfs PWM: the simulator's servo follows the duty cycle the
+/// robot's driver writes.
+#[test]
+fn rover_scans_with_its_servo_on_sysfs_pwm() {
+    scenario(false, true);
 }
 
 /// A `GoTo` to floor the map observed 1–2 m away (seen at grazing incidence from the camera's
@@ -200,11 +232,11 @@ fn rover_maps_scans_with_its_servo_refuses_a_wall_and_stops_on_ctrl_c() {
 /// free), reached through Nav2.
 #[test]
 fn rover_goes_to_an_observed_point_through_nav2() {
-    scenario(true);
+    scenario(true, false);
 }
 
 #[allow(clippy::too_many_lines, reason = "one scenario, step by step")]
-fn scenario(go_to: bool) {
+fn scenario(go_to: bool, pwm: bool) {
     let _one = ONE_AT_A_TIME
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -233,6 +265,7 @@ fn scenario(go_to: bool) {
     // The simulator: its start pose (the odom frame's origin) and control port from stdout.
     let report = dir.join("sim-report.json");
     let sim_log = dir.join("sim.log");
+    let pwm_root = pwm.then(|| dir.join("pwm"));
     let mut child = Command::new(&sim_bin)
         .args([
             "serve",
@@ -248,6 +281,11 @@ fn scenario(go_to: bool) {
         .args(["--camera", "320x240@5", "--control", "tcp:127.0.0.1:0"])
         .args(["--duration-s", "900", "--report"])
         .arg(&report)
+        .args(
+            pwm_root
+                .iter()
+                .flat_map(|d| [std::ffi::OsStr::new("--servo-pwm"), d.as_os_str()]),
+        )
         .stdout(Stdio::piped())
         .stderr(std::fs::File::create(&sim_log).unwrap())
         .spawn()
@@ -284,7 +322,8 @@ fn scenario(go_to: bool) {
         ]
     };
 
-    let (config_path, config) = robot_config(&dir, server.addr, &creds.fingerprint);
+    let (config_path, config) =
+        robot_config(&dir, server.addr, &creds.fingerprint, pwm_root.as_deref());
     let robot_log = dir.join("robot.log");
     let mut robot = Proc {
         name: "gta-onboard run",
@@ -329,7 +368,11 @@ fn scenario(go_to: bool) {
         })
         .await;
         assert!(a.accepted, "{a:?}");
+        let mut servo_seen = Vec::new();
         let views = wait_for(hub, ROBOT, "the scan done", Duration::from_mins(3), |m| {
+            if pwm {
+                servo_seen.push(control.servo_rad());
+            }
             let st = m.state()?;
             let done =
                 st.action_command_id == Some(1) && st.action_status() == ActionStatus::Succeeded;
@@ -349,6 +392,15 @@ fn scenario(go_to: bool) {
         for (i, k) in views.iter().enumerate() {
             let rel = wrap_deg(heading_deg(k) - h0 - 90.0 * i as f64);
             assert!(rel.abs() < 8.0, "view {i} at {rel:.1}° from its angle");
+        }
+        if pwm {
+            // The simulator's own servo went through the 4 angles (π is past its 3.1 rad stop).
+            for want in [0.0, FRAC_PI_2, 3.1, -FRAC_PI_2] {
+                assert!(
+                    servo_seen.iter().any(|a| (a - want).abs() < 0.05),
+                    "the simulator's servo never at {want:.2} rad: {servo_seen:.2?}"
+                );
+            }
         }
         // The base stayed where it was.
         let truth = control.truth();
@@ -474,6 +526,11 @@ fn scenario(go_to: bool) {
     assert!(log.contains("stopping"), "{log}");
     assert!(log.contains("recording finished"), "{log}");
     rt.block_on(server.shutdown()).unwrap();
+    if let Some(root) = &pwm_root {
+        // Left looking ahead: the pulse for 0 rad, 1.5 ms.
+        let duty = std::fs::read_to_string(root.join("pwmchip0/pwm0/duty_cycle")).unwrap();
+        assert_eq!(duty.trim(), "1500000");
+    }
     let status = sim.interrupt(Duration::from_secs(30));
     assert!(status.success(), "gta-sim exited with {status}");
     let text = std::fs::read_to_string(&report).unwrap();

@@ -14,7 +14,9 @@
 //!   time, `T_bc(θ_s)`), TSDF integration into the shared map, `map_changed` to the uplink,
 //!   keyframe selection (scan views always, marked) and encoding. It never waits on the
 //!   network;
-//! - **pose** (rover): `/odom` and `/servo/state` into the pose and angle buffers;
+//! - **pose** (rover): `/odom` and `/servo/state` into the pose and angle buffers (a servo on
+//!   sysfs PWM, `[servo.pwm]`, is driven from the control loop instead, and its angle at a
+//!   capture time is the driver's rate-limited command);
 //! - **uplink** ([`crate::uplink::start`]): the session with the server;
 //! - **control** (the caller's thread, 40 Hz): the server's commands and the vehicle's inputs
 //!   into [`Runtime`] (validation, safety supervisor, executor, scan, state, graph), whose
@@ -33,8 +35,7 @@
 //! [`RunError::ClockStopped`]; a paused simulator keeps republishing its frozen clock, and the
 //! runtime waits with it (every timeout is on simulation time).
 //!
-//! Not built yet: a camera other than ROS 2 (RealSense) in `run`, and a rover servo on PWM
-//! (`[servo.pwm]`) in `run` (its angle would come from the driver, not from `/servo/state`).
+//! Not built yet: a camera other than ROS 2 (RealSense) in `run`.
 
 pub mod core;
 pub mod mapping;
@@ -393,14 +394,6 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
                  autopilot.backend = {backend:?}"
             )));
         }
-    }
-    if config.robot.kind == VehicleKind::Rover && config.servo.enabled && config.servo.pwm.is_some()
-    {
-        return Err(RunError::Config(
-            "`run` takes a rover's servo angle from ROS 2 (/servo/state) only so far; \
-             [servo.pwm] is not wired into the run loop yet"
-                .into(),
-        ));
     }
     if options.lockstep.is_some() && !options.sim_time {
         return Err(RunError::Config(

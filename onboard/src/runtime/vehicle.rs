@@ -7,7 +7,9 @@
 //! - [`Rover`]: Nav2 over ROS 2. Poses from the odometry topic (and the servo's `/servo/state`)
 //!   into buffers on a thread of their own, so each frame gets the pose and servo angle of its
 //!   capture time; goals and cancels to Nav2's `NavigateToPose`, whose answers go back into the
-//!   [`Runtime`]; the servo commanded on `/servo/command`. Its autopilot heartbeat for the
+//!   [`Runtime`]; the servo commanded on `/servo/command`, or driven on sysfs PWM
+//!   (`[servo.pwm]`, [`crate::servo::PwmServo`]: then its angle at a capture time is the driver's
+//!   rate-limited command, a hobby servo having no feedback). Its autopilot heartbeat for the
 //!   supervisor is the odometry (and Nav2's own answers).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -33,6 +35,7 @@ use crate::mavlink::{LinkParams, MavlinkAutopilot, age_s};
 use crate::pose::{AngleBuffer, PoseBuffer};
 use crate::ros2::{Nav2Client, Nav2Event, Nav2Params, PoseSource, Ros2Pose};
 use crate::runtime::core::NavRequest;
+use crate::servo::PwmServo;
 
 /// The vehicle-specific side of the run loop.
 pub trait Vehicle {
@@ -216,10 +219,36 @@ const POSE_POLL: Duration = Duration::from_millis(2);
 /// The servo command is sent again this often even when it did not change (nanoseconds).
 const SERVO_REPEAT_NS: i64 = 1_000_000_000;
 
-/// The rover: Nav2 and the odometry over ROS 2, the camera servo on its topics.
+/// The camera servo on sysfs PWM, shared with the mapping thread's angle lookup.
+#[derive(Debug)]
+struct Pwm {
+    servo: PwmServo,
+    /// When a write first failed, and why: from then on the angle is unknown (frames get no
+    /// camera pose, a scan view is never reached) and nothing more is written.
+    failed: Option<(Timestamp, String)>,
+}
+
+impl Pwm {
+    /// The angle at `t`, unless the driver had failed by then.
+    fn angle_at(&self, t: Timestamp) -> Result<f64, String> {
+        match &self.failed {
+            Some((since, e)) if t.ns >= since.ns => Err(format!("the servo PWM failed: {e}")),
+            _ => Ok(self.servo.angle_at(t)),
+        }
+    }
+}
+
+fn lock_pwm(pwm: &Mutex<Pwm>) -> std::sync::MutexGuard<'_, Pwm> {
+    pwm.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// The rover: Nav2 and the odometry over ROS 2, the camera servo on its topics or on PWM.
 pub struct Rover {
     feed: Arc<Mutex<Feed>>,
+    /// The servo on ROS 2 (`/servo/command`, `/servo/state`).
     servo_enabled: bool,
+    /// The servo on sysfs PWM.
+    pwm: Option<Arc<Mutex<Pwm>>>,
     nav: Nav2Client,
     /// What Nav2 said that [`Vehicle::poll`] has not handed on yet.
     heard: Vec<Result<Nav2Event, String>>,
@@ -275,6 +304,7 @@ impl std::fmt::Debug for Rover {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Rover")
             .field("servo_enabled", &self.servo_enabled)
+            .field("pwm", &self.pwm)
             .field("nav", &self.nav)
             .finish_non_exhaustive()
     }
@@ -295,7 +325,8 @@ fn lock(feed: &Mutex<Feed>) -> std::sync::MutexGuard<'_, Feed> {
 
 impl Rover {
     /// Subscribes to the odometry (and the servo state), makes the Nav2 client and the servo
-    /// publisher on `node`, and waits for the first pose.
+    /// publisher on `node` (or opens the servo's PWM channel, turned to 0), and waits for the
+    /// first pose.
     pub fn start(
         config: &Config,
         node: &mut Node,
@@ -360,6 +391,17 @@ impl Rover {
         } else {
             None
         };
+        let pwm = match &config.servo.pwm {
+            Some(p) if config.servo.enabled => {
+                let servo = PwmServo::open(p, &config.servo, 0.0, clock.now())
+                    .map_err(|e| start_err("the servo PWM")(e.to_string()))?;
+                Some(Arc::new(Mutex::new(Pwm {
+                    servo,
+                    failed: None,
+                })))
+            }
+            _ => None,
+        };
         let params = config.pose_buffer_params();
         let feed = Arc::new(Mutex::new(Feed {
             poses: PoseBuffer::poses(params),
@@ -400,6 +442,7 @@ impl Rover {
         Ok(Self {
             feed,
             servo_enabled,
+            pwm,
             nav,
             heard: Vec::new(),
             servo,
@@ -417,6 +460,29 @@ impl Rover {
             .store(self.nav.requests_sent() + self.servo_sent, Ordering::SeqCst);
     }
 
+    /// Writes the PWM servo's pulse for `now` (every control tick; 40 Hz at the default rate
+    /// limit moves it under 0.04 rad between writes). A failed write is logged once and ends
+    /// the driving.
+    fn drive_pwm(&mut self, now: Timestamp, rec: &Recorder) {
+        let Some(pwm) = &self.pwm else {
+            return;
+        };
+        let mut p = lock_pwm(pwm);
+        if p.failed.is_some() {
+            return;
+        }
+        if let Err(e) = p.servo.update(now) {
+            let e = e.to_string();
+            log(
+                rec,
+                now,
+                Level::Error,
+                &format!("{e}: the servo angle is unknown from now on"),
+            );
+            p.failed = Some((now, e));
+        }
+    }
+
     /// Takes Nav2's answers off DDS into [`Self::heard`].
     fn hear(&mut self, now: Timestamp) {
         match self.nav.poll(now) {
@@ -426,7 +492,15 @@ impl Rover {
         self.count_requests();
     }
 
+    /// Commands the servo (a PWM servo turns at its rate limit; call [`Self::drive_pwm`]).
     fn send_servo(&mut self, now: Timestamp, angle: f64) {
+        if let Some(pwm) = &self.pwm {
+            let mut p = lock_pwm(pwm);
+            if p.failed.is_none() && (p.servo.target() - angle).abs() > 1e-9 {
+                p.servo.command(angle, now);
+            }
+            return;
+        }
         let Some(p) = &self.servo else {
             return;
         };
@@ -450,6 +524,10 @@ impl Vehicle for Rover {
     }
 
     fn servo_lookup(&self) -> Option<AngleLookup> {
+        if let Some(pwm) = &self.pwm {
+            let pwm = pwm.clone();
+            return Some(Box::new(move |t| lock_pwm(&pwm).angle_at(t)));
+        }
         if !self.servo_enabled {
             return None;
         }
@@ -491,7 +569,7 @@ impl Vehicle for Rover {
         !self.nav.lockstep_pending(ticked, carried.nav.as_ref())
     }
 
-    fn inputs(&self, _now: Timestamp, rt: &Runtime) -> VehicleInputs {
+    fn inputs(&self, now: Timestamp, rt: &Runtime) -> VehicleInputs {
         let f = lock(&self.feed);
         let pose = f.poses.latest().map(|s| s.value);
         // The odometry's twist is in the body frame.
@@ -516,10 +594,13 @@ impl Vehicle for Rover {
                 None if self.nav.is_active() => "Nav2: goal sent".to_owned(),
                 None => "Nav2: idle".to_owned(),
             },
-            servo_rad: self
-                .servo_enabled
-                .then(|| f.angles.latest().map(|s| s.value))
-                .flatten(),
+            servo_rad: match &self.pwm {
+                Some(pwm) => lock_pwm(pwm).angle_at(now).ok(),
+                None => self
+                    .servo_enabled
+                    .then(|| f.angles.latest().map(|s| s.value))
+                    .flatten(),
+            },
             ..VehicleInputs::default()
         };
         vin.safety.last_autopilot_heartbeat = heard;
@@ -560,6 +641,7 @@ impl Vehicle for Rover {
         if let Some(a) = fx.servo_rad {
             self.send_servo(now, a);
         }
+        self.drive_pwm(now, rec);
         self.count_requests();
     }
 
@@ -588,6 +670,12 @@ impl Vehicle for Rover {
             }
         }
         self.last_servo = None;
-        self.send_servo(clock.now(), 0.0);
+        let now = clock.now();
+        self.send_servo(now, 0.0);
+        // A PWM servo: the last pulse at once (nothing maps any more; it turns at its own speed).
+        let end = self.pwm.as_ref().map(|p| lock_pwm(p).servo.arrives_at());
+        if let Some(end) = end {
+            self.drive_pwm(if end.ns > now.ns { end } else { now }, rec);
+        }
     }
 }

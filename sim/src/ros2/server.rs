@@ -7,6 +7,7 @@
 //! `/clock` 100 Hz, `/odom` and `/tf` 50 Hz, the Nav2 controller 20 Hz, servo state 20 Hz,
 //! feedback 10 Hz, the camera at its own rate.
 
+use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
@@ -23,6 +24,7 @@ use crate::camera::{self, CameraConfig, RgbdCamera};
 use crate::clock::Pacer;
 use crate::control::{self, Controller, Steppable};
 use crate::truth::{NavGrid, Vehicle};
+use crate::vehicle::pwm::{PwmCalibration, PwmChannel};
 use crate::vehicle::rover::{self, RoverSim, StartPose, Twist};
 use crate::world::{generate_house, mjcf};
 
@@ -44,6 +46,14 @@ pub enum Error {
     /// The camera failed.
     #[error("rover camera: {0}")]
     Camera(#[from] camera::CameraError),
+    /// The servo's PWM folder could not be made.
+    #[error("the servo's PWM channel in {}: {source}", dir.display())]
+    ServoPwm {
+        /// The folder.
+        dir: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
 }
 
 /// The camera's stream.
@@ -68,6 +78,9 @@ pub struct RoverOptions {
     pub camera: Option<CameraOptions>,
     /// The navigator's tuning.
     pub nav: NavParams,
+    /// The camera servo on an emulated sysfs PWM channel in this folder (it then follows the
+    /// channel's duty cycle, not `/servo/command`); `None`: the ROS 2 servo.
+    pub servo_pwm: Option<PathBuf>,
 }
 
 impl Default for RoverOptions {
@@ -81,6 +94,7 @@ impl Default for RoverOptions {
                 rate_hz: 15.0,
             }),
             nav: NavParams::default(),
+            servo_pwm: None,
         }
     }
 }
@@ -150,6 +164,8 @@ pub struct RoverServer {
     last_frame_ns: Option<i64>,
     last_odom_ns: Option<i64>,
     last_servo_ns: Option<i64>,
+    /// The servo's emulated PWM channel.
+    pwm: Option<PwmChannel>,
 }
 
 impl std::fmt::Debug for RoverServer {
@@ -228,6 +244,18 @@ impl RoverServer {
                 )
             })
             .transpose()?;
+        let pwm = options
+            .servo_pwm
+            .as_deref()
+            .map(|dir| {
+                PwmChannel::create(dir, PwmCalibration::default()).map_err(|source| {
+                    Error::ServoPwm {
+                        dir: dir.to_owned(),
+                        source,
+                    }
+                })
+            })
+            .transpose()?;
         Ok(Self {
             sim,
             nav: Navigator::new(grid, options.nav),
@@ -242,6 +270,7 @@ impl RoverServer {
             last_frame_ns: None,
             last_odom_ns: None,
             last_servo_ns: None,
+            pwm,
         })
     }
 
@@ -396,8 +425,18 @@ impl RoverServer {
                     }
                 }
             }
-            if let Some(angle) = self.node.take_servo_command() {
-                self.sim.set_servo(angle);
+            let commanded = self.node.take_servo_command();
+            match &self.pwm {
+                Some(pwm) => {
+                    if let Some(angle) = pwm.angle_rad() {
+                        self.sim.set_servo(angle);
+                    }
+                }
+                None => {
+                    if let Some(angle) = commanded {
+                        self.sim.set_servo(angle);
+                    }
+                }
             }
             if let Some(t) = self.node.take_cmd_vel()
                 && !self.nav.is_active()
@@ -545,6 +584,10 @@ impl Steppable for RoverServer {
     fn pose(&self) -> ([f64; 3], f64) {
         let s = self.sim.state();
         (s.position.into(), s.yaw_rad())
+    }
+
+    fn servo_rad(&self) -> Option<f64> {
+        Some(self.sim.state().servo_rad)
     }
 
     fn lockstep_info(&self) -> Option<control::LockstepInfo> {

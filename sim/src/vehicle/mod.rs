@@ -3,6 +3,7 @@
 
 pub mod drone;
 pub mod fc;
+pub mod pwm;
 pub mod rover;
 
 /// Splices a vehicle's `<body>` (before the last `</worldbody>`) and its `<actuator>` section
