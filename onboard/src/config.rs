@@ -223,6 +223,10 @@ pub struct Camera {
     pub replay_path: Option<PathBuf>,
     /// RealSense: the device's serial number (absent: the first one found).
     pub realsense_serial: Option<String>,
+    /// RealSense: colour and depth stream size, `[width, height]` (absent: 640×480).
+    pub realsense_resolution: Option<[u32; 2]>,
+    /// RealSense: frames per second of both streams (absent: 15).
+    pub realsense_fps: Option<u32>,
     /// Frames older than this when they arrive are dropped, seconds.
     pub max_frame_age_s: f64,
 }
@@ -236,6 +240,8 @@ impl Default for Camera {
             info_topic: "/camera/camera/color/camera_info".to_owned(),
             replay_path: None,
             realsense_serial: None,
+            realsense_resolution: None,
+            realsense_fps: None,
             max_frame_age_s: 0.5,
         }
     }
@@ -967,10 +973,44 @@ impl Config {
         if cam.backend != CameraBackend::Replay && cam.replay_path.is_some() {
             c.0.push("camera.replay_path", "only used by the replay backend");
         }
-        if cam.backend != CameraBackend::Realsense && cam.realsense_serial.is_some() {
+        if cam.backend != CameraBackend::Realsense {
+            for (field, given) in [
+                ("camera.realsense_serial", cam.realsense_serial.is_some()),
+                (
+                    "camera.realsense_resolution",
+                    cam.realsense_resolution.is_some(),
+                ),
+                ("camera.realsense_fps", cam.realsense_fps.is_some()),
+            ] {
+                if given {
+                    c.0.push(field, "only used by the realsense backend");
+                }
+            }
+        }
+        if let Some([w, h]) = cam.realsense_resolution
+            && (w == 0 || h == 0 || w > 4096 || h > 4096)
+        {
+            c.0.push(
+                "camera.realsense_resolution",
+                format!("{w}x{h}: each side must be 1 to 4096 pixels"),
+            );
+        }
+        if let Some(fps) = cam.realsense_fps
+            && !(1..=300).contains(&fps)
+        {
+            c.0.push(
+                "camera.realsense_fps",
+                format!("{fps}: must be 1 to 300 frames per second"),
+            );
+        }
+        if cam
+            .realsense_serial
+            .as_ref()
+            .is_some_and(|s| s.is_empty() || s.contains('\0'))
+        {
             c.0.push(
                 "camera.realsense_serial",
-                "only used by the realsense backend",
+                "must be the device's serial number (not empty, no NUL)",
             );
         }
         c.positive("camera.max_frame_age_s", cam.max_frame_age_s);

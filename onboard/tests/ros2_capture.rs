@@ -130,8 +130,13 @@ fn ros2_capture_counts_bad_stale_and_out_of_order_frames_and_its_channel_drops_t
     let camera = Ros2Camera::new(&mut sub_node, &topics, CaptureParams::default()).unwrap();
     // Arrival times: 10 s on the camera's clock.
     let clock = ManualClock::new(Timestamp::from_ns(ms(10_000)));
-    let (frames, thread) =
-        capture::spawn(camera, Arc::new(clock.clone()), 2, Duration::from_millis(2)).unwrap();
+    let (frames, thread) = capture::spawn(
+        move || camera,
+        Arc::new(clock.clone()),
+        2,
+        Duration::from_millis(2),
+    )
+    .unwrap();
 
     // Discovery: until a first frame goes through.
     let mut stamp = ms(9_000);
@@ -221,5 +226,5 @@ fn ros2_capture_counts_bad_stale_and_out_of_order_frames_and_its_channel_drops_t
         newest <= stamp && newest > stamp - ms(60),
         "{newest} vs {stamp}"
     );
-    assert!(thread.stop().is_some());
+    assert!(thread.stop());
 }

@@ -253,8 +253,13 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     let mut clock = SimClock::new(&mut n).unwrap();
     let camera = Ros2Camera::from_config(&mut n, &config.camera).unwrap();
     // Capture on its own thread, arrival times on the simulation clock.
-    let (frames, capture) =
-        capture::spawn(camera, Arc::new(clock.clock()), 4, Duration::from_millis(2)).unwrap();
+    let (frames, capture) = capture::spawn(
+        move || camera,
+        Arc::new(clock.clock()),
+        4,
+        Duration::from_millis(2),
+    )
+    .unwrap();
     let mut pose = Ros2Pose::new(
         &mut n,
         &PoseSource::Odometry(config.autopilot.odom_topic.clone()),
@@ -285,6 +290,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
     let mut map = VoxelMap::new(MapParams::new(0.05, 0.15).unwrap());
     let mut tsdf = TsdfIntegrator::new(IntegratorConfig::default()).unwrap();
     let mut integrated = 0;
+    let mut intrinsics = None;
     let mut waiting = Vec::new();
     let end = deadline(60.0);
     while integrated < 8 && before(end) {
@@ -300,6 +306,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
             }
         }
         while let Some(f) = frames.try_recv() {
+            intrinsics = Some(f.intrinsics);
             waiting.push(f);
         }
         // Integrate each frame once the pose buffer reaches its stamp.
@@ -319,7 +326,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
         std::thread::sleep(Duration::from_millis(5));
     }
     let stats = frames.stats();
-    let camera = capture.stop().expect("the capture thread ended cleanly");
+    assert!(capture.stop(), "the capture thread ended cleanly");
     println!("capture {stats:?}, poses {:?}", pose.stats());
     assert!(
         integrated >= 8,
@@ -339,7 +346,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
         "{at_b:?} vs {b:?}"
     );
     assert_eq!(stats.bad_image + stats.bad_info, 0, "{stats:?}");
-    let intr = camera.intrinsics().unwrap();
+    let intr = intrinsics.unwrap();
     assert_eq!((intr.width, intr.height), (320, 240));
     assert!(map.block_count() > 0);
     // The floor: in front of the rover, the signed distance changes sign near z = 0.

@@ -152,6 +152,8 @@ fn canonical_uplinks() -> Vec<Uplink> {
                 map_version: 42,
                 integration_rate_hz: 14.5,
                 frames_dropped: 3,
+                camera_rate_hz: 15.25,
+                camera_reconnects: 2,
                 link: Some(LinkStats {
                     rtt_ns: 25_000_000,
                     uplink_bytes_per_s: 250_000,

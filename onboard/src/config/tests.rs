@@ -114,6 +114,40 @@ fn a_backend_not_compiled_in_is_an_error_naming_the_feature() {
 }
 
 #[test]
+fn realsense_stream_settings_are_checked_and_belong_to_its_backend() {
+    let mut c = minimal();
+    c.camera.realsense_resolution = Some([640, 480]);
+    c.camera.realsense_fps = Some(30);
+    let e = errors(&c);
+    assert!(e.names("camera.realsense_resolution"), "{e}");
+    assert!(e.names("camera.realsense_fps"), "{e}");
+    assert!(
+        e.to_string().contains("only used by the realsense backend"),
+        "{e}"
+    );
+
+    c.camera.backend = CameraBackend::Realsense;
+    c.camera.realsense_resolution = Some([0, 480]);
+    c.camera.realsense_fps = Some(0);
+    c.camera.realsense_serial = Some(String::new());
+    let e = errors(&c);
+    assert!(e.names("camera.realsense_resolution"), "{e}");
+    assert!(e.names("camera.realsense_fps"), "{e}");
+    assert!(e.names("camera.realsense_serial"), "{e}");
+
+    c.camera.realsense_resolution = Some([848, 480]);
+    c.camera.realsense_fps = Some(30);
+    c.camera.realsense_serial = Some("123622270811".into());
+    if cfg!(feature = "realsense") {
+        c.validate().unwrap();
+    } else {
+        let e = errors(&c);
+        assert!(!e.names("camera.realsense_fps"), "{e}");
+        assert!(e.names("camera.backend"), "only the missing feature: {e}");
+    }
+}
+
+#[test]
 fn validation_errors_name_the_field() {
     type Change = Box<dyn Fn(&mut Config)>;
     let cases: Vec<(&str, Change)> = vec![

@@ -1,5 +1,6 @@
-//! RealSense frame conversion, in plain Rust (no librealsense): what the native backend (cargo
-//! feature `realsense`, device code not written yet) turns a librealsense frameset into.
+//! The RealSense camera. The frame handling is plain Rust (no librealsense), unit-tested on
+//! framesets laid out as librealsense delivers them; the device code ([`device`], cargo feature
+//! `realsense`) is the thin part that talks to librealsense2 through `realsense-rust`.
 //!
 //! - [`convert`]: a depth frame in device units with the device's depth scale and the colour
 //!   stream's intrinsics (depth aligned to colour, as `rs2::align` gives it), plus the colour
@@ -9,14 +10,23 @@
 //!   over a window of recent frames (the one with the least transport delay), so a frame's stamp
 //!   is when it was exposed, not when USB delivered it; a hardware clock that jumps back (the
 //!   camera was reset or reconnected) starts the estimate over.
+//! - [`Intake`]: framesets into frames with the checks the ROS 2 camera makes (frames too old
+//!   on arrival, or not newer than the last, are dropped), every drop counted in
+//!   [`CaptureStats`].
+//! - [`Reconnect`]: when to open the camera again after it dropped off USB (an error from the
+//!   pipeline) or stalled (no frame for a while), and how often it was reopened.
 
 use std::collections::VecDeque;
+use std::time::Duration;
 
 use gta_proto::wire::Timestamp;
 use thiserror::Error;
 
 use crate::mapping::CameraIntrinsics;
-use crate::ros2::capture::{CapturedFrame, DepthData};
+use crate::ros2::capture::{CaptureStats, CapturedFrame, DepthData};
+
+#[cfg(feature = "realsense")]
+pub mod device;
 
 /// The optical frame the aligned images are in.
 pub const COLOR_OPTICAL_FRAME: &str = "camera_color_optical_frame";
@@ -245,6 +255,175 @@ impl ClockMapper {
     /// Times the hardware clock went back and the estimate started over.
     pub fn resets(&self) -> u64 {
         self.resets
+    }
+}
+
+/// Clock-mapping window of [`Intake`]: about 2 s at 15 Hz.
+const CLOCK_WINDOW: usize = 30;
+
+/// Framesets into frames for the capture queue (see the module docs).
+#[derive(Debug, Clone)]
+pub struct Intake {
+    clock: ClockMapper,
+    max_age: Duration,
+    last: Option<Timestamp>,
+    stats: CaptureStats,
+    last_drop: Option<String>,
+}
+
+impl Intake {
+    /// Frames older than `max_age` on arrival are dropped.
+    pub fn new(max_age: Duration) -> Self {
+        Self {
+            clock: ClockMapper::new(CLOCK_WINDOW),
+            max_age,
+            last: None,
+            stats: CaptureStats::default(),
+            last_drop: None,
+        }
+    }
+
+    fn drop_with(&mut self, why: String) -> Option<CapturedFrame> {
+        self.last_drop = Some(why);
+        None
+    }
+
+    /// The frame of `raw`, whose colour frame has hardware timestamp `hw_ms` and arrived at
+    /// `now`; `None` when it is dropped (counted, [`Self::last_drop`] says why).
+    pub fn take(
+        &mut self,
+        raw: &RawFrameset<'_>,
+        hw_ms: f64,
+        now: Timestamp,
+    ) -> Option<CapturedFrame> {
+        let Some(stamp) = self.clock.map(hw_ms, now) else {
+            self.stats.bad_image += 1;
+            return self.drop_with(format!("hardware timestamp {hw_ms} ms"));
+        };
+        let age_ns = now.ns.saturating_sub(stamp.ns);
+        let limit_ns = i64::try_from(self.max_age.as_nanos()).unwrap_or(i64::MAX);
+        if age_ns > limit_ns {
+            self.stats.too_old += 1;
+            return self.drop_with(format!(
+                "frame {} ms old (limit {} ms)",
+                age_ns / 1_000_000,
+                limit_ns / 1_000_000
+            ));
+        }
+        if let Some(last) = self.last
+            && stamp.ns <= last.ns
+        {
+            self.stats.out_of_order += 1;
+            return self.drop_with(format!(
+                "out of order: stamp {} ns not after {} ns",
+                stamp.ns, last.ns
+            ));
+        }
+        match convert(raw, stamp) {
+            Ok(frame) => {
+                self.last = Some(stamp);
+                self.stats.delivered += 1;
+                Some(frame)
+            }
+            Err(e) => {
+                self.stats.bad_image += 1;
+                self.drop_with(e.to_string())
+            }
+        }
+    }
+
+    /// A frameset that could not even be laid out (a stream missing, an unexpected format):
+    /// dropped as a bad image.
+    pub fn bad(&mut self, why: &str) {
+        self.stats.bad_image += 1;
+        self.last_drop = Some(why.to_owned());
+    }
+
+    /// The camera was opened again: its clock's offset is estimated afresh (counted in
+    /// [`CaptureStats::reconnects`]).
+    pub fn reopened(&mut self) {
+        self.clock = ClockMapper::new(CLOCK_WINDOW);
+        self.stats.reconnects += 1;
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> CaptureStats {
+        self.stats
+    }
+
+    /// Why the last frame was dropped.
+    pub fn last_drop(&self) -> Option<&str> {
+        self.last_drop.as_deref()
+    }
+}
+
+/// Whether the camera is open.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Link {
+    Closed { next_try: Timestamp },
+    Open { last_frame: Timestamp },
+}
+
+/// When to open the camera (again): at once at the start, then `retry` after every failure
+/// or loss; an open camera with no frame for `stall` counts as lost (a USB link that hangs
+/// without an error).
+#[derive(Debug, Clone)]
+pub struct Reconnect {
+    retry: Duration,
+    stall: Duration,
+    link: Link,
+    opened: u64,
+}
+
+fn later(t: Timestamp, d: Duration) -> Timestamp {
+    gta_proto::clock::add_duration(t, d)
+}
+
+impl Reconnect {
+    /// Closed, to be opened at `now`.
+    pub fn new(retry: Duration, stall: Duration, now: Timestamp) -> Self {
+        Self {
+            retry,
+            stall,
+            link: Link::Closed { next_try: now },
+            opened: 0,
+        }
+    }
+
+    /// Whether to try to open the camera now.
+    pub fn should_open(&self, now: Timestamp) -> bool {
+        matches!(self.link, Link::Closed { next_try } if now.ns >= next_try.ns)
+    }
+
+    /// The camera opened at `now`; returns whether it had been open before (a reconnect).
+    pub fn opened(&mut self, now: Timestamp) -> bool {
+        self.link = Link::Open { last_frame: now };
+        self.opened += 1;
+        self.opened > 1
+    }
+
+    /// Opening failed, or the open camera failed or stalled, at `now`: try again `retry` later.
+    pub fn closed(&mut self, now: Timestamp) {
+        self.link = Link::Closed {
+            next_try: later(now, self.retry),
+        };
+    }
+
+    /// A frame arrived at `now`.
+    pub fn frame(&mut self, now: Timestamp) {
+        if let Link::Open { last_frame } = &mut self.link {
+            *last_frame = now;
+        }
+    }
+
+    /// Whether the open camera has sent nothing for longer than `stall`.
+    pub fn stalled(&self, now: Timestamp) -> bool {
+        matches!(self.link, Link::Open { last_frame } if now.ns > later(last_frame, self.stall).ns)
+    }
+
+    /// Whether the camera is open.
+    pub fn is_open(&self) -> bool {
+        matches!(self.link, Link::Open { .. })
     }
 }
 

@@ -182,3 +182,105 @@ fn the_window_forgets_old_offsets() {
         }
     }
 }
+
+fn ms(v: i64) -> Timestamp {
+    Timestamp::from_ns(v * 1_000_000)
+}
+
+/// A 4×2 frameset in millimetre units, RGB.
+fn frameset<'a>(depth: &'a [u16], color: &'a [u8]) -> RawFrameset<'a> {
+    RawFrameset {
+        depth,
+        depth_stride_bytes: 8,
+        depth_scale: 0.001,
+        color,
+        color_stride_bytes: 12,
+        color_format: ColorFormat::Rgb8,
+        intrinsics: intr(4, 2),
+    }
+}
+
+#[test]
+fn the_intake_stamps_from_the_hardware_clock_and_drops_old_late_and_bad_frames() {
+    let (depth, color) = (vec![1000u16; 8], vec![7u8; 24]);
+    let raw = frameset(&depth, &color);
+    let mut intake = Intake::new(Duration::from_millis(200));
+    // Hardware clock 5000 ms behind ours, 10 ms of USB delay: stamped at exposure.
+    let f = intake.take(&raw, 100.0, ms(5110)).unwrap();
+    assert_eq!(
+        f.stamp,
+        ms(5110),
+        "the first frame has only itself for the offset"
+    );
+    let f = intake.take(&raw, 166.0, ms(5170)).unwrap();
+    assert_eq!(
+        f.stamp,
+        ms(5170),
+        "4 ms of delay: the new least, the offset follows it"
+    );
+    let f = intake.take(&raw, 200.0, ms(5230)).unwrap();
+    assert_eq!(
+        f.stamp,
+        ms(5204),
+        "26 ms of delay: stamped by the least-delay offset"
+    );
+    assert!(matches!(f.depth, DepthData::Millimetres(ref d) if d == &depth));
+    assert_eq!(intake.stats().delivered, 3);
+
+    // The same exposure again: not after the last delivered stamp.
+    assert!(intake.take(&raw, 200.0, ms(5240)).is_none());
+    assert_eq!(intake.stats().out_of_order, 1);
+    assert!(intake.last_drop().unwrap().contains("out of order"));
+    // Queued in the device for 300 ms: too old on arrival.
+    assert!(intake.take(&raw, 250.0, ms(5554)).is_none());
+    assert_eq!(intake.stats().too_old, 1);
+    assert!(
+        intake.last_drop().unwrap().contains("old"),
+        "{:?}",
+        intake.last_drop()
+    );
+    // A short buffer and a non-finite timestamp: bad images.
+    assert!(
+        intake
+            .take(&frameset(&depth[..6], &color), 300.0, ms(5310))
+            .is_none()
+    );
+    assert!(intake.last_drop().unwrap().contains("depth"));
+    assert!(intake.take(&raw, f64::NAN, ms(5320)).is_none());
+    assert_eq!(intake.stats().bad_image, 2);
+    assert_eq!(intake.stats().dropped(), 4);
+    assert_eq!(intake.stats().reconnects, 0);
+
+    // Reopened: the device clock started again from 0, the offset is estimated afresh.
+    intake.reopened();
+    let f = intake.take(&raw, 10.0, ms(9020)).unwrap();
+    assert_eq!(f.stamp, ms(9020));
+    assert_eq!(intake.stats().reconnects, 1);
+    assert_eq!(intake.stats().delivered, 4);
+    assert_eq!(intake.stats().dropped(), 4, "a reconnect is not a drop");
+}
+
+#[test]
+fn the_camera_is_reopened_after_a_loss_or_a_stall_and_reopens_are_counted() {
+    let (retry, stall) = (Duration::from_secs(1), Duration::from_secs(2));
+    let mut r = Reconnect::new(retry, stall, ms(0));
+    assert!(r.should_open(ms(0)) && !r.is_open());
+    // The first open fails: the next try a second later.
+    r.closed(ms(0));
+    assert!(!r.should_open(ms(999)));
+    assert!(r.should_open(ms(1000)));
+    assert!(!r.opened(ms(1000)), "the first open is not a reconnect");
+    assert!(r.is_open() && !r.should_open(ms(1000)));
+    r.frame(ms(1500));
+    assert!(!r.stalled(ms(3500)));
+    assert!(r.stalled(ms(3501)), "nothing for more than 2 s");
+    // Off USB at 4 s: closed, retried at 5 s, open again, counted.
+    r.closed(ms(4000));
+    assert!(!r.is_open() && !r.stalled(ms(9000)));
+    assert!(r.should_open(ms(5000)));
+    assert!(r.opened(ms(5000)), "a reconnect");
+    assert!(
+        !r.stalled(ms(7000)),
+        "the open counts as the last sign of life"
+    );
+}

@@ -6,8 +6,9 @@
 //! drops frames older than a limit when they arrive or older than the last one delivered, and
 //! queues the rest in a bounded queue that drops its oldest frame when full. Every drop is
 //! counted in [`CaptureStats`]; nothing panics on a bad message. [`Ros2Camera`] feeds it from
-//! the three subscriptions; [`spawn`] runs it on a thread that hands frames to a
-//! [`FrameReceiver`], a bounded channel that drops its oldest frame when full.
+//! the three subscriptions; [`spawn`] runs it (or any other [`FrameSource`], such as the
+//! native RealSense camera) on a thread that hands frames to a [`FrameReceiver`], a bounded
+//! channel that drops its oldest frame when full.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -115,6 +116,8 @@ pub struct CaptureStats {
     pub out_of_order: u64,
     /// Frames dropped from the full queue (oldest first).
     pub queue_overflow: u64,
+    /// Times the camera was opened again after it dropped off (a native camera; not a drop).
+    pub reconnects: u64,
 }
 
 impl CaptureStats {
@@ -609,6 +612,47 @@ impl Ros2Camera {
     }
 }
 
+/// A camera the capture thread polls: frames become ready in it, the thread takes them. It
+/// lives on that thread (librealsense's processing blocks may not move between threads), so it
+/// need not be `Send`.
+pub trait FrameSource {
+    /// Takes in what arrived (`now`: the arrival time, on the clock the stamps are on); returns
+    /// how many frames are ready. Must not block for long (the thread polls it in a loop).
+    fn poll(&mut self, now: Timestamp) -> usize;
+    /// The oldest ready frame.
+    fn next_frame(&mut self) -> Option<CapturedFrame>;
+    /// The counters.
+    fn stats(&self) -> CaptureStats;
+}
+
+impl FrameSource for Ros2Camera {
+    fn poll(&mut self, now: Timestamp) -> usize {
+        Ros2Camera::poll(self, now)
+    }
+
+    fn next_frame(&mut self) -> Option<CapturedFrame> {
+        Ros2Camera::next_frame(self)
+    }
+
+    fn stats(&self) -> CaptureStats {
+        Ros2Camera::stats(self)
+    }
+}
+
+impl<S: FrameSource + ?Sized> FrameSource for Box<S> {
+    fn poll(&mut self, now: Timestamp) -> usize {
+        (**self).poll(now)
+    }
+
+    fn next_frame(&mut self) -> Option<CapturedFrame> {
+        (**self).next_frame()
+    }
+
+    fn stats(&self) -> CaptureStats {
+        (**self).stats()
+    }
+}
+
 /// What the capture thread and the consumer share.
 #[derive(Debug, Default)]
 struct Shared {
@@ -673,14 +717,15 @@ impl FrameReceiver {
 #[derive(Debug)]
 pub struct CaptureThread {
     stop: Arc<AtomicBool>,
-    handle: Option<JoinHandle<Ros2Camera>>,
+    handle: Option<JoinHandle<()>>,
 }
 
 impl CaptureThread {
-    /// Stops the thread and gives the camera back.
-    pub fn stop(mut self) -> Option<Ros2Camera> {
+    /// Stops the thread (the camera is closed with it); returns whether it ended cleanly (did
+    /// not panic).
+    pub fn stop(mut self) -> bool {
         self.stop.store(true, Ordering::SeqCst);
-        self.handle.take().and_then(|h| h.join().ok())
+        self.handle.take().is_some_and(|h| h.join().is_ok())
     }
 }
 
@@ -693,15 +738,20 @@ impl std::ops::Drop for CaptureThread {
     }
 }
 
-/// Runs `camera` on its own thread, polling every `period` with arrival times from `clock`,
-/// and hands frames to the returned receiver through a queue of `capacity` frames (the oldest
-/// dropped when full). The node the camera was made on must outlive the thread.
-pub fn spawn(
-    mut camera: Ros2Camera,
+/// Runs the camera `make` makes on its own thread (made there), polling it every `period`
+/// with arrival times from `clock`, and hands frames to the returned receiver through a queue
+/// of `capacity` frames (the oldest dropped when full). The node a ROS 2 camera was made on
+/// must outlive the thread.
+pub fn spawn<S, F>(
+    make: F,
     clock: Arc<dyn Clock>,
     capacity: usize,
     period: Duration,
-) -> std::io::Result<(FrameReceiver, CaptureThread)> {
+) -> std::io::Result<(FrameReceiver, CaptureThread)>
+where
+    S: FrameSource,
+    F: FnOnce() -> S + Send + 'static,
+{
     let shared: SharedQueue = Arc::new((
         Mutex::new(Shared {
             capacity: capacity.max(1),
@@ -712,8 +762,9 @@ pub fn spawn(
     let stop = Arc::new(AtomicBool::new(false));
     let (q, flag) = (shared.clone(), stop.clone());
     let handle = std::thread::Builder::new()
-        .name("ros2-capture".into())
+        .name("capture".into())
         .spawn(move || {
+            let mut camera = make();
             while !flag.load(Ordering::SeqCst) {
                 camera.poll(clock.now());
                 let mut any = false;
@@ -737,7 +788,6 @@ pub fn spawn(
             }
             lock(&q).closed = true;
             q.1.notify_all();
-            camera
         })?;
     Ok((
         FrameReceiver { shared },

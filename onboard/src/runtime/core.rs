@@ -90,6 +90,10 @@ pub struct VehicleInputs {
     pub integration_rate_hz: f32,
     /// Frames not integrated, since start.
     pub frames_dropped: u64,
+    /// Frames the camera delivered per second, over the last second.
+    pub camera_rate_hz: f32,
+    /// Times the camera was reopened.
+    pub camera_reconnects: u64,
     /// The camera servo's measured angle now (rover with a servo), radians.
     pub servo_rad: Option<f64>,
 }
@@ -1271,6 +1275,8 @@ impl Runtime {
             integration_rate_hz: v.integration_rate_hz,
             frames_dropped: v.frames_dropped,
             link: None,
+            camera_rate_hz: v.camera_rate_hz,
+            camera_reconnects: u32::try_from(v.camera_reconnects).unwrap_or(u32::MAX),
         }
     }
 }

@@ -7,7 +7,7 @@
 //!   ([`crate::lockstep`]), one tick per loop while the robot has something to do, and the clock
 //!   is the time of the last tick; the flight controller's sender thread is replaced by a pump
 //!   each tick, and the uplink keeps the system clock (a real link);
-//! - **capture** ([`crate::ros2::capture::spawn`]): the ROS 2 camera into a bounded frame queue
+//! - **capture** ([`crate::ros2::capture::spawn`]): the camera into a bounded frame queue
 //!   (the oldest frame is dropped when the mapping is behind, and counted);
 //! - **mapping** ([`mapping`]): each frame's camera pose at its capture time (the pose buffer
 //!   of the MAVLink telemetry or of the rover's odometry, composed with the servo angle at that
@@ -35,7 +35,8 @@
 //! [`RunError::ClockStopped`]; a paused simulator keeps republishing its frozen clock, and the
 //! runtime waits with it (every timeout is on simulation time).
 //!
-//! Not built yet: a camera other than ROS 2 (RealSense) in `run`.
+//! The camera is the ROS 2 one (realsense-ros, or the simulator), or with the `realsense`
+//! feature the native RealSense camera ([`crate::realsense::device`], system time only).
 
 pub mod core;
 pub mod mapping;
@@ -381,6 +382,91 @@ fn hello(config: &Config, intrinsics: &crate::mapping::CameraIntrinsics) -> Hell
     }
 }
 
+/// A counter's rate per second, over windows of a second.
+#[derive(Debug, Clone, Copy)]
+struct RateMeter {
+    since: Timestamp,
+    count: Option<u64>,
+    rate: f32,
+}
+
+impl RateMeter {
+    fn new(now: Timestamp) -> Self {
+        Self {
+            since: now,
+            count: None,
+            rate: 0.0,
+        }
+    }
+
+    /// Takes the counter's value at `now`; returns the rate of the last full second.
+    fn update(&mut self, now: Timestamp, count: u64) -> f32 {
+        let Some(start) = self.count else {
+            self.count = Some(count);
+            self.since = now;
+            return self.rate;
+        };
+        let secs = gta_proto::clock::duration_between(self.since, now).as_secs_f64();
+        if secs >= 1.0 {
+            #[allow(clippy::cast_precision_loss, clippy::cast_possible_truncation)]
+            let rate = (count.saturating_sub(start) as f64 / secs) as f32;
+            self.rate = rate;
+            self.count = Some(count);
+            self.since = now;
+        }
+        self.rate
+    }
+}
+
+/// The native RealSense camera on the capture thread; what happens to it is logged.
+#[cfg(feature = "realsense")]
+fn realsense_capture(
+    config: &Config,
+    clock: &Arc<dyn Clock>,
+    rec: &Recorder,
+    period: Duration,
+) -> Result<(ros2::capture::FrameReceiver, ros2::capture::CaptureThread), RunError> {
+    use crate::realsense::device::{RealsenseCamera, RealsenseParams};
+    let params = RealsenseParams::from_config(&config.camera);
+    let (rec, now) = (rec.clone(), clock.now());
+    ros2::capture::spawn(
+        move || {
+            RealsenseCamera::new(
+                params,
+                now,
+                Box::new(move |t, trouble, text| {
+                    log(
+                        &rec,
+                        t,
+                        if trouble { Level::Warn } else { Level::Info },
+                        text,
+                    );
+                }),
+            )
+        },
+        clock.clone(),
+        2,
+        period,
+    )
+    .map_err(|e| start_err("the capture thread")(e.to_string()))
+}
+
+/// A build without the `realsense` feature has no RealSense camera (config validation says so
+/// first).
+#[cfg(not(feature = "realsense"))]
+fn realsense_capture(
+    _config: &Config,
+    _clock: &Arc<dyn Clock>,
+    _rec: &Recorder,
+    _period: Duration,
+) -> Result<(ros2::capture::FrameReceiver, ros2::capture::CaptureThread), RunError> {
+    Err(RunError::Config(
+        "camera.backend = \"realsense\" needs a gta-onboard built with the cargo feature \
+         `realsense`"
+            .into(),
+    ))
+}
+
 /// Runs the robot until `options.stop` is set (then a flying drone lands first, a rover
 /// cancels its goal) or the flight controller is lost (then the result is
 /// [`RunError::AutopilotLost`]).
@@ -400,11 +486,24 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
             "lockstep steps the simulator on simulation time: it needs --sim-time".into(),
         ));
     }
-    if config.camera.backend != CameraBackend::Ros2 {
-        return Err(RunError::Config(format!(
-            "`run` takes the camera from ROS 2 only so far (camera.backend = {:?})",
-            config.camera.backend
-        )));
+    match config.camera.backend {
+        CameraBackend::Ros2 => {}
+        CameraBackend::Realsense => {
+            if options.sim_time {
+                return Err(RunError::Config(
+                    "the RealSense camera stamps frames on system time: --sim-time needs the \
+                     simulator's camera (camera.backend = \"ros2\")"
+                        .into(),
+                ));
+            }
+        }
+        CameraBackend::Replay => {
+            return Err(RunError::Config(
+                "`run` needs a live camera (camera.backend = \"ros2\" or \"realsense\"); a \
+                 recording is re-run with `gta-onboard replay`"
+                    .into(),
+            ));
+        }
     }
     let rec = &options.recorder;
     let ctx = ros2::context_from_config(&config.ros2)
@@ -474,15 +573,15 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     // The camera.
     let mut node =
         ros2::node(&ctx, "gta_onboard").map_err(|e| start_err("the ROS 2 node")(e.to_string()))?;
-    let camera = ros2::Ros2Camera::from_config(&mut node, &config.camera)
-        .map_err(|e| start_err("the camera")(e.to_string()))?;
-    let (frames, capture) = ros2::capture::spawn(
-        camera,
-        clock.clone(),
-        2,
-        Duration::from_millis(if lockstep.is_some() { 1 } else { 5 }),
-    )
-    .map_err(|e| start_err("the capture thread")(e.to_string()))?;
+    let capture_period = Duration::from_millis(if lockstep.is_some() { 1 } else { 5 });
+    let (frames, capture) = if config.camera.backend == CameraBackend::Realsense {
+        realsense_capture(config, &clock, rec, capture_period)?
+    } else {
+        let camera = ros2::Ros2Camera::from_config(&mut node, &config.camera)
+            .map_err(|e| start_err("the camera")(e.to_string()))?;
+        ros2::capture::spawn(move || camera, clock.clone(), 2, capture_period)
+            .map_err(|e| start_err("the capture thread")(e.to_string()))?
+    };
     if lockstep.is_some() {
         // Frames the simulator renders before DDS has matched our camera subscription are lost,
         // and which those are depends on timing. A paused simulator republishes its /clock
@@ -582,8 +681,12 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         return Err(RunError::Start {
             what: "the camera",
             message: format!(
-                "no frame on {} within {} s",
-                config.camera.depth_topic,
+                "no frame {} within {} s",
+                if config.camera.backend == CameraBackend::Realsense {
+                    "from the RealSense camera".to_owned()
+                } else {
+                    format!("on {}", config.camera.depth_topic)
+                },
                 STARTUP_WAIT.as_secs()
             ),
         });
@@ -648,6 +751,7 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
     let mut rt = Runtime::new(config);
     let mut refusal_logged = false;
     let mut last_status = clock.now();
+    let mut camera_rate = RateMeter::new(clock.now());
     // systemd (Type=notify, WatchdogSec=): ready once the loop runs, alive once a second
     let notifier = crate::notify::Notifier::from_env();
     let _ = notifier.ready();
@@ -683,12 +787,15 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
             continue;
         }
         let stats = mapper.stats();
+        let camera = frames.stats();
         let vin = VehicleInputs {
             link_connected: up.stats().connected,
             last_frame: stats.last_frame,
             map_version: stats.map_version,
             integration_rate_hz: stats.rate_hz,
-            frames_dropped: stats.dropped + frames.stats().dropped(),
+            frames_dropped: stats.dropped + camera.dropped(),
+            camera_rate_hz: camera_rate.update(now, camera.delivered),
+            camera_reconnects: camera.reconnects,
             ..vehicle.inputs(now, &rt)
         };
         if let (Some(p), Some(received)) = (vin.pose.as_ref(), vin.safety.last_pose) {
@@ -715,8 +822,10 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
                 now,
                 Level::Info,
                 &format!(
-                    "status: {:?}, {} frames integrated ({:.0} Hz), {} dropped, map v{}, {} keyframes; uplink {} sessions, {} deltas, {} B, {} keyframes dropped",
+                    "status: {:?}, camera {:.0} Hz ({} reopened), {} frames integrated ({:.0} Hz), {} dropped, map v{}, {} keyframes; uplink {} sessions, {} deltas, {} B, {} keyframes dropped",
                     rt.phase(),
+                    vin.camera_rate_hz,
+                    vin.camera_reconnects,
                     stats.integrated,
                     stats.rate_hz,
                     vin.frames_dropped,

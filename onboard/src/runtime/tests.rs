@@ -723,3 +723,29 @@ fn a_rover_without_a_servo_scans_by_nav2_turns_in_place() {
         fx.alerts
     );
 }
+
+#[test]
+fn the_camera_rate_is_counted_over_a_second_and_the_state_carries_it_with_the_reconnects() {
+    let mut m = RateMeter::new(t(0.0));
+    assert_eq!(m.update(t(0.0), 100), 0.0, "nothing measured yet");
+    assert_eq!(m.update(t(0.5), 107), 0.0, "under a second");
+    assert!((m.update(t(1.0), 115) - 15.0).abs() < 1e-4);
+    assert!(
+        (m.update(t(1.9), 200) - 15.0).abs() < 1e-4,
+        "the last full second"
+    );
+    assert!((m.update(t(2.5), 200) - 56.666_668).abs() < 1e-3);
+    assert_eq!(m.update(t(4.0), 200), 0.0, "stopped: 0 Hz");
+
+    let map = open_map();
+    let mut rt = Runtime::new(&config());
+    let p = pose(0.0, 0.0, 0.0, 0.0);
+    let vin = VehicleInputs {
+        camera_rate_hz: 14.5,
+        camera_reconnects: 3,
+        ..inputs(t(0.0), p, false, true)
+    };
+    let st = rt.tick(t(0.0), &vin, &map).state.unwrap();
+    assert_eq!(st.camera_rate_hz, 14.5);
+    assert_eq!(st.camera_reconnects, 3);
+}
