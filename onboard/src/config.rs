@@ -318,8 +318,40 @@ pub struct Autopilot {
     pub action_name: String,
     /// Nav2: `enhanced` (Fast DDS) or `cyclone` (Cyclone DDS).
     pub service_mapping: ServiceMapping,
-    /// Nav2: the odometry topic poses come from.
+    /// Nav2: where the rover's pose comes from: `odometry` (the odometry topic, in its
+    /// `odom_frame`) or `tf` (`/tf`: `base_frame` in `map_frame`, through `odom_frame` when they
+    /// differ, as a localizer such as AMCL publishes `map → odom`).
+    pub pose_source: RoverPoseSource,
+    /// Nav2: the odometry topic poses come from (`pose_source = "odometry"`).
     pub odom_topic: String,
+    /// Nav2: the map frame (`pose_source = "tf"`: the world frame, and the frame goals are sent
+    /// in).
+    pub map_frame: String,
+    /// Nav2: the odometry frame (`pose_source = "odometry"`: the world frame, and the frame
+    /// goals are sent in).
+    pub odom_frame: String,
+    /// Nav2: the robot's base frame (`pose_source = "tf"`).
+    pub base_frame: String,
+}
+
+/// Where a rover's pose comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RoverPoseSource {
+    /// `nav_msgs/Odometry` on `odom_topic`.
+    Odometry,
+    /// `/tf`: `map_frame → [odom_frame →] base_frame`.
+    Tf,
+}
+
+impl Autopilot {
+    /// The frame a rover's poses are in and its Nav2 goals are sent in.
+    pub fn world_frame(&self) -> &str {
+        match self.pose_source {
+            RoverPoseSource::Odometry => &self.odom_frame,
+            RoverPoseSource::Tf => &self.map_frame,
+        }
+    }
 }
 
 impl Default for Autopilot {
@@ -333,7 +365,11 @@ impl Default for Autopilot {
             distro: Nav2Distro::Jazzy,
             action_name: "/navigate_to_pose".to_owned(),
             service_mapping: ServiceMapping::Enhanced,
+            pose_source: RoverPoseSource::Odometry,
             odom_topic: "/odom".to_owned(),
+            map_frame: "map".to_owned(),
+            odom_frame: "odom".to_owned(),
+            base_frame: "base_link".to_owned(),
         }
     }
 }
@@ -1036,6 +1072,24 @@ impl Config {
             (AutopilotBackend::Nav2, VehicleKind::Rover) => {
                 c.topic("autopilot.action_name", &ap.action_name);
                 c.topic("autopilot.odom_topic", &ap.odom_topic);
+                for (field, name) in [
+                    ("autopilot.map_frame", &ap.map_frame),
+                    ("autopilot.odom_frame", &ap.odom_frame),
+                    ("autopilot.base_frame", &ap.base_frame),
+                ] {
+                    let bare = name.trim_start_matches('/');
+                    if bare.is_empty() || bare.contains(char::is_whitespace) {
+                        c.0.push(field, format!("{name:?} is not a frame name"));
+                    }
+                }
+                if ap.pose_source == RoverPoseSource::Tf
+                    && ap.base_frame.trim_start_matches('/') == ap.map_frame.trim_start_matches('/')
+                {
+                    c.0.push(
+                        "autopilot.base_frame",
+                        "the base frame cannot be the map frame",
+                    );
+                }
             }
             (AutopilotBackend::Nav2, VehicleKind::Drone) => {
                 c.0.push(

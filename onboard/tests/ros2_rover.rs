@@ -271,6 +271,7 @@ fn ros2_camera_frames_integrate_into_a_tsdf_map_with_the_floor_at_z0_and_odometr
         &mut n,
         &PoseSource::Tf {
             parent: "odom".into(),
+            via: None,
             child: "base_link".into(),
         },
         None,

@@ -10,10 +10,11 @@
 //! with its recording closed; the simulator saw no collision. The same scenario with a `GoTo`
 //! to a point of floor the robot's own validation accepts on the mirror, reached through Nav2
 //! per the simulator's truth within 0.3 m, is `rover_goes_to_an_observed_point_through_nav2`.
-//! With the servo on sysfs PWM (`[servo.pwm]`, the simulator playing the PWM channel in a
-//! temporary folder and turning its servo to the duty cycle the robot writes) the scan also
-//! turns the simulator's servo through the 4 angles, and the robot leaves it at 0 on exit:
-//! `rover_scans_with_its_servo_on_sysfs_pwm`.
+//! The TurtleBot 4's setup (`hardware/turtlebot4`): the servo on sysfs PWM (`[servo.pwm]`, the
+//! simulator playing the PWM channel in a temporary folder and turning its servo to the duty
+//! cycle the robot writes) and the pose from `/tf` through the localizer's `map → odom`; the
+//! scan also turns the simulator's servo through the 4 angles, and the robot leaves it at 0 on
+//! exit: `rover_scans_with_its_servo_on_sysfs_pwm_and_its_pose_from_tf`.
 //!
 //! DDS domain 228: inside the range gta-sim's own unit tests pick from (220..=231), which run
 //! in another test binary (cargo runs test binaries one after another).
@@ -159,6 +160,10 @@ fn robot_config(
         sysfs_root: root.to_owned(),
         ..gta_onboard::servo::PwmConfig::default()
     });
+    if pwm.is_some() {
+        // as on the TurtleBot 4 with a map: map -> odom -> base_link from /tf
+        c.autopilot.pose_source = gta_onboard::config::RoverPoseSource::Tf;
+    }
     c.server.address = server.to_string();
     c.server.fingerprint = Some(fingerprint.to_owned());
     c.ros2.domain_id = Some(DOMAIN);
@@ -220,10 +225,10 @@ fn rover_maps_scans_with_its_servo_refuses_a_wall_and_stops_on_ctrl_c() {
     scenario(false, false);
 }
 
-/// The same with the servo on sysfs PWM: the simulator's servo follows the duty cycle the
-/// robot's driver writes.
+/// The same with the TurtleBot 4's setup: the servo on sysfs PWM (the simulator's servo follows
+/// the duty cycle the robot's driver writes), the pose from `/tf` through `map → odom`.
 #[test]
-fn rover_scans_with_its_servo_on_sysfs_pwm() {
+fn rover_scans_with_its_servo_on_sysfs_pwm_and_its_pose_from_tf() {
     scenario(false, true);
 }
 
@@ -527,6 +532,10 @@ fn scenario(go_to: bool, pwm: bool) {
     assert!(log.contains("recording finished"), "{log}");
     rt.block_on(server.shutdown()).unwrap();
     if let Some(root) = &pwm_root {
+        assert!(
+            log.contains("rover pose arriving from /tf (map → odom → base_link)"),
+            "{log}"
+        );
         // Left looking ahead: the pulse for 0 rad, 1.5 ms.
         let duty = std::fs::read_to_string(root.join("pwmchip0/pwm0/duty_cycle")).unwrap();
         assert_eq!(duty.trim(), "1500000");

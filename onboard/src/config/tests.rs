@@ -114,6 +114,34 @@ fn a_backend_not_compiled_in_is_an_error_naming_the_feature() {
 }
 
 #[test]
+fn a_rover_pose_from_tf_needs_distinct_named_frames_and_sets_the_goal_frame() {
+    let mut c = minimal();
+    c.autopilot.backend = AutopilotBackend::Nav2;
+    c.validate().unwrap();
+    assert_eq!(
+        c.autopilot.world_frame(),
+        "odom",
+        "odometry: goals in its frame"
+    );
+    c.autopilot.pose_source = RoverPoseSource::Tf;
+    c.validate().unwrap();
+    assert_eq!(c.autopilot.world_frame(), "map");
+    c.autopilot.base_frame = "/map".into();
+    assert!(errors(&c).names("autopilot.base_frame"));
+    c.autopilot.base_frame = "base_link".into();
+    c.autopilot.odom_frame = "  ".into();
+    assert!(errors(&c).names("autopilot.odom_frame"));
+    let parsed = Config::from_toml_str(&format!(
+        "{MINIMAL}[autopilot]\nbackend = \"nav2\"\npose_source = \"tf\"\nmap_frame = \"world\"\n"
+    ))
+    .unwrap();
+    assert_eq!(parsed.autopilot.world_frame(), "world");
+    assert!(
+        Config::from_toml_str(&format!("{MINIMAL}[autopilot]\npose_source = \"gps\"\n")).is_err()
+    );
+}
+
+#[test]
 fn realsense_stream_settings_are_checked_and_belong_to_its_backend() {
     let mut c = minimal();
     c.camera.realsense_resolution = Some([640, 480]);

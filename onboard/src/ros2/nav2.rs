@@ -119,7 +119,7 @@ pub enum Nav2Event {
 }
 
 /// Timings of the client.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Nav2Params {
     /// How long to wait for the goal's answer before resending.
     pub answer_timeout: Duration,
@@ -127,7 +127,7 @@ pub struct Nav2Params {
     /// endpoints are still matching).
     pub tries: u32,
     /// The frame goals are in.
-    pub frame_id: &'static str,
+    pub frame_id: String,
 }
 
 impl Default for Nav2Params {
@@ -135,7 +135,7 @@ impl Default for Nav2Params {
         Self {
             answer_timeout: Duration::from_secs(3),
             tries: 3,
-            frame_id: "map",
+            frame_id: "map".to_owned(),
         }
     }
 }
@@ -326,7 +326,7 @@ impl Nav2Client {
         }
         let goal = NavigateToPoseGoal {
             pose: PoseStamped {
-                header: Header::new(now.ns, self.params.frame_id),
+                header: Header::new(now.ns, &self.params.frame_id),
                 pose: Pose {
                     position: Point { x, y, z: 0.0 },
                     orientation: Quaternion::from_yaw(yaw),

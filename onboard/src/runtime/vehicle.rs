@@ -28,7 +28,7 @@ use super::{
     AUTOPILOT_DEAD_AFTER, Effects, Level, Phase, Recorder, RunError, Runtime, STARTUP_WAIT,
     VehicleInputs, log, start_err,
 };
-use crate::config::Config;
+use crate::config::{Config, RoverPoseSource};
 use crate::control;
 use crate::hal::Clock;
 use crate::mavlink::{LinkParams, MavlinkAutopilot, age_s};
@@ -335,16 +335,39 @@ impl Rover {
     ) -> Result<Self, RunError> {
         let rover = Self::connect(config, node, clock)?;
         if !super::wait_until(STARTUP_WAIT, Duration::from_millis(10), || rover.has_pose()) {
+            let ap = &config.autopilot;
             return Err(RunError::Start {
-                what: "the odometry",
-                message: format!(
-                    "no message on {} within {} s",
-                    config.autopilot.odom_topic,
-                    STARTUP_WAIT.as_secs()
-                ),
+                what: "the rover's pose",
+                message: match ap.pose_source {
+                    RoverPoseSource::Odometry => format!(
+                        "no message on {} within {} s",
+                        ap.odom_topic,
+                        STARTUP_WAIT.as_secs()
+                    ),
+                    RoverPoseSource::Tf => format!(
+                        "no {} → {} → {} pose on /tf within {} s (is the localizer, e.g. \
+                         AMCL, running and localized?)",
+                        ap.map_frame,
+                        ap.odom_frame,
+                        ap.base_frame,
+                        STARTUP_WAIT.as_secs()
+                    ),
+                },
             });
         }
-        log(rec, clock.now(), Level::Info, "odometry arriving");
+        let ap = &config.autopilot;
+        log(
+            rec,
+            clock.now(),
+            Level::Info,
+            &match ap.pose_source {
+                RoverPoseSource::Odometry => format!("rover pose arriving from {}", ap.odom_topic),
+                RoverPoseSource::Tf => format!(
+                    "rover pose arriving from /tf ({} → {} → {})",
+                    ap.map_frame, ap.odom_frame, ap.base_frame
+                ),
+            },
+        );
         Ok(rover)
     }
 
@@ -370,14 +393,26 @@ impl Rover {
         clock: &Arc<dyn Clock>,
     ) -> Result<Self, RunError> {
         let servo_enabled = config.servo.enabled && config.servo.pwm.is_none();
-        let mut source = Ros2Pose::new(
+        let ap = &config.autopilot;
+        let pose_source = match ap.pose_source {
+            RoverPoseSource::Odometry => PoseSource::Odometry(ap.odom_topic.clone()),
+            RoverPoseSource::Tf => PoseSource::Tf {
+                parent: ap.map_frame.clone(),
+                via: Some(ap.odom_frame.clone()),
+                child: ap.base_frame.clone(),
+            },
+        };
+        let mut source = Ros2Pose::new(node, &pose_source, servo_enabled.then_some(""))
+            .map_err(|e| start_err("the pose subscription")(e.to_string()))?;
+        let nav = Nav2Client::from_config(
             node,
-            &PoseSource::Odometry(config.autopilot.odom_topic.clone()),
-            servo_enabled.then_some(""),
+            ap,
+            Nav2Params {
+                frame_id: ap.world_frame().trim_start_matches('/').to_owned(),
+                ..Nav2Params::default()
+            },
         )
-        .map_err(|e| start_err("the odometry subscription")(e.to_string()))?;
-        let nav = Nav2Client::from_config(node, &config.autopilot, Nav2Params::default())
-            .map_err(|e| start_err("the Nav2 client")(e.to_string()))?;
+        .map_err(|e| start_err("the Nav2 client")(e.to_string()))?;
         let servo = if servo_enabled {
             Some(
                 publisher(

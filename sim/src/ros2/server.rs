@@ -389,6 +389,18 @@ impl RoverServer {
                 },
             });
         }
+        if now_ns % (100 * MS) < 20 * MS {
+            // The emulated localization at 10 Hz (as AMCL with a 10 Hz scan): Nav2's map frame
+            // is the odometry frame here.
+            transforms.push(TransformStamped {
+                header: Header::new(now_ns, "map"),
+                child_frame_id: "odom".into(),
+                transform: Transform {
+                    translation: msgs::Point::default(),
+                    rotation: msgs::Quaternion::from_unit(&UnitQuaternion::identity()),
+                },
+            });
+        }
         self.node.publish_tf(TfMessage { transforms });
     }
 
