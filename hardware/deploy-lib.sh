@@ -111,7 +111,7 @@ sudo install -D -m 0644 $stage/$(basename "$src") $dest"
 sudo udevadm control --reload-rules && sudo udevadm trigger
 sudo sysctl --system >/dev/null
 sudo systemctl daemon-reload
-sudo -u gta /usr/local/bin/gta-onboard check --config /etc/gta/gta-onboard.toml
+sudo -u gta /usr/local/bin/gta-onboard check --offline --config /etc/gta/gta-onboard.toml
 sudo systemctl enable $UNITS
 rm -rf $stage"
   run ssh "$HOST" "$script"

@@ -1,7 +1,7 @@
 //! `gta-onboard`: the companion-computer runtime of gta.
 //!
 //! ```text
-//! gta-onboard check --config onboard/config/sim-drone.toml
+//! gta-onboard check --config onboard/config/sim-drone.toml [--offline] [--sim-time] [--wait-s 5]
 //! gta-onboard replay recordings/gta-sim-drone-20260101T120000.000Z.mcap [--rate 1]
 //! gta-onboard run --config onboard/config/sim-drone.toml [--sim-time]
 //! ```
@@ -10,9 +10,13 @@
 //! drone lands first. It exits with status 1 and a message when a part cannot start or the
 //! flight controller is lost.
 //!
-//! `check` runs the preflight checks that need no hardware (config valid, recording directory
-//! writable with enough free space, system clock set) and prints one line per check; it exits
-//! with status 1 if any fails.
+//! `check` runs the preflight checks and prints one line per check; it exits with status 1 if
+//! any fails. First the ones that need no hardware (config valid, recording directory writable
+//! with enough free space, system clock set), then, unless `--offline`, the device checks:
+//! camera frames arriving, pose valid and fresh, the flight controller or Nav2 reachable (and
+//! the flight controller's mode), the servo's PWM channel writable, a session with the server
+//! accepted. Nothing moves. The systemd units run `check --offline` before `run` (the camera
+//! and the server need not be up yet for the robot to start).
 //!
 //! `replay` re-runs mapping from a recording's frames and camera poses, with the config stored
 //! in it, prints the map's content hash and whether it equals the one recorded at the end (and
@@ -47,6 +51,15 @@ enum Command {
         /// The robot's TOML config.
         #[arg(long)]
         config: PathBuf,
+        /// Only the checks that need no hardware (config, recording directory, clock).
+        #[arg(long)]
+        offline: bool,
+        /// The camera's and the pose's stamps are the simulator's `/clock` (as `run --sim-time`).
+        #[arg(long, conflicts_with = "offline")]
+        sim_time: bool,
+        /// The longest each device check waits, seconds.
+        #[arg(long, default_value_t = 5.0, conflicts_with = "offline")]
+        wait_s: f64,
     },
     /// Re-run mapping from a recording; exit status 1 if the map hash differs from the
     /// recorded one.
@@ -89,8 +102,19 @@ fn main() -> ExitCode {
             sim_time,
             lockstep,
         } => run(&config, sim_time, lockstep),
-        Command::Check { config } => {
-            let checks = preflight::run(&config, &SystemClock::new());
+        Command::Check {
+            config,
+            offline,
+            sim_time,
+            wait_s,
+        } => {
+            let Ok(wait) = std::time::Duration::try_from_secs_f64(wait_s) else {
+                eprintln!("--wait-s must be a non-negative number of seconds, not {wait_s}");
+                return ExitCode::FAILURE;
+            };
+            let devices = gta_onboard::runtime::check::CheckOptions { sim_time, wait };
+            let checks =
+                preflight::run(&config, &SystemClock::new(), (!offline).then_some(&devices));
             for c in &checks {
                 println!("{c}");
             }

@@ -1,6 +1,7 @@
-//! Preflight checks for `gta-onboard check`: the ones that need no hardware. Each gives one
-//! line; any failure makes the command exit non-zero. Checks that need a device (camera frames,
-//! the autopilot, the server) join this list when their backends exist.
+//! Preflight checks for `gta-onboard check`. Each gives one line; any failure makes the command
+//! exit non-zero. The ones here need no hardware (config, recording directory, clock); the
+//! device checks (camera frames, pose, autopilot, servo, server) are
+//! [`crate::runtime::check`], run after these unless `--offline`.
 
 use std::fmt;
 use std::fs;
@@ -36,7 +37,8 @@ impl fmt::Display for Check {
     }
 }
 
-fn check(name: &'static str, result: Result<String, String>) -> Check {
+/// A check line from a result.
+pub(crate) fn check(name: &'static str, result: Result<String, String>) -> Check {
     match result {
         Ok(detail) => Check {
             name,
@@ -51,9 +53,24 @@ fn check(name: &'static str, result: Result<String, String>) -> Check {
     }
 }
 
-/// Runs every check for the config at `path`. If the config does not load, that is the only
-/// check (the others need it).
-pub fn run(path: &Path, clock: &dyn Clock) -> Vec<Check> {
+/// Runs the checks that need no hardware for the config at `path`, then (with `devices`) the
+/// device checks. If the config does not load, that is the only check (the others need it).
+pub fn run(
+    path: &Path,
+    clock: &dyn Clock,
+    devices: Option<&crate::runtime::check::CheckOptions>,
+) -> Vec<Check> {
+    let mut checks = offline(path, clock);
+    if let (Some(options), Ok(config)) = (devices, Config::load(path))
+        && checks.iter().all(|c| c.name != "config" || c.ok)
+    {
+        checks.extend(crate::runtime::check::device_checks(&config, options));
+    }
+    checks
+}
+
+/// The checks that need no hardware.
+fn offline(path: &Path, clock: &dyn Clock) -> Vec<Check> {
     let config = match Config::load(path) {
         Ok(c) => c,
         Err(e) => return vec![check("config", Err(e.to_string()))],
@@ -170,7 +187,7 @@ mod tests {
     fn a_good_config_passes_every_check_and_leaves_no_probe_file() {
         let dir = scratch("good");
         let rec = dir.join("rec");
-        let checks = run(&write_config(&dir, &rec, ""), &sane());
+        let checks = run(&write_config(&dir, &rec, ""), &sane(), None);
         assert_eq!(checks.len(), 3, "{checks:?}");
         assert!(checks.iter().all(|c| c.ok), "{checks:?}");
         assert!(rec.is_dir(), "recording dir created");
@@ -188,7 +205,7 @@ mod tests {
     fn an_invalid_config_is_the_only_failing_line_and_names_the_field() {
         let dir = scratch("invalid");
         let path = write_config(&dir, &dir, "[mapping]\nvoxel_size_m = -1.0\n");
-        let checks = run(&path, &sane());
+        let checks = run(&path, &sane(), None);
         assert_eq!(checks.len(), 1);
         assert!(!checks[0].ok);
         assert!(
@@ -196,7 +213,7 @@ mod tests {
             "{}",
             checks[0]
         );
-        let checks = run(&dir.join("missing.toml"), &sane());
+        let checks = run(&dir.join("missing.toml"), &sane(), None);
         assert!(
             !checks[0].ok && checks[0].detail.contains("cannot read"),
             "{}",
@@ -211,7 +228,7 @@ mod tests {
         // A directory cannot be made below a plain file.
         let file = dir.join("plain-file");
         fs::write(&file, b"x").unwrap();
-        let checks = run(&write_config(&dir, &file.join("rec"), ""), &sane());
+        let checks = run(&write_config(&dir, &file.join("rec"), ""), &sane(), None);
         let rec = checks.iter().find(|c| c.name == "recording dir").unwrap();
         assert!(!rec.ok && rec.detail.contains("cannot create"), "{rec}");
         // More free space asked for than any disk has.
@@ -227,7 +244,7 @@ mod tests {
             ),
         )
         .unwrap();
-        let checks = run(&path, &sane());
+        let checks = run(&path, &sane(), None);
         let rec = checks.iter().find(|c| c.name == "recording dir").unwrap();
         assert!(
             !rec.ok && rec.detail.contains("below recording.min_free_mib"),

@@ -23,7 +23,7 @@ fn check_passes_on_both_example_configs() {
         // The example's recording dir is relative: run in a scratch directory.
         let cwd = scratch(name);
         let out = Command::new(env!("CARGO_BIN_EXE_gta-onboard"))
-            .args(["check", "--config"])
+            .args(["check", "--offline", "--config"])
             .arg(example(name))
             .current_dir(&cwd)
             .output()
@@ -54,7 +54,7 @@ fn check_fails_with_status_1_and_names_the_bad_field() {
     )
     .unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_gta-onboard"))
-        .args(["check", "--config"])
+        .args(["check", "--offline", "--config"])
         .arg(&path)
         .current_dir(&dir)
         .output()

@@ -143,7 +143,8 @@ fn deploy_dry_run_prints_build_copy_install_and_enable_and_does_nothing() {
         let copy_bin = pos("scp ");
         let copy_cfg = pos("gta-onboard.toml robot@example.invalid:");
         let copy_unit = pos("gta-onboard.service robot@example.invalid:");
-        let install = pos("/usr/local/bin/gta-onboard check --config /etc/gta/gta-onboard.toml");
+        let install =
+            pos("/usr/local/bin/gta-onboard check --offline --config /etc/gta/gta-onboard.toml");
         let enable = pos("sudo systemctl enable gta-onboard.service");
         assert!(build < copy_bin && copy_bin < copy_cfg && copy_cfg < copy_unit);
         assert!(copy_unit < install && install < enable);

@@ -38,6 +38,7 @@
 //! The camera is the ROS 2 one (realsense-ros, or the simulator), or with the `realsense`
 //! feature the native RealSense camera ([`crate::realsense::device`], system time only).
 
+pub mod check;
 pub mod core;
 pub mod mapping;
 pub mod mcap_sink;

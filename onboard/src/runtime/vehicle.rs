@@ -219,6 +219,18 @@ const POSE_POLL: Duration = Duration::from_millis(2);
 /// The servo command is sent again this often even when it did not change (nanoseconds).
 const SERVO_REPEAT_NS: i64 = 1_000_000_000;
 
+/// Where a rover's pose comes from, by its `[autopilot]` section.
+pub fn rover_pose_source(ap: &crate::config::Autopilot) -> PoseSource {
+    match ap.pose_source {
+        RoverPoseSource::Odometry => PoseSource::Odometry(ap.odom_topic.clone()),
+        RoverPoseSource::Tf => PoseSource::Tf {
+            parent: ap.map_frame.clone(),
+            via: Some(ap.odom_frame.clone()),
+            child: ap.base_frame.clone(),
+        },
+    }
+}
+
 /// The camera servo on sysfs PWM, shared with the mapping thread's angle lookup.
 #[derive(Debug)]
 struct Pwm {
@@ -394,15 +406,7 @@ impl Rover {
     ) -> Result<Self, RunError> {
         let servo_enabled = config.servo.enabled && config.servo.pwm.is_none();
         let ap = &config.autopilot;
-        let pose_source = match ap.pose_source {
-            RoverPoseSource::Odometry => PoseSource::Odometry(ap.odom_topic.clone()),
-            RoverPoseSource::Tf => PoseSource::Tf {
-                parent: ap.map_frame.clone(),
-                via: Some(ap.odom_frame.clone()),
-                child: ap.base_frame.clone(),
-            },
-        };
-        let mut source = Ros2Pose::new(node, &pose_source, servo_enabled.then_some(""))
+        let mut source = Ros2Pose::new(node, &rover_pose_source(ap), servo_enabled.then_some(""))
             .map_err(|e| start_err("the pose subscription")(e.to_string()))?;
         let nav = Nav2Client::from_config(
             node,
