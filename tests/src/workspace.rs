@@ -33,6 +33,21 @@ pub fn build(packages: &[&str]) {
     cargo_once(&args);
 }
 
+/// Where the release build of binary `bin` is (built or not).
+pub fn release_path(bin: &str) -> PathBuf {
+    target_dir().join("release").join(bin)
+}
+
+/// Builds the packages' binaries in release (for the bench binaries that run them) unless this
+/// process already did; panics naming the cargo command when the build fails.
+pub fn build_release(packages: &[&str]) {
+    let mut args = vec!["build", "--release"];
+    for p in packages {
+        args.extend(["-p", p]);
+    }
+    cargo_once(&args);
+}
+
 /// The debug binary `bin` of `package`, built first (once per process).
 pub fn binary(package: &str, bin: &str) -> PathBuf {
     cargo_once(&["build", "-p", package, "--bin", bin]);
