@@ -1533,6 +1533,7 @@ impl Runner {
         let text = prompt::checklist_prompt(&self.instruction)
             .map_err(|e| (EpisodeStatus::Failed, format!("checklist prompt: {e}")))?;
         let mut request = ChatRequest {
+            robot_id: self.robot_id.clone(),
             purpose: Purpose::Checklist,
             messages: vec![Message::text(Role::User, text)],
             schema: Some(ResponseSchema {
@@ -1883,6 +1884,7 @@ impl Runner {
         let mut parts = vec![Part::Text(text)];
         parts.extend(Self::image_parts(prepared, bev_png));
         let mut request = ChatRequest {
+            robot_id: self.robot_id.clone(),
             purpose: Purpose::Step,
             messages: vec![Message {
                 role: Role::User,

@@ -633,6 +633,160 @@ async fn two_robots_run_their_own_episodes_at_once() {
     let _ = tokio::time::timeout(Duration::from_secs(5), r2).await;
 }
 
+/// One oracle per robot behind one brain (what a shared model is to several robots).
+#[derive(Debug)]
+struct PerRobotOracle(std::collections::HashMap<String, gta_offboard::brain::oracle::OracleBrain>);
+
+impl Brain for PerRobotOracle {
+    fn name(&self) -> String {
+        "per-robot oracle".into()
+    }
+
+    fn complete<'a>(&'a self, request: &'a ChatRequest) -> BrainFuture<'a> {
+        match self.0.get(&request.robot_id) {
+            Some(b) => b.complete(request),
+            None => Box::pin(async move {
+                Err(gta_offboard::brain::BrainError::Unavailable(format!(
+                    "no oracle for {:?}",
+                    request.robot_id
+                )))
+            }),
+        }
+    }
+}
+
+/// Two robots at once on `brain`; robot `first` starts first, and with `one_after_the_other`
+/// the second starts only once the first has finished. Every `GoTo` target each robot got.
+async fn two_robot_run(
+    brain: Arc<dyn Brain>,
+    first: usize,
+    one_after_the_other: bool,
+) -> [Vec<[f64; 2]>; 2] {
+    let (s, tokens) = common::server_with(&["r2"]).await;
+    let map = Room::with_table().build(default_params()).expect("room");
+    let logs = [
+        Arc::new(Mutex::new(Log::default())),
+        Arc::new(Mutex::new(Log::default())),
+    ];
+    let starts = [[1.0, 1.0, 0.0], [1.0, 3.2, 0.0]];
+    let goals = [[4.8, 1.0, 0.0], [4.8, 3.2, 0.0]];
+    let robots = ["r1", "r2"];
+    let mut stand_ins = Vec::new();
+    for (i, token) in [s.token.clone(), tokens[0].clone()].iter().enumerate() {
+        stand_ins.push(tokio::spawn(robot_stand_in(
+            s.link.addr,
+            s.creds.cert_pem.clone(),
+            hello(robots[i], token),
+            map.clone(),
+            starts[i],
+            logs[i].clone(),
+        )));
+    }
+    let hub = s.link.hub.clone();
+    tokio::time::timeout(Duration::from_secs(10), async {
+        while hub.robots().iter().filter(|r| r.connected).count() < 2 {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await
+    .expect("both connected");
+    let manager = EpisodeManager::new(
+        hub.clone(),
+        Arc::new(SystemClock::new()),
+        settings(2),
+        BrainSource::Shared(brain),
+    );
+    let spec = EpisodeSpec {
+        instruction: "Go to the far end of the room.".into(),
+        oracle: None,
+        sim_control: None,
+    };
+    let order = [first, 1 - first];
+    for (n, &i) in order.iter().enumerate() {
+        if n == 1 && one_after_the_other {
+            manager
+                .wait_finished(robots[order[0]], Duration::from_mins(1))
+                .await
+                .expect("the first episode ends");
+        }
+        manager.start(robots[i], &spec).expect("started");
+    }
+    for (i, robot) in robots.iter().enumerate() {
+        let report = manager
+            .wait_finished(robot, Duration::from_mins(1))
+            .await
+            .expect("the episode ends");
+        assert_eq!(
+            report.status,
+            EpisodeStatus::Stopped,
+            "{robot}: {:?}",
+            report.reason
+        );
+        let end = report.trajectory_m.last().expect("trajectory");
+        assert!(
+            (end[0] - goals[i][0]).hypot(end[1] - goals[i][1]) <= 1.0,
+            "{robot}: {end:?}"
+        );
+    }
+    s.link.shutdown().await.expect("shutdown");
+    for t in stand_ins {
+        let _ = tokio::time::timeout(Duration::from_secs(5), t).await;
+    }
+    logs.map(|l| {
+        l.lock()
+            .expect("log")
+            .commands
+            .iter()
+            .filter_map(|c| match c {
+                downlink::Body::GoTo(g) => g.target_m.map(|t| [t.x, t.y]),
+                _ => None,
+            })
+            .collect()
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_robots_recorded_together_replay_the_same_moves_in_another_order() {
+    use gta_offboard::brain::oracle::OracleBrain;
+    use gta_offboard::brain::record::RecordingBrain;
+    use gta_offboard::brain::replay::ReplayBrain;
+
+    let dir = std::env::temp_dir().join(format!("gta-two-robot-replay-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("model.mcap");
+    let oracles = [
+        ("r1", [[1.0, 1.0, 0.0], [4.8, 1.0, 0.0]]),
+        ("r2", [[1.0, 3.2, 0.0], [4.8, 3.2, 0.0]]),
+    ]
+    .into_iter()
+    .map(|(r, path)| (r.to_owned(), OracleBrain::new(&path, path[1], 2.4, 0.5)))
+    .collect();
+    let recording = Arc::new(
+        RecordingBrain::create(PerRobotOracle(oracles), &path, Arc::new(SystemClock::new()))
+            .expect("recording"),
+    );
+    // Recorded with both robots at once, r1 started first.
+    let live = two_robot_run(recording.clone(), 0, false).await;
+    recording.finish().expect("finish");
+    assert!(live.iter().all(|m| !m.is_empty()), "{live:?}");
+
+    // Replayed with r2 first and r1 only after it: each robot gets its own answers.
+    let replay = Arc::new(ReplayBrain::open(&path).expect("replay"));
+    let recorded = replay.exchanges().len();
+    let replayed = two_robot_run(replay.clone(), 1, true).await;
+    assert_eq!(replay.remaining(), 0, "all {recorded} exchanges used");
+    for (i, (a, b)) in live.iter().zip(&replayed).enumerate() {
+        assert_eq!(a.len(), b.len(), "robot {i}: {a:?} vs {b:?}");
+        for (p, q) in a.iter().zip(b) {
+            assert!(
+                (p[0] - q[0]).abs() < 1e-9 && (p[1] - q[1]).abs() < 1e-9,
+                "robot {i}: {a:?} vs {b:?}"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A simulator's control port stand-in on 127.0.0.1 speaking `gta_sim::control`'s line
 /// protocol: it logs each request and whether the world is paused.
 fn control_port() -> (std::net::SocketAddr, Arc<Mutex<Vec<String>>>) {

@@ -55,6 +55,7 @@ fn png(color: [u8; 3]) -> Vec<u8> {
 
 fn step_request() -> ChatRequest {
     ChatRequest {
+        robot_id: "sim-drone".into(),
         purpose: Purpose::Step,
         messages: vec![
             Message::text(Role::System, "You guide a robot. Answer in JSON."),

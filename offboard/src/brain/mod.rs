@@ -120,6 +120,9 @@ pub struct StepContext {
 /// One request to a brain.
 #[derive(Debug, Clone)]
 pub struct ChatRequest {
+    /// The robot whose episode asks (recorded, so that a replay of several robots answers each
+    /// from its own exchanges; empty where no robot is involved). Not sent to a model.
+    pub robot_id: String,
     /// What it is for.
     pub purpose: Purpose,
     /// The conversation so far, ending with the server's message.

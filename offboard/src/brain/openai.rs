@@ -1189,6 +1189,7 @@ mod tests {
         let c = OpenAiClient::with_env(OpenAiConfig::new(Preset::Vllm, "q"), clock(), &no_env)
             .expect("client");
         let req = ChatRequest {
+            robot_id: String::new(),
             purpose: Purpose::Step,
             messages: vec![
                 Message::text(Role::System, "sys"),

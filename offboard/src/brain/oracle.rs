@@ -298,6 +298,7 @@ mod tests {
 
     fn request(purpose: Purpose, position: [f64; 3]) -> ChatRequest {
         ChatRequest {
+            robot_id: String::new(),
             purpose,
             messages: vec![Message::text(Role::User, "go")],
             schema: None,

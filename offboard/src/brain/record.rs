@@ -79,6 +79,7 @@ pub fn exchange_schema() -> Value {
         "required": ["seq", "brain", "purpose", "messages", "request_ns", "answer_ns"],
         "properties": {
             "seq": {"type": "integer", "description": "0-based request number in this file"},
+            "robot_id": {"type": "string", "description": "the robot whose episode asked"},
             "brain": {"type": "string"},
             "purpose": {"type": "string", "enum": ["checklist", "step", "propose", "rollouts"]},
             "messages": {"type": "array", "items": {
@@ -362,6 +363,7 @@ impl<B: Brain> RecordingBrain<B> {
         };
         let record = json!({
             "seq": sink.seq,
+            "robot_id": request.robot_id,
             "brain": self.inner.name(),
             "purpose": request.purpose,
             "messages": messages,

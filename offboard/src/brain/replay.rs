@@ -1,11 +1,17 @@
 //! A brain that answers from a recording ([`super::record`]): the recorded replies and errors,
 //! in order, offline and deterministic (the latency and usage are the recorded ones too).
 //!
-//! A request whose purpose differs from the next recorded one means the run has left the
-//! recording's path: it is [`BrainError::Unavailable`] with both purposes named, and the
+//! Each robot's requests are answered from that robot's exchanges, in their recorded order, so
+//! a server that ran several robots at once replays the same whichever robot asks first (their
+//! requests interleave differently from run to run). A recording without robot ids (older
+//! files) is one sequence for whichever robot asks.
+//!
+//! A request whose purpose differs from the robot's next recorded one means the run has left
+//! the recording's path: it is [`BrainError::Unavailable`] with both purposes named, and the
 //! recording does not advance. With [`ReplayBrain::strict`], the request's text must also be
 //! the recorded text.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, PoisonError};
 use std::time::Duration;
@@ -19,6 +25,8 @@ use super::{Brain, BrainError, BrainFuture, ChatReply, ChatRequest, Part, Purpos
 /// One recorded exchange.
 #[derive(Debug, Clone)]
 pub struct Recorded {
+    /// The robot whose episode asked (empty in recordings that did not say).
+    pub robot_id: String,
     /// The request's purpose.
     pub purpose: Purpose,
     /// The request's text parts, joined by newlines.
@@ -80,7 +88,10 @@ pub struct ReplayBrain {
     path: PathBuf,
     exchanges: Vec<Recorded>,
     images: Vec<RecordedImage>,
-    next: Mutex<usize>,
+    /// Each robot's exchanges (indices into `exchanges`, in order).
+    by_robot: BTreeMap<String, Vec<usize>>,
+    /// How many of each robot's exchanges were replayed.
+    next: Mutex<BTreeMap<String, usize>>,
     strict: bool,
 }
 
@@ -149,6 +160,7 @@ fn parse_exchange(raw: Value) -> Result<Recorded, String> {
         })
     };
     Ok(Recorded {
+        robot_id: raw["robot_id"].as_str().unwrap_or_default().to_owned(),
         purpose,
         text: recorded_text(&raw),
         outcome,
@@ -202,11 +214,16 @@ impl ReplayBrain {
                     .push(parse_exchange(v).map_err(|e| format(format!("exchange {n}: {e}")))?);
             }
         }
+        let mut by_robot: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+        for (i, e) in exchanges.iter().enumerate() {
+            by_robot.entry(e.robot_id.clone()).or_default().push(i);
+        }
         Ok(Self {
             path,
             exchanges,
             images,
-            next: Mutex::new(0),
+            by_robot,
+            next: Mutex::new(BTreeMap::new()),
             strict: false,
         })
     }
@@ -230,26 +247,52 @@ impl ReplayBrain {
 
     /// Exchanges not replayed yet.
     pub fn remaining(&self) -> usize {
-        let next = *self.next.lock().unwrap_or_else(PoisonError::into_inner);
-        self.exchanges.len().saturating_sub(next)
+        let next = self.next.lock().unwrap_or_else(PoisonError::into_inner);
+        self.exchanges
+            .len()
+            .saturating_sub(next.values().sum::<usize>())
+    }
+
+    /// Whose exchanges answer `robot_id`: its own, or the one sequence of a recording without
+    /// robot ids.
+    fn sequence_of(&self, robot_id: &str) -> Option<(&str, &[usize])> {
+        if let Some((k, v)) = self.by_robot.get_key_value(robot_id) {
+            return Some((k.as_str(), v.as_slice()));
+        }
+        match self.by_robot.get_key_value("") {
+            Some((k, v)) if self.by_robot.len() == 1 => Some((k.as_str(), v.as_slice())),
+            _ => None,
+        }
     }
 
     fn answer(&self, request: &ChatRequest) -> Result<ChatReply, BrainError> {
-        let mut next = self.next.lock().unwrap_or_else(PoisonError::into_inner);
-        let i = *next;
-        let Some(rec) = self.exchanges.get(i) else {
+        let who = if request.robot_id.is_empty() {
+            String::new()
+        } else {
+            format!(" of robot {:?}", request.robot_id)
+        };
+        let Some((key, sequence)) = self.sequence_of(&request.robot_id) else {
+            let robots: Vec<&str> = self.by_robot.keys().map(String::as_str).collect();
             return Err(BrainError::Unavailable(format!(
-                "replay of {}: no recorded answer left for request {i} ({:?}); the recording \
-                 holds {} exchanges",
+                "replay of {}: no recorded exchanges{who}; the recording has robots {robots:?}",
+                self.path.display()
+            )));
+        };
+        let mut next = self.next.lock().unwrap_or_else(PoisonError::into_inner);
+        let i = next.get(key).copied().unwrap_or(0);
+        let Some(rec) = sequence.get(i).map(|&at| &self.exchanges[at]) else {
+            return Err(BrainError::Unavailable(format!(
+                "replay of {}: no recorded answer left for request {i}{who} ({:?}); the \
+                 recording holds {} exchanges for it",
                 self.path.display(),
                 request.purpose,
-                self.exchanges.len()
+                sequence.len()
             )));
         };
         if rec.purpose != request.purpose {
             return Err(BrainError::Unavailable(format!(
-                "replay of {}: request {i} is for {:?} but the recording has {:?} there; the run \
-                 has left the recorded path",
+                "replay of {}: request {i}{who} is for {:?} but the recording has {:?} there; the \
+                 run has left the recorded path",
                 self.path.display(),
                 request.purpose,
                 rec.purpose
@@ -257,13 +300,13 @@ impl ReplayBrain {
         }
         if self.strict && rec.text != request_text(request) {
             return Err(BrainError::Unavailable(format!(
-                "replay of {}: request {i} ({:?}) has other text than the recorded one; the run \
-                 has left the recorded path",
+                "replay of {}: request {i}{who} ({:?}) has other text than the recorded one; the \
+                 run has left the recorded path",
                 self.path.display(),
                 request.purpose
             )));
         }
-        *next += 1;
+        next.insert(key.to_owned(), i + 1);
         rec.outcome.clone().map_err(|e| BrainError::from(&e))
     }
 }
@@ -323,6 +366,7 @@ mod tests {
 
     fn request(purpose: Purpose, text: &str, png: &[u8]) -> ChatRequest {
         ChatRequest {
+            robot_id: "r1".into(),
             purpose,
             messages: vec![Message {
                 role: Role::User,
@@ -396,6 +440,89 @@ mod tests {
             e.to_string().contains("other text than the recorded"),
             "{e}"
         );
+        std::fs::remove_dir_all(&dir).expect("cleanup");
+    }
+
+    fn from(robot: &str, purpose: Purpose, text: &str) -> ChatRequest {
+        ChatRequest {
+            robot_id: robot.into(),
+            ..request(purpose, text, b"png")
+        }
+    }
+
+    #[tokio::test]
+    async fn several_robots_replay_their_own_exchanges_whatever_the_order() {
+        let dir = std::env::temp_dir().join(format!("gta-replay-robots-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("brain.mcap");
+        // Recorded interleaved: a, b, a, b.
+        let listed = Listed(Mutex::new(vec![
+            Ok(reply("a checklist")),
+            Ok(reply("b checklist")),
+            Ok(reply("a step")),
+            Ok(reply("b step")),
+        ]));
+        let rec =
+            RecordingBrain::create(listed, &path, Arc::new(SystemClock::new())).expect("create");
+        for (robot, purpose, text) in [
+            ("a", Purpose::Checklist, "ca"),
+            ("b", Purpose::Checklist, "cb"),
+            ("a", Purpose::Step, "sa"),
+            ("b", Purpose::Step, "sb"),
+        ] {
+            rec.complete(&from(robot, purpose, text))
+                .await
+                .expect("live");
+        }
+        rec.finish().expect("finish");
+
+        // Replayed in another order: b first, then a.
+        let replay = ReplayBrain::open(&path).expect("open").strict(true);
+        assert_eq!(replay.exchanges()[1].robot_id, "b");
+        for (robot, purpose, text, want) in [
+            ("b", Purpose::Checklist, "cb", "b checklist"),
+            ("b", Purpose::Step, "sb", "b step"),
+            ("a", Purpose::Checklist, "ca", "a checklist"),
+        ] {
+            let got = replay
+                .complete(&from(robot, purpose, text))
+                .await
+                .expect("replayed");
+            assert_eq!(got.text, want);
+        }
+        assert_eq!(replay.remaining(), 1);
+        let e = replay
+            .complete(&from("b", Purpose::Step, "sb"))
+            .await
+            .expect_err("b has no more");
+        assert!(e.to_string().contains("robot \"b\""), "{e}");
+        let e = replay
+            .complete(&from("c", Purpose::Checklist, "cc"))
+            .await
+            .expect_err("c was not recorded");
+        assert!(e.to_string().contains("[\"a\", \"b\"]"), "{e}");
+        let got = replay
+            .complete(&from("a", Purpose::Step, "sa"))
+            .await
+            .expect("a's step");
+        assert_eq!(got.text, "a step");
+        assert_eq!(replay.remaining(), 0);
+
+        // A recording without robot ids is one sequence for whoever asks.
+        let old = dir.join("old.mcap");
+        let listed = Listed(Mutex::new(vec![Ok(reply("only"))]));
+        let rec =
+            RecordingBrain::create(listed, &old, Arc::new(SystemClock::new())).expect("create");
+        rec.complete(&from("", Purpose::Checklist, "c"))
+            .await
+            .expect("live");
+        rec.finish().expect("finish");
+        let replay = ReplayBrain::open(&old).expect("open");
+        let got = replay
+            .complete(&from("any", Purpose::Checklist, "c"))
+            .await
+            .expect("any robot");
+        assert_eq!(got.text, "only");
         std::fs::remove_dir_all(&dir).expect("cleanup");
     }
 }
