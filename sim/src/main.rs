@@ -870,8 +870,9 @@ fn benchmark(dir: &Path, check: bool) -> Result<()> {
         set.write(dir).context("writing the benchmark set")?;
     }
     eprintln!(
-        "gta-sim benchmark: {} episodes built in {:.0} ms; {} {}",
+        "gta-sim benchmark: {} episodes and {} stair episodes built in {:.0} ms; {} {}",
         set.episodes.len(),
+        set.stairs.len(),
         ms(built),
         if check { "up to date in" } else { "written to" },
         dir.display()

@@ -415,6 +415,25 @@ fn the_shipped_benchmark_is_what_its_generator_gives() {
         .map(|e| e.episode_id.to_string())
         .collect();
     assert_eq!(ids.len(), set.episodes.len());
+    // Some with stairs: the drone's, in the two-storey houses of the same seeds.
+    assert!(
+        set.stairs.len() >= 10,
+        "{} stair episodes",
+        set.stairs.len()
+    );
+    for e in &set.stairs {
+        assert!(e.scene_id.ends_with(":2f"), "{}", e.scene_id);
+        assert!(!ids.contains(&e.episode_id.to_string()), "{}", e.episode_id);
+        let (first, last) = (e.start, e.goal);
+        assert!(
+            last[2] - first[2] > 2.0,
+            "{}: it goes upstairs",
+            e.episode_id
+        );
+        let id = e.episode_id.to_string().parse::<u64>().unwrap();
+        let rebuilt = benchmark::episode(id).expect("found by id");
+        assert_eq!(rebuilt, e.to_episode(), "{id}");
+    }
 }
 
 #[test]

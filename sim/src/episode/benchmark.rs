@@ -2,8 +2,11 @@
 //! their seeds byte for byte.
 //!
 //! Files: `gta_bench_v1.json` (episodes in the R2R-CE layout, one per line),
-//! `gta_bench_v1_gt.json` (the dense references, `*_gt.json` layout, one per line) and
-//! `README.md` (how it was made, with counts). Episode ids are `seed · 100 + k`.
+//! `gta_bench_v1_gt.json` (the dense references, `*_gt.json` layout, one per line),
+//! `gta_bench_v1_stairs.json` and `gta_bench_v1_stairs_gt.json` (the drone's stair episodes of
+//! the same seeds' two-storey houses, `gta:seed:N:2f`, where one has room for a stair) and
+//! `README.md` (how it was made, with counts). Episode ids are `seed · 100 + k`, stair episodes
+//! `seed · 100 + 50 + k`.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -14,6 +17,7 @@ use super::generate::{
 };
 use super::{EpisodeFile, Error, GroundTruthFile};
 use crate::truth::{GroundTruth, Vehicle};
+use crate::world::storey::generate_two_storey_house;
 use crate::world::{GENERATOR_VERSION, generate_house};
 
 /// The house seeds of the set.
@@ -22,6 +26,21 @@ pub const SEEDS: std::ops::RangeInclusive<u64> = 1..=20;
 pub const EPISODES_PER_HOUSE: usize = 5;
 /// The name of the set (its file stem).
 pub const NAME: &str = "gta_bench_v1";
+/// Stair episodes per two-storey house.
+pub const STAIR_EPISODES_PER_HOUSE: usize = 1;
+/// Stair episode ids are `seed · 100 + STAIR_ID_OFFSET + k`.
+pub const STAIR_ID_OFFSET: u64 = 50;
+
+/// The stair episodes of seed `seed`'s two-storey house (none when it has no room for a stair).
+fn stair_episodes_of(seed: u64) -> Vec<EpisodeSpec> {
+    generate_two_storey_house(seed).map_or_else(Vec::new, |house| {
+        super::stairs::stair_episodes(
+            &house,
+            STAIR_EPISODES_PER_HOUSE,
+            seed * 100 + STAIR_ID_OFFSET,
+        )
+    })
+}
 
 /// The benchmark episode `id` (`seed · 100 + k`) in the file layout, rebuilt from its house's
 /// seed alone (the same as its line in the shipped file); `None` if the set has no such id.
@@ -29,6 +48,12 @@ pub fn episode(id: u64) -> Option<super::Episode> {
     let seed = id / 100;
     if !SEEDS.contains(&seed) {
         return None;
+    }
+    if id % 100 >= STAIR_ID_OFFSET {
+        return stair_episodes_of(seed)
+            .into_iter()
+            .find(|e| e.episode_id == super::EpisodeId::Number(id))
+            .map(|e| e.to_episode());
     }
     let scene = generate_house(seed);
     let truth = GroundTruth::new(&scene);
@@ -47,12 +72,15 @@ pub fn episode(id: u64) -> Option<super::Episode> {
 pub struct Benchmark {
     /// The episodes, house by house.
     pub episodes: Vec<EpisodeSpec>,
+    /// The drone's stair episodes, house by house.
+    pub stairs: Vec<EpisodeSpec>,
 }
 
 impl Benchmark {
     /// Builds the set from its seeds.
     pub fn build() -> Self {
         let mut episodes = Vec::new();
+        let mut stairs = Vec::new();
         for seed in SEEDS {
             let scene = generate_house(seed);
             let truth = GroundTruth::new(&scene);
@@ -61,8 +89,9 @@ impl Benchmark {
                 ..GenerateParams::new(&scene, EPISODES_PER_HOUSE)
             };
             episodes.extend(generate_episodes(&scene, &truth, &params));
+            stairs.extend(stair_episodes_of(seed));
         }
-        Self { episodes }
+        Self { episodes, stairs }
     }
 
     /// The episodes file.
@@ -85,27 +114,34 @@ impl Benchmark {
 
     /// The files of the set: name and contents.
     pub fn files(&self) -> Result<Vec<(String, String)>, Error> {
+        let (episodes, gt) = Self::episode_files(&self.episodes)?;
+        let (stairs, stairs_gt) = Self::episode_files(&self.stairs)?;
+        Ok(vec![
+            (format!("{NAME}.json"), episodes),
+            (format!("{NAME}_gt.json"), gt),
+            (format!("{NAME}_stairs.json"), stairs),
+            (format!("{NAME}_stairs_gt.json"), stairs_gt),
+            ("README.md".to_owned(), self.readme()),
+        ])
+    }
+
+    /// An episodes file and its gt file, one entry per line.
+    fn episode_files(specs: &[EpisodeSpec]) -> Result<(String, String), Error> {
         let mut episodes = String::from("{\"episodes\": [\n");
-        let lines: Vec<String> = self
-            .episodes
+        let lines: Vec<String> = specs
             .iter()
             .map(|e| serde_line(&e.to_episode()))
             .collect::<Result<_, _>>()?;
         episodes += &lines.join(",\n");
         episodes += "\n]}\n";
         let mut gt = String::from("{\n");
-        let gt_lines: Vec<String> = self
-            .gt_file()
+        let gt_lines: Vec<String> = gt_file(specs)
             .iter()
             .map(|(id, path)| Ok(format!("{}: {}", serde_line(id)?, serde_line(path)?)))
             .collect::<Result<_, Error>>()?;
         gt += &gt_lines.join(",\n");
         gt += "\n}\n";
-        Ok(vec![
-            (format!("{NAME}.json"), episodes),
-            (format!("{NAME}_gt.json"), gt),
-            ("README.md".to_owned(), self.readme()),
-        ])
+        Ok((episodes, gt))
     }
 
     fn readme(&self) -> String {
@@ -141,10 +177,23 @@ impl Benchmark {
         ] {
             let _ = writeln!(text, "| {} | {} |", group.name(), self.count(group));
         }
+        let with_stairs = self
+            .stairs
+            .iter()
+            .map(|e| e.scene_id.as_str())
+            .collect::<std::collections::BTreeSet<_>>()
+            .len();
         let _ = writeln!(
             text,
-            "\nLong-horizon: at least 3 rooms or at least 10 m. No episode uses stairs: the \
-             houses have one storey so far."
+            "\nLong-horizon: at least 3 rooms or at least 10 m.\n\n\
+             Stairs: `{NAME}_stairs.json` and `{NAME}_stairs_gt.json` hold {} drone episodes, \
+             {STAIR_EPISODES_PER_HOUSE} in each of the {with_stairs} seeds' two-storey houses \
+             (`gta:seed:N:2f`) that have room for a stair, ids `seed * 100 + {STAIR_ID_OFFSET}`: \
+             start on the ground floor, go upstairs into a room of the upper floor. Their \
+             reference paths are the drone's shortest paths at its flight height (ground-floor \
+             geodesic to the stair, the climb, the upper-floor geodesic), and \
+             `info.geodesic_distance` is that path's length. Score them with `--vehicle drone`.",
+            self.stairs.len()
         );
         text
     }
