@@ -589,6 +589,14 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         // every half second: once one arrives (and a margin for the camera's topics, announced
         // with it), the first step's frame will reach us.
         drop(self::run_clock(&ctx, true, None)?);
+        if config.camera.backend == CameraBackend::Ros2 {
+            let cam = &config.camera;
+            wait_for_discovery(
+                &ctx,
+                &[&cam.color_topic, &cam.depth_topic, &cam.info_topic],
+                &[],
+            )?;
+        }
         std::thread::sleep(DISCOVERY_MARGIN);
     }
     let stepper = lockstep.map(|ls| {
@@ -651,6 +659,18 @@ pub fn run(config: &Config, options: &RunOptions) -> Result<(), RunError> {
         (VehicleKind::Rover, Some(st)) => {
             let rover = vehicle::Rover::connect(config, &mut node, &clock)?;
             let _ = st.rover.set(rover.sync());
+            // Before the first tick: the odometry published by a step before DDS has matched
+            // our subscription would be lost, and how many steps that takes depends on timing.
+            let pose_topic = match config.autopilot.pose_source {
+                crate::config::RoverPoseSource::Odometry => config.autopilot.odom_topic.as_str(),
+                crate::config::RoverPoseSource::Tf => gta_proto::ros::node::topics::TF,
+            };
+            let goal_requests = format!(
+                "rq/{}/_action/send_goalRequest",
+                config.autopilot.action_name.trim_matches('/')
+            );
+            wait_for_discovery(&ctx, &[pose_topic], &[goal_requests])?;
+            std::thread::sleep(DISCOVERY_MARGIN);
             st.tick_until(STARTUP_WAIT, "odometry", || rover.has_pose())?;
             log(
                 rec,
@@ -1024,9 +1044,57 @@ fn changed<T: Copy + PartialEq>(last: &Mutex<Option<T>>, new: Option<T>) -> Opti
     Some(new)
 }
 
-/// Lockstep: how long after the simulator's first /clock the camera's topics are taken to be
-/// matched too (wall time).
+/// Lockstep: how long after the simulator's writers of a topic are discovered our readers are
+/// taken to be matched to them too (wall time).
 const DISCOVERY_MARGIN: Duration = Duration::from_millis(1500);
+
+/// Lockstep: waits (wall time, up to [`STARTUP_WAIT`]) until DDS has discovered a writer of each
+/// of the ROS 2 topics `topics` and a reader of each of the DDS topics `readers` (a service's
+/// `rq/…Request`), so that what the first steps publish, and our first requests, reach the
+/// other side whatever the load.
+fn wait_for_discovery(
+    ctx: &ros2_client::Context,
+    topics: &[&str],
+    readers: &[String],
+) -> Result<(), RunError> {
+    let dp = ctx.domain_participant();
+    let writers: Vec<String> = topics
+        .iter()
+        .map(|t| format!("rt/{}", t.trim_start_matches('/')))
+        .collect();
+    let missing = || -> Vec<String> {
+        let found_w: Vec<String> = dp
+            .discovered_writers()
+            .iter()
+            .map(|w| w.publication_topic_data.topic_name.clone())
+            .collect();
+        let found_r: Vec<String> = dp
+            .discovered_readers()
+            .iter()
+            .map(|r| r.subscription_topic_data.topic_name.clone())
+            .collect();
+        writers
+            .iter()
+            .filter(|w| !found_w.contains(w))
+            .chain(readers.iter().filter(|r| !found_r.contains(r)))
+            .cloned()
+            .collect()
+    };
+    if wait_until(STARTUP_WAIT, Duration::from_millis(10), || {
+        missing().is_empty()
+    }) {
+        Ok(())
+    } else {
+        Err(RunError::Start {
+            what: "DDS discovery",
+            message: format!(
+                "nothing discovered on {:?} within {} s",
+                missing(),
+                STARTUP_WAIT.as_secs()
+            ),
+        })
+    }
+}
 
 /// At most this long (wall time) a lockstep tick waits to take in what the simulator sent.
 const TAKE_IN_WAIT: Duration = Duration::from_secs(2);
