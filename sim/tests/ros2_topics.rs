@@ -144,18 +144,27 @@ fn ros2_clock_tf_servo_and_camera_topics() {
     let last = servos.last().expect("no servo state");
     assert_eq!(last.name, [rover::SERVO]);
     assert!((last.position[0] - 1.0).abs() < 0.02, "{last:?}");
-    // /tf: odom → base_link, and base_link → the camera's optical frame on the turned servo.
+    // /tf: odom → base_link and base_link → the camera's optical frame on the turned servo in
+    // every message, and map → odom (the emulated localization, identity) in every fifth.
     let tf = tfs.last().expect("no tf");
-    assert_eq!(tf.transforms.len(), 2);
-    assert_eq!(
-        (
-            tf.transforms[0].header.frame_id.as_str(),
-            tf.transforms[0].child_frame_id.as_str()
-        ),
-        ("odom", "base_link")
+    let find = |msg: &TfMessage, parent: &str, child: &str| {
+        msg.transforms
+            .iter()
+            .find(|t| t.header.frame_id == parent && t.child_frame_id == child)
+            .cloned()
+    };
+    assert!(find(tf, "odom", "base_link").is_some(), "{tf:?}");
+    let localized: Vec<_> = tfs.iter().filter_map(|m| find(m, "map", "odom")).collect();
+    assert!(
+        !localized.is_empty() && localized.len() * 3 < tfs.len(),
+        "map → odom in {} of {} /tf messages",
+        localized.len(),
+        tfs.len()
     );
-    let cam = &tf.transforms[1];
-    assert_eq!(cam.child_frame_id, "camera_color_optical_frame");
+    assert!(localized.iter().all(|t| t.transform.translation.x == 0.0
+        && t.transform.translation.y == 0.0
+        && t.transform.translation.z == 0.0));
+    let cam = find(tf, "base_link", "camera_color_optical_frame").expect("no camera transform");
     let t = cam.transform.translation;
     // 0.03 m in front of the servo axis, turned 1 rad, 0.3 m up.
     assert!((t.x - 0.03 * 1f64.cos()).abs() < 0.005 && (t.y - 0.03 * 1f64.sin()).abs() < 0.005);
