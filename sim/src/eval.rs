@@ -16,7 +16,7 @@ use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
-use crate::episode::{EpisodeFile, GroundTruthFile, TrajectoryFile, habitat_to_world};
+use crate::episode::{Episode, EpisodeFile, GroundTruthFile, TrajectoryFile, habitat_to_world};
 use crate::metrics::{self, EpisodeMetrics, Euclidean, GoalDistance, Summary};
 use crate::truth::{CELL_M, DistanceField, NavGrid, Vehicle};
 use crate::world::mesh_scene;
@@ -102,6 +102,9 @@ pub struct EpisodeReport {
     pub episode_id: String,
     /// The scene.
     pub scene_id: String,
+    /// The vehicle whose grid gave its geodesic distances.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle: Option<Vehicle>,
     /// Its metrics.
     #[serde(flatten)]
     pub metrics: EpisodeMetrics,
@@ -112,8 +115,9 @@ pub struct EpisodeReport {
 pub struct Report {
     /// How distances to the goal were measured.
     pub distance: DistanceMode,
-    /// The vehicle whose grid gave geodesic distances.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    /// The vehicle whose grid gave every episode's geodesic distances, when one was chosen for
+    /// all (else each episode's report names its own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vehicle: Option<Vehicle>,
     /// Per episode, in the episode file's order.
     pub episodes: Vec<EpisodeReport>,
@@ -190,15 +194,36 @@ impl GoalDistance for StoreyGeodesic<'_> {
     }
 }
 
+/// The vehicle an episode was made for: its `info.gta.vehicle` (the generator's episodes and
+/// mesh scenes' carry it), else the drone in a two-storey house (only it climbs the stairs),
+/// else the rover.
+pub fn episode_vehicle(episode: &Episode) -> Vehicle {
+    episode
+        .extra
+        .get("info")
+        .and_then(|info| info.get("gta"))
+        .and_then(|gta| gta.get("vehicle"))
+        .and_then(|v| Vehicle::deserialize(v).ok())
+        .unwrap_or_else(|| {
+            if storey::parse_scene_id(&episode.scene_id).is_some() {
+                Vehicle::Drone
+            } else {
+                Vehicle::Rover
+            }
+        })
+}
+
 /// Scores `trajectories` against `episodes`; the dense reference paths come from `gt` when given,
-/// else from each episode's `reference_path`.
+/// else from each episode's `reference_path`. Geodesic distances are on `vehicle`'s grid, or,
+/// without one, on the grid of each episode's own vehicle ([`episode_vehicle`]).
 pub fn evaluate(
     episodes: &EpisodeFile,
     gt: Option<&GroundTruthFile>,
     trajectories: &TrajectoryFile,
     mode: DistanceMode,
-    vehicle: Vehicle,
+    vehicle: Option<Vehicle>,
 ) -> Result<Report, Error> {
+    let every = vehicle;
     let missing: Vec<String> = episodes
         .episodes
         .iter()
@@ -217,13 +242,14 @@ pub fn evaluate(
         }
         return Err(Error::MissingTrajectories(shown));
     }
-    // Scenes are regenerated once per seed.
-    let mut grids: BTreeMap<u64, (Scene, NavGrid)> = BTreeMap::new();
+    // Scenes are regenerated once per seed, grids once per seed and vehicle.
+    let mut grids: BTreeMap<(u64, Vehicle), NavGrid> = BTreeMap::new();
     let mut storeys: BTreeMap<u64, Option<StoreyTruth>> = BTreeMap::new();
-    let mut meshes: BTreeMap<String, NavGrid> = BTreeMap::new();
+    let mut meshes: BTreeMap<(String, Vehicle), NavGrid> = BTreeMap::new();
     let mut reports = Vec::with_capacity(episodes.episodes.len());
     for episode in &episodes.episodes {
         let id = episode.episode_id.to_string();
+        let vehicle = every.unwrap_or_else(|| episode_vehicle(episode));
         let trajectory = trajectories
             .get(&id)
             .ok_or_else(|| Error::MissingTrajectories(id.clone()))?;
@@ -244,16 +270,17 @@ pub fn evaluate(
             DistanceMode::Euclidean => metrics::score(trajectory, reference, &Euclidean { goal }),
             DistanceMode::Geodesic => {
                 if mesh_scene::is_mesh_scene_id(&episode.scene_id) {
-                    if !meshes.contains_key(&episode.scene_id) {
+                    let key = (episode.scene_id.clone(), vehicle);
+                    if !meshes.contains_key(&key) {
                         let scene = mesh_scene::load(std::path::Path::new(&episode.scene_id))
                             .map_err(|source| Error::MeshScene {
                                 episode: id.clone(),
                                 source,
                             })?;
                         let grid = mesh_scene::nav_grid(&scene, vehicle, CELL_M);
-                        meshes.insert(episode.scene_id.clone(), grid);
+                        meshes.insert(key.clone(), grid);
                     }
-                    let grid = &meshes[&episode.scene_id];
+                    let grid = &meshes[&key];
                     let w = habitat_to_world(goal);
                     let field =
                         grid.distance_field([w[0], w[1]])
@@ -290,11 +317,9 @@ pub fn evaluate(
                             scene_id: episode.scene_id.clone(),
                         }
                     })?;
-                    let (_, grid) = grids.entry(seed).or_insert_with(|| {
-                        let scene = generate_house(seed);
-                        let grid = NavGrid::new(&scene, vehicle);
-                        (scene, grid)
-                    });
+                    let grid = grids
+                        .entry((seed, vehicle))
+                        .or_insert_with(|| NavGrid::new(&generate_house(seed), vehicle));
                     let w = habitat_to_world(goal);
                     let field =
                         grid.distance_field([w[0], w[1]])
@@ -315,6 +340,7 @@ pub fn evaluate(
         reports.push(EpisodeReport {
             episode_id: id,
             scene_id: episode.scene_id.clone(),
+            vehicle: (mode == DistanceMode::Geodesic).then_some(vehicle),
             metrics,
         });
     }
@@ -331,7 +357,7 @@ pub fn evaluate(
     let all: Vec<EpisodeMetrics> = reports.iter().map(|r| r.metrics.clone()).collect();
     Ok(Report {
         distance: mode,
-        vehicle: (mode == DistanceMode::Geodesic).then_some(vehicle),
+        vehicle: every.filter(|_| mode == DistanceMode::Geodesic),
         mean: metrics::summarise(&all),
         episodes: reports,
         ignored_trajectories: ignored,

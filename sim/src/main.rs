@@ -78,9 +78,10 @@ enum Command {
         /// How distances to the goal are measured.
         #[arg(long, value_enum, default_value_t = DistanceArg::Geodesic)]
         distance: DistanceArg,
-        /// Whose ground-truth grid gives geodesic distances.
-        #[arg(long, value_enum, default_value_t = VehicleArg::Rover)]
-        vehicle: VehicleArg,
+        /// Whose ground-truth grid gives geodesic distances (default: each episode's own: its
+        /// `info.gta.vehicle`, else the drone in a two-storey house, else the rover).
+        #[arg(long, value_enum)]
+        vehicle: Option<VehicleArg>,
     },
     /// Generate VLN episodes of a seeded house or a mesh scene (R2R-CE JSON; to stdout without
     /// --out).
@@ -488,7 +489,7 @@ fn metrics(
     gt: Option<&Path>,
     trajectories: &Path,
     distance: DistanceArg,
-    vehicle: VehicleArg,
+    vehicle: Option<VehicleArg>,
 ) -> Result<()> {
     let episodes_path = episodes;
     let mut episodes: EpisodeFile = episode::load(episodes).context("reading the episodes")?;
@@ -510,10 +511,10 @@ fn metrics(
         DistanceArg::Geodesic => DistanceMode::Geodesic,
         DistanceArg::Euclidean => DistanceMode::Euclidean,
     };
-    let vehicle = match vehicle {
+    let vehicle = vehicle.map(|v| match v {
         VehicleArg::Rover => Vehicle::Rover,
         VehicleArg::Drone => Vehicle::Drone,
-    };
+    });
     let report = eval::evaluate(&episodes, gt.as_ref(), &trajectories, mode, vehicle)
         .context("scoring the trajectories")?;
     if !report.ignored_trajectories.is_empty() {

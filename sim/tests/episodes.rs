@@ -472,9 +472,17 @@ fn the_shipped_benchmark_loads_and_its_references_score_perfectly() {
         Some(&gt),
         &trajectories,
         DistanceMode::Geodesic,
-        benchmark::VEHICLE,
+        None,
     )
     .unwrap();
+    // No vehicle chosen: each episode is scored on the grid of the vehicle it was made for.
+    assert!(
+        report
+            .episodes
+            .iter()
+            .all(|e| e.vehicle == Some(benchmark::VEHICLE))
+    );
+    assert_eq!(report.vehicle, None);
     let mean = report.mean.unwrap();
     assert_eq!(mean.success, 1.0);
     assert!(mean.spl > 0.99, "SPL {}", mean.spl);
@@ -526,4 +534,55 @@ fn the_cli_writes_episodes_and_checks_the_benchmark() {
         String::from_utf8_lossy(&check.stderr)
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn the_shipped_stair_episodes_are_scored_on_the_drones_grid_without_a_vehicle_given() {
+    let dir = benchmark_dir();
+    let stairs = format!("{}_stairs", benchmark::NAME);
+    let file: EpisodeFile = episode::load(&dir.join(format!("{stairs}.json"))).unwrap();
+    let gt: GroundTruthFile = episode::load(&dir.join(format!("{stairs}_gt.json"))).unwrap();
+    // They carry no `info.gta`; a two-storey house's episode is the drone's.
+    assert!(
+        file.episodes
+            .iter()
+            .all(|e| e.extra.get("info").and_then(|i| i.get("gta")).is_none())
+    );
+    let followed: TrajectoryFile = file
+        .episodes
+        .iter()
+        .take(3)
+        .map(|e| {
+            let id = e.episode_id.to_string();
+            let positions = gt[&id].locations.clone();
+            (
+                id,
+                Trajectory {
+                    positions,
+                    stop_called: true,
+                },
+            )
+        })
+        .collect();
+    let three = EpisodeFile {
+        episodes: file.episodes[..3].to_vec(),
+        extra: BTreeMap::new(),
+    };
+    let report =
+        eval::evaluate(&three, Some(&gt), &followed, DistanceMode::Geodesic, None).unwrap();
+    for e in &report.episodes {
+        assert_eq!(e.vehicle, Some(Vehicle::Drone), "{}", e.episode_id);
+        assert_eq!(e.metrics.success, 1.0, "{e:?}");
+    }
+    // Chosen for all, the rover cannot score them: it has no way up.
+    assert!(
+        eval::evaluate(
+            &three,
+            Some(&gt),
+            &followed,
+            DistanceMode::Geodesic,
+            Some(Vehicle::Rover)
+        )
+        .is_err()
+    );
 }

@@ -113,7 +113,7 @@ fn the_rovers_episodes_stay_on_the_ground_floor_and_score() {
         None,
         &trajectories,
         DistanceMode::Geodesic,
-        Vehicle::Rover,
+        Some(Vehicle::Rover),
     )
     .unwrap();
     for e in &report.episodes {

@@ -32,7 +32,7 @@ fn stair_episodes_score_geodesically_across_floors() {
             None,
             trajectories,
             DistanceMode::Geodesic,
-            Vehicle::Drone,
+            Some(Vehicle::Drone),
         )
         .unwrap()
     };
@@ -113,8 +113,14 @@ fn stair_episodes_score_geodesically_across_floors() {
             .collect(),
         extra: std::collections::BTreeMap::new(),
     };
-    let report =
-        eval::evaluate(&sub, None, &under, DistanceMode::Geodesic, Vehicle::Drone).unwrap();
+    let report = eval::evaluate(
+        &sub,
+        None,
+        &under,
+        DistanceMode::Geodesic,
+        Some(Vehicle::Drone),
+    )
+    .unwrap();
     for (r, (id, d, straight)) in report.episodes.iter().zip(&expected) {
         assert_eq!(&r.episode_id, id);
         let ne = r.metrics.distance_to_goal;

@@ -1129,7 +1129,7 @@ fn score(
         Some(&gt),
         &trajectories,
         DistanceMode::Geodesic,
-        config.vehicle,
+        Some(config.vehicle),
     )?;
     report
         .episodes
