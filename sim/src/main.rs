@@ -375,7 +375,8 @@ fn mesh_scene(path: &Path, out: Option<&Path>, json: Option<&Path>, check: bool)
         })
         .collect();
     eprintln!(
-        "gta-sim scene: mesh {}: {} pieces, {} triangles; load and ground truth {:.2} ms; {}",
+        "gta-sim scene: mesh {}: {} pieces, {} triangles, moved {:.3} m down to put the floor at \
+         z = 0; load and ground truth {:.2} ms; {}",
         path.display(),
         scene.pieces.len(),
         scene
@@ -383,6 +384,7 @@ fn mesh_scene(path: &Path, out: Option<&Path>, json: Option<&Path>, check: bool)
             .iter()
             .map(|p| p.triangles.len())
             .sum::<usize>(),
+        scene.floor_offset_m,
         ms(t_truth),
         serde_json::to_string(&ground_truth)?
     );
@@ -405,6 +407,7 @@ fn mesh_scene(path: &Path, out: Option<&Path>, json: Option<&Path>, check: bool)
         let annotations = serde_json::json!({
             "scene_id": scene.scene_id,
             "bounds": scene.bounds,
+            "floor_offset_m": scene.floor_offset_m,
             "rooms": scene.sidecar.rooms,
             "objects": scene.sidecar.objects,
             "ground_truth": ground_truth,

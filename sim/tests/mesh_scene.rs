@@ -97,6 +97,105 @@ fn ground_truth_goes_through_the_doorway() {
     }
 }
 
+/// The shipped scan written again into `dir` with everything `lift` metres higher (the file's
+/// Y, the sidecar's object too), and `floor_z` in its sidecar when given.
+fn lifted_scan(dir: &Path, lift: f64, floor_z: Option<f64>) -> std::path::PathBuf {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    let obj: String = std::fs::read_to_string(data.join("two_rooms.obj"))
+        .unwrap()
+        .lines()
+        .map(|l| match l.strip_prefix("v ") {
+            Some(v) => {
+                let c: Vec<f64> = v.split_whitespace().map(|x| x.parse().unwrap()).collect();
+                format!("v {} {} {}\n", c[0], c[1] + lift, c[2])
+            }
+            None => format!("{l}\n"),
+        })
+        .collect();
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::copy(data.join("two_rooms.mtl"), dir.join("two_rooms.mtl")).unwrap();
+    let path = dir.join("two_rooms.obj");
+    std::fs::write(&path, obj).unwrap();
+    let mut side: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("two_rooms.gta.json")).unwrap())
+            .unwrap();
+    let z = side["objects"][0]["position"][2].as_f64().unwrap();
+    side["objects"][0]["position"][2] = (z + lift).into();
+    if let Some(f) = floor_z {
+        side["floor_z"] = f.into();
+    }
+    std::fs::write(dir.join("two_rooms.gta.json"), side.to_string()).unwrap();
+    path
+}
+
+#[test]
+fn a_scan_whose_floor_is_not_at_zero_is_moved_down_onto_it() {
+    let base = std::env::temp_dir().join(format!("gta-sim-lifted-{}", std::process::id()));
+    let flat = scene();
+    assert!(flat.floor_offset_m.abs() < 1e-9, "{}", flat.floor_offset_m);
+    let truth = MeshTruth::new(&flat);
+    // Found from the geometry, and given in the sidecar (a wrong guess there is obeyed).
+    for (name, floor_z, expected) in [
+        ("found", None, 1.3),
+        ("given", Some(1.3), 1.3),
+        ("given wrong", Some(0.0), 0.0),
+    ] {
+        let path = lifted_scan(&base.join(name.replace(' ', "_")), 1.3, floor_z);
+        let lifted = mesh_scene::load(&path).unwrap();
+        assert!(
+            (lifted.floor_offset_m - expected).abs() < 1e-9,
+            "{name}: {}",
+            lifted.floor_offset_m
+        );
+        if expected == 0.0 {
+            // Left 1.3 m up, the floor is not where the vehicles stand: nothing is navigable.
+            assert!(
+                !MeshTruth::new(&lifted)
+                    .grid(Vehicle::Rover)
+                    .is_navigable([2.0, 2.0])
+            );
+            continue;
+        }
+        let (o, f) = (&lifted.sidecar.objects[0], &flat.sidecar.objects[0]);
+        assert_eq!(o.label, f.label);
+        assert!(
+            o.position
+                .iter()
+                .zip(f.position)
+                .all(|(a, b)| (a - b).abs() < 1e-9),
+            "{name}: the box at {:?}",
+            o.position
+        );
+        let low = lifted
+            .pieces
+            .iter()
+            .flat_map(|p| &p.vertices)
+            .map(|v| v[2])
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            (low + 0.1).abs() < 1e-9,
+            "{name}: the floor slab's bottom at {low}"
+        );
+        let moved = MeshTruth::new(&lifted);
+        for vehicle in Vehicle::ALL {
+            for p in [[2.0, 2.0], [6.0, 2.0], [4.0, 0.8], [7.0, 1.0], [2.0, 0.1]] {
+                assert_eq!(
+                    moved.grid(vehicle).is_navigable(p),
+                    truth.grid(vehicle).is_navigable(p),
+                    "{name} {vehicle:?} {p:?}"
+                );
+            }
+            let d = |t: &MeshTruth| {
+                t.grid(vehicle)
+                    .geodesic_distance([2.0, 3.5], [6.0, 3.5])
+                    .unwrap()
+            };
+            assert!((d(&moved) - d(&truth)).abs() < 1e-9, "{name} {vehicle:?}");
+        }
+    }
+    std::fs::remove_dir_all(&base).unwrap();
+}
+
 #[test]
 fn metrics_score_geodesically_on_a_mesh_scene() {
     use gta_sim::episode::{EpisodeFile, TrajectoryFile, world_to_habitat};
@@ -132,7 +231,7 @@ fn metrics_score_geodesically_on_a_mesh_scene() {
         None,
         &trajectories,
         DistanceMode::Geodesic,
-        Vehicle::Rover,
+        Some(Vehicle::Rover),
     )
     .unwrap();
     let ne = geodesic.episodes[0].metrics.distance_to_goal;
@@ -142,7 +241,7 @@ fn metrics_score_geodesically_on_a_mesh_scene() {
         None,
         &trajectories,
         DistanceMode::Euclidean,
-        Vehicle::Rover,
+        Some(Vehicle::Rover),
     )
     .unwrap();
     assert!((straight.episodes[0].metrics.distance_to_goal - 4.0).abs() < 1e-9);

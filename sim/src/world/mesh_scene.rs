@@ -17,6 +17,11 @@
 //! such scans per wall before loading. A flat piece (a floor quad) has no hull volume: it is
 //! given a thickness of [`FLAT_THICKNESS_M`] below its plane.
 //!
+//! The floor: a scan's origin is rarely on its floor (a camera's start pose, say), so the scene
+//! is moved down to put its floor at `z = 0`, where the vehicles start and the grids are made:
+//! by the sidecar's `floor_z`, or by the height of the largest low level surface
+//! ([`detect_floor_z`]).
+//!
 //! Ground truth ([`MeshTruth`]): a cell of a vehicle's grid is floor if a ray cast down from
 //! the cell hits a level triangle near `z = 0`, and blocked if any triangle
 //! enters the vehicle's height band within its inflation (triangles clipped to the band,
@@ -78,6 +83,14 @@ pub enum Error {
     /// The mesh has no faces.
     #[error("{0}: the mesh has no faces")]
     Empty(String),
+    /// The sidecar's `floor_z` is not a finite number of metres.
+    #[error("{scene_id}: the sidecar's floor_z {floor_z} is not a finite height in metres")]
+    BadFloor {
+        /// The scene.
+        scene_id: String,
+        /// The value given.
+        floor_z: f64,
+    },
 }
 
 /// Which axis of the file points up.
@@ -306,6 +319,11 @@ pub struct Sidecar {
     /// The file's up axis.
     #[serde(default)]
     pub up: UpAxis,
+    /// The floor's height in the file (metres, after `scale` and `up`); absent: found from the
+    /// geometry ([`detect_floor_z`]). The scene is moved down by it, so that its floor lies at
+    /// `z = 0` like a generated house's; the rooms and objects here are given before that move.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub floor_z: Option<f64>,
     /// Named rooms.
     #[serde(default)]
     pub rooms: Vec<SidecarRoom>,
@@ -342,6 +360,33 @@ pub struct MeshScene {
     pub sidecar: Sidecar,
     /// The floor-plane bounds of all the geometry.
     pub bounds: Rect,
+    /// How far the file's geometry (and the sidecar's objects) was moved down to put the floor
+    /// at `z = 0`.
+    pub floor_offset_m: f64,
+}
+
+/// The height of the floor among `triangles` (world frame, z up): of the upward-facing level
+/// triangles, binned by height at 5 cm, the lowest bin with at least half the area of the
+/// largest (so a ceiling slab's top as large as the floor does not win, nor a few low steps);
+/// `None` without level, upward-facing geometry.
+pub fn detect_floor_z(triangles: impl IntoIterator<Item = [[f64; 3]; 3]>) -> Option<f64> {
+    const BIN_M: f64 = 0.05;
+    let mut area: BTreeMap<i64, (f64, f64)> = BTreeMap::new();
+    for t in triangles {
+        let n = cross(sub(t[1], t[0]), sub(t[2], t[0]));
+        let len = dot(n, n).sqrt();
+        if len <= 1e-12 || n[2] / len < 0.95 {
+            continue;
+        }
+        let z = (t[0][2] + t[1][2] + t[2][2]) / 3.0;
+        let e = area.entry((z / BIN_M).round() as i64).or_default();
+        e.0 += len / 2.0;
+        e.1 += z * len / 2.0;
+    }
+    let largest = area.values().map(|a| a.0).fold(0.0, f64::max);
+    area.values()
+        .find(|a| a.0 > 0.0 && a.0 >= largest / 2.0)
+        .map(|&(a, za)| za / a)
 }
 
 /// Whether `p` lies inside a polygon (any simple polygon; even-odd rule).
@@ -488,7 +533,7 @@ pub fn build(
     sidecar: Sidecar,
 ) -> Result<MeshScene, Error> {
     let s = sidecar.scale;
-    let world: Vec<[f64; 3]> = obj
+    let mut world: Vec<[f64; 3]> = obj
         .vertices
         .iter()
         .map(|&[x, y, z]| match sidecar.up {
@@ -496,6 +541,27 @@ pub fn build(
             UpAxis::Y => [x * s, -z * s, y * s],
         })
         .collect();
+    let floor = sidecar.floor_z.or_else(|| {
+        detect_floor_z(obj.groups.iter().flat_map(|g| {
+            g.triangles
+                .iter()
+                .filter_map(|t| Some([*world.get(t[0])?, *world.get(t[1])?, *world.get(t[2])?]))
+        }))
+    });
+    let floor_offset_m = floor.unwrap_or(0.0);
+    if !floor_offset_m.is_finite() {
+        return Err(Error::BadFloor {
+            scene_id,
+            floor_z: floor_offset_m,
+        });
+    }
+    for v in &mut world {
+        v[2] -= floor_offset_m;
+    }
+    let mut sidecar = sidecar;
+    for o in &mut sidecar.objects {
+        o.position[2] -= floor_offset_m;
+    }
     let mut pieces = Vec::new();
     for group in &obj.groups {
         let rgb = group
@@ -546,6 +612,7 @@ pub fn build(
         pieces,
         sidecar,
         bounds: Rect::new(lo, hi),
+        floor_offset_m,
     })
 }
 
