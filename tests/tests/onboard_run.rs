@@ -218,9 +218,9 @@ fn rig(autopilot: &str, domain: u16) -> Rig {
                 &format!("udp:127.0.0.1:{mav_port}"),
                 "--mavlink-listen",
                 "udp:127.0.0.1:0",
-                // a quarter of the default's pixels: whole frames arrive on a loaded machine
+                // 320x240 at 15 Hz over DDS: delivered whole beside other SIL tests (camera-rate-bench)
                 "--camera",
-                "160x120@15",
+                "320x240@15",
                 "--ros-domain",
                 &domain.to_string(),
                 "--duration-s",
