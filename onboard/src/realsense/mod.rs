@@ -1,5 +1,7 @@
 //! The RealSense camera. The frame handling is plain Rust (no librealsense), unit-tested on
-//! framesets laid out as librealsense delivers them; the device code ([`device`], cargo feature
+//! framesets laid out as librealsense delivers them and on framesets recorded through
+//! librealsense (`tests/data/realsense/`, a software device standing in for the camera); the
+//! device code ([`device`], cargo feature
 //! `realsense`) is the thin part that talks to librealsense2 through `realsense-rust`.
 //!
 //! - [`convert`]: a depth frame in device units with the device's depth scale and the colour

@@ -1,5 +1,6 @@
 //! Frame conversion and clock mapping on framesets laid out as librealsense delivers them
-//! (padded rows, BGR colour, a non-default depth scale).
+//! (padded rows, BGR colour, a non-default depth scale), and on framesets recorded through
+//! librealsense 2.59 (`tests/data/realsense/record.py`).
 
 use super::*;
 
@@ -283,4 +284,203 @@ fn the_camera_is_reopened_after_a_loss_or_a_stall_and_reopens_are_counted() {
         !r.stalled(ms(7000)),
         "the open counts as the last sign of life"
     );
+}
+
+/// The framesets `tests/data/realsense/record.py` recorded through librealsense 2.59
+/// (pyrealsense2's software device standing in for a D435: a depth and a colour sensor with
+/// their own intrinsics and a depth → colour extrinsic, streamed in real time, paired by
+/// librealsense's syncer and aligned to colour by its `align`).
+struct Recorded {
+    meta: serde_json::Value,
+    blob: Vec<u8>,
+}
+
+impl Recorded {
+    fn load() -> Self {
+        let meta = serde_json::from_str(include_str!("../../tests/data/realsense/frames.json"))
+            .expect("frames.json");
+        let blob =
+            zstd::decode_all(&include_bytes!("../../tests/data/realsense/frames.bin.zst")[..])
+                .expect("frames.bin.zst");
+        Self { meta, blob }
+    }
+
+    fn framesets(&self) -> &[serde_json::Value] {
+        self.meta["framesets"].as_array().expect("framesets")
+    }
+
+    fn bytes(&self, part: &serde_json::Value) -> &[u8] {
+        let at = |k: &str| usize::try_from(part[k].as_u64().expect(k)).expect(k);
+        &self.blob[at("offset")..at("offset") + at("bytes")]
+    }
+}
+
+fn f32_of(v: &serde_json::Value) -> f32 {
+    v.as_f64().expect("a number") as f32
+}
+
+fn u16s(bytes: &[u8]) -> Vec<u16> {
+    // librealsense hands over Z16 in the host's byte order (little-endian on x86 and arm64)
+    bytes
+        .chunks_exact(2)
+        .map(|b| u16::from_le_bytes([b[0], b[1]]))
+        .collect()
+}
+
+fn raw_of<'a>(rec: &'a Recorded, fs: &serde_json::Value, depth: &'a [u16]) -> RawFrameset<'a> {
+    let i = &fs["intrinsics"];
+    assert_eq!(
+        fs["color_format"], "format.rgb8",
+        "the format the device asks for"
+    );
+    RawFrameset {
+        depth,
+        depth_stride_bytes: fs["depth"]["stride_bytes"].as_u64().unwrap() as usize,
+        depth_scale: f32_of(&fs["depth_units"]),
+        color: rec.bytes(&fs["color"]),
+        color_stride_bytes: fs["color"]["stride_bytes"].as_u64().unwrap() as usize,
+        color_format: ColorFormat::Rgb8,
+        intrinsics: RsIntrinsics {
+            width: i["width"].as_u64().unwrap() as u32,
+            height: i["height"].as_u64().unwrap() as u32,
+            ppx: f32_of(&i["ppx"]),
+            ppy: f32_of(&i["ppy"]),
+            fx: f32_of(&i["fx"]),
+            fy: f32_of(&i["fy"]),
+            coeffs: [0.0; 5],
+        },
+    }
+}
+
+#[test]
+fn recorded_librealsense_framesets_convert_to_millimetres_aligned_to_colour() {
+    let rec = Recorded::load();
+    let m = &rec.meta;
+    let (w, h) = (160usize, 120usize);
+    assert_eq!(
+        (m["width"].as_u64(), m["height"].as_u64()),
+        (Some(160), Some(120))
+    );
+    let di = &m["depth_intrinsics"];
+    let ci = &m["color_intrinsics"];
+    let get = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
+    let r: Vec<f64> = m["depth_to_color"]["rotation_column_major"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let t: Vec<f64> = m["depth_to_color"]["translation_m"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(rec.framesets().len(), 3);
+    for fs in rec.framesets() {
+        let depth = u16s(rec.bytes(&fs["depth"]));
+        let frame = convert(&raw_of(&rec, fs, &depth), Timestamp::from_ns(0)).unwrap();
+        // The aligned frame has the colour camera's intrinsics, and librealsense's 1 mm units
+        // (as an f32: 0.0010000000474974513) are taken as exact millimetres.
+        let intr = frame.intrinsics;
+        assert_eq!((intr.width, intr.height), (160, 120));
+        assert!((intr.fx - get(ci, "fx")).abs() < 1e-4 && (intr.cy - get(ci, "ppy")).abs() < 1e-4);
+        assert_eq!(frame.frame_id, COLOR_OPTICAL_FRAME);
+        assert_eq!(
+            frame.color,
+            rec.bytes(&fs["color"]),
+            "RGB8 without padding is kept"
+        );
+        let DepthData::Millimetres(mm) = &frame.depth else {
+            panic!("millimetres expected");
+        };
+        assert_eq!(mm, &depth, "1 mm units are copied as they are");
+        // Checked against the depth the device was fed, reprojected here: each depth pixel,
+        // through the extrinsic, lands on a colour pixel whose aligned depth is that pixel's
+        // value or a neighbour's (librealsense copies the depth camera's z and splats each
+        // pixel over its footprint in the colour image, the later pixel winning).
+        let source = u16s(rec.bytes(&fs["source_depth"]));
+        let (mut checked, mut agree, mut valid) = (0, 0, 0);
+        for v in 0..h {
+            for u in 0..w {
+                let z = f64::from(source[v * w + u]) / 1000.0;
+                let p = [
+                    (u as f64 - get(di, "ppx")) / get(di, "fx") * z,
+                    (v as f64 - get(di, "ppy")) / get(di, "fy") * z,
+                    z,
+                ];
+                let q: Vec<f64> = (0..3)
+                    .map(|row| r[row] * p[0] + r[3 + row] * p[1] + r[6 + row] * p[2] + t[row])
+                    .collect();
+                let uc = (get(ci, "fx") * q[0] / q[2] + get(ci, "ppx")).round();
+                let vc = (get(ci, "fy") * q[1] / q[2] + get(ci, "ppy")).round();
+                if z == 0.0 || !(0.0..w as f64).contains(&uc) || !(0.0..h as f64).contains(&vc) {
+                    continue;
+                }
+                checked += 1;
+                let got = mm[vc as usize * w + uc as usize];
+                let around = (v.saturating_sub(1)..(v + 2).min(h))
+                    .flat_map(|y| (u.saturating_sub(1)..(u + 2).min(w)).map(move |x| (x, y)))
+                    .map(|(x, y)| source[y * w + x]);
+                let (lo, hi) = around.fold((u16::MAX, 0), |(lo, hi), d| (lo.min(d), hi.max(d)));
+                if (lo..=hi).contains(&got) {
+                    agree += 1;
+                }
+            }
+        }
+        valid += mm.iter().filter(|&&d| d > 0).count();
+        assert!(
+            checked > w * h / 2,
+            "{checked} pixels land in the colour image"
+        );
+        assert!(
+            agree * 100 >= checked * 98,
+            "frame {}: {agree} of {checked} reprojected pixels hold their own or a neighbour's depth",
+            fs["source_frame"]
+        );
+        // The colour camera's narrower view is filled, less the holes splatting leaves.
+        assert!(valid * 100 >= w * h * 90, "{valid} pixels with depth");
+    }
+}
+
+#[test]
+fn recorded_framesets_are_stamped_from_their_hardware_clock() {
+    let rec = Recorded::load();
+    let mut intake = Intake::new(Duration::from_millis(500));
+    let mut stamps = vec![];
+    for (k, fs) in rec.framesets().iter().enumerate() {
+        let depth = u16s(rec.bytes(&fs["depth"]));
+        let hw_ms = fs["timestamp_ms"].as_f64().unwrap();
+        // Delivered 3 ms after exposure, the middle one 12 ms (a USB hiccup): the offset is
+        // the least delayed frame's, so the late one keeps its place on the device's clock.
+        let delay_ms = if k == 1 { 12.0 } else { 3.0 };
+        let now = Timestamp::from_ns(((hw_ms + delay_ms) * 1e6).round() as i64);
+        let frame = intake
+            .take(&raw_of(&rec, fs, &depth), hw_ms, now)
+            .expect("delivered");
+        let expected = if k == 1 { now.ns - 9_000_000 } else { now.ns };
+        assert!(
+            (frame.stamp.ns - expected).abs() < 1_000,
+            "frame {k}: stamp {} for arrival {}",
+            frame.stamp.ns,
+            now.ns
+        );
+        stamps.push(frame.stamp.ns);
+    }
+    assert_eq!(intake.stats().delivered, 3);
+    // As far apart as the device stamped them (30 Hz).
+    for w in stamps.windows(2) {
+        let dt_ms = (w[1] - w[0]) as f64 / 1e6;
+        assert!((dt_ms - 1000.0 / 30.0).abs() < 0.01, "{dt_ms}");
+    }
+    // The same frame again is refused as out of order.
+    let fs = &rec.framesets()[2];
+    let depth = u16s(rec.bytes(&fs["depth"]));
+    let again = intake.take(
+        &raw_of(&rec, fs, &depth),
+        fs["timestamp_ms"].as_f64().unwrap(),
+        Timestamp::from_ns(stamps[2] + 40_000_000),
+    );
+    assert!(again.is_none());
+    assert_eq!(intake.stats().out_of_order, 1);
 }
