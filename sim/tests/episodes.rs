@@ -18,7 +18,7 @@ use gta_sim::episode::instruction::{NEAR_M, ObjectRef, PASS_M, PathGeometry, Ste
 use gta_sim::episode::{self, EpisodeFile, GroundTruthFile, TrajectoryFile};
 use gta_sim::eval::{self, DistanceMode};
 use gta_sim::metrics::Trajectory;
-use gta_sim::truth::{GroundTruth, Vehicle};
+use gta_sim::truth::{CELL_M, GroundTruth, NavGrid, START_COLUMN, Vehicle};
 use gta_sim::world::{Scene, generate_house};
 
 fn xy(p: [f64; 3]) -> [f64; 2] {
@@ -454,6 +454,13 @@ fn the_shipped_benchmark_loads_and_its_references_score_perfectly() {
             (scene, truth)
         });
         check_episode(scene, truth, &spec);
+        // Nothing over or beside the start the drone could not take off through.
+        let column = NavGrid::with_profile(scene, START_COLUMN, CELL_M);
+        assert!(
+            column.is_navigable([spec.start[0], spec.start[1]]),
+            "{}: the start's column is not free",
+            e.episode_id
+        );
         let id = e.episode_id.to_string();
         let dense = &gt[&id].locations;
         assert_eq!(dense.first(), Some(&e.start_position));

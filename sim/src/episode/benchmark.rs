@@ -163,7 +163,9 @@ impl Benchmark {
              - `{NAME}_gt.json`: the dense reference of each episode every {GT_STEP_M} m \
              (`locations`, R2R-CE `*_gt.json` layout) for nDTW.\n\n\
              Reference paths are geodesic shortest paths on the rover's ground-truth grid (5 cm \
-             cells, inflated by 0.22 m). Score an agent with `gta-sim metrics --episodes \
+             cells, inflated by 0.22 m). Every start suits both vehicles: nothing stands within \
+             0.25 m of it from the floor up to 1.6 m (the drone takes off there; before episode \
+             generator version 5 a start could lie under a table). Score an agent with `gta-sim metrics --episodes \
              sim/benchmark/{NAME}.json --gt sim/benchmark/{NAME}_gt.json --trajectories FILE`.\n",
             SEEDS.start(),
             SEEDS.end(),

@@ -1,7 +1,8 @@
 //! VLN episodes generated from a scene and a seed.
 //!
 //! An episode starts at a navigable point of some room with a seeded heading (a multiple of
-//! 15°) and ends at a goal: the reachable cell nearest to a landmark object (within
+//! 15°), where both vehicles can start (the [`START_COLUMN`] is free: nothing over it the drone
+//! could not take off through), and ends at a goal: the reachable cell nearest to a landmark object (within
 //! [`NEAR_M`](super::instruction::NEAR_M) of its footprint, in its room) or a point in a target
 //! room. The reference path is the geodesic shortest path on the vehicle's ground-truth grid
 //! (the rover's by default; the drone's at its flight height). Episodes shorter than
@@ -22,12 +23,12 @@ use super::{
     habitat_rotation_to_yaw, habitat_to_world, world_to_habitat, yaw_to_habitat_rotation,
 };
 use crate::rng::Rng;
-use crate::truth::{GroundTruth, NavGrid, Vehicle};
+use crate::truth::{CELL_M, GroundTruth, NavGrid, START_COLUMN, Vehicle};
 use crate::world::{Object, Scene};
 
 /// The version of the episode generator; bumped whenever the same scene and seed would give
 /// other episodes.
-pub const EPISODE_GENERATOR_VERSION: u32 = 4;
+pub const EPISODE_GENERATOR_VERSION: u32 = 5;
 /// Episodes shorter than this (geodesic) are rejected.
 pub const MIN_GEODESIC_M: f64 = 3.0;
 /// A path at least this long is long-horizon whatever rooms it crosses.
@@ -387,10 +388,11 @@ fn goal_near(
     best.map(|(c, _)| c)
 }
 
-/// A random navigable start cell in a random room.
+/// A random navigable start cell in a random room, its [`START_COLUMN`] free on `column`.
 fn random_start<'s>(
     scene: &'s Scene,
     grid: &NavGrid,
+    column: &NavGrid,
     rng: &mut Rng,
 ) -> Option<([f64; 2], &'s str)> {
     let room = rng.pick(&scene.rooms)?;
@@ -401,7 +403,7 @@ fn random_start<'s>(
     ];
     let (index, _) = grid.grid().nearest_free(p, 0.5)?;
     let c = grid.grid().centre_of_index(index);
-    (scene.room_at(c)?.id == room.id).then_some((c, room.id.as_str()))
+    (scene.room_at(c)?.id == room.id && column.is_navigable(c)).then_some((c, room.id.as_str()))
 }
 
 fn adjacent(scene: &Scene, a: &str, b: &str) -> bool {
@@ -478,6 +480,7 @@ const GOALS_PER_START: usize = 8;
 fn attempt(
     scene: &Scene,
     grid: &NavGrid,
+    column: &NavGrid,
     vehicle: Vehicle,
     group: Group,
     rng: &mut Rng,
@@ -486,7 +489,7 @@ fn attempt(
     // Positions are rounded before any distance is measured from them, so what the file says is
     // exactly what was measured (line of sight through cell corners is sensitive to the last
     // bit of a coordinate).
-    let (start, start_room) = random_start(scene, grid, rng)?;
+    let (start, start_room) = random_start(scene, grid, column, rng)?;
     let start = start.map(round_m);
     let start_yaw_rad = round_to((rng.below(24) as f64 * 15.0).to_radians(), 1e9);
     let from_start = grid.distance_field(start)?;
@@ -585,6 +588,7 @@ pub fn generate_episodes(
     params: &GenerateParams,
 ) -> Vec<EpisodeSpec> {
     let grid = truth.grid(params.vehicle);
+    let column = NavGrid::with_profile(scene, START_COLUMN, CELL_M);
     let mut out = Vec::new();
     let mut used: Vec<(String, String)> = Vec::new();
     if params.groups.is_empty() {
@@ -599,7 +603,7 @@ pub fn generate_episodes(
         let mut rng = Rng::stream(params.seed, 0xE915_0DE5 + vehicle_stream + k as u64);
         for _ in 0..MAX_ATTEMPTS {
             if let Some((mut spec, key)) =
-                attempt(scene, grid, params.vehicle, group, &mut rng, &used)
+                attempt(scene, grid, &column, params.vehicle, group, &mut rng, &used)
             {
                 spec.episode_id = EpisodeId::Number(params.first_id + out.len() as u64);
                 used.push(key);

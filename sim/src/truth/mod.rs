@@ -59,6 +59,15 @@ impl Vehicle {
     }
 }
 
+/// What an episode's start must leave free, whichever vehicle runs it: the wider footprint (the
+/// drone's) from the floor up to the top of the drone's flight band, since the drone takes off
+/// there (a start under a table suits the rover's grid but not a take-off).
+pub const START_COLUMN: VehicleProfile = VehicleProfile {
+    radius_m: 0.2,
+    margin_m: 0.05,
+    band_m: [0.0, 1.6],
+};
+
 /// What a vehicle's navigability grid is built from.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct VehicleProfile {
