@@ -2,6 +2,7 @@
 //!
 //! This crate may depend on every other crate. Its tests live in `tests/tests/`.
 
+pub mod link_server;
 pub mod mirror;
 pub mod openai_server;
 pub mod workspace;

@@ -17,12 +17,12 @@
     reason = "test code: a failed unwrap is a failed test"
 )]
 
-use std::net::{SocketAddr, UdpSocket};
+use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
-use gta_offboard::link::{self, ServerConfig, ServerCredentials, TokenStore};
 use gta_onboard::config::{Config, RoverPoseSource};
+use gta_tests::link_server::TestServer;
 use gta_tests::workspace::{binary, root};
 
 /// The simulator, killed on drop (its log's tail printed when the test fails).
@@ -112,42 +112,9 @@ fn line<'a>(lines: &'a [(String, bool, String)], name: &str) -> &'a (String, boo
         .unwrap_or_else(|| panic!("no {name:?} line in {lines:?}"))
 }
 
-struct Link {
-    rt: tokio::runtime::Runtime,
-    addr: SocketAddr,
-    fingerprint: String,
-    token: String,
-    running: link::RunningServer,
-}
-
-fn server(robot: &str) -> Link {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let creds = ServerCredentials::generate_localhost().unwrap();
-    let mut tokens = TokenStore::new();
-    let token = tokens.issue(robot).unwrap();
-    let server = rt
-        .block_on(link::serve(
-            "127.0.0.1:0".parse().unwrap(),
-            &creds,
-            ServerConfig::new(tokens),
-        ))
-        .unwrap();
-    Link {
-        rt,
-        addr: server.addr,
-        fingerprint: creds.fingerprint.clone(),
-        token,
-        running: server,
-    }
-}
-
-fn write_config(dir: &Path, mut c: Config, s: &Link, domain: u16) -> PathBuf {
-    c.server.address = s.addr.to_string();
-    c.server.fingerprint = Some(s.fingerprint.clone());
+fn write_config(dir: &Path, mut c: Config, s: &TestServer, domain: u16) -> PathBuf {
+    c.server.address = s.addr().to_string();
+    c.server.fingerprint = Some(s.creds.fingerprint.clone());
     c.ros2.domain_id = Some(domain);
     c.recording.dir = dir.join("recordings");
     let path = dir.join("robot.toml");
@@ -164,7 +131,7 @@ fn example(name: &str) -> Config {
 fn check_passes_on_the_simulated_rover_and_fails_only_the_server_with_an_unknown_token() {
     const DOMAIN: u16 = 226;
     let dir = scratch("rover");
-    let s = server("sim-rover");
+    let s = TestServer::start("sim-rover").unwrap();
     let _sim = start_sim(
         &dir,
         &[
@@ -222,7 +189,7 @@ fn check_passes_on_the_simulated_rover_and_fails_only_the_server_with_an_unknown
         .collect();
     assert_eq!(failed, ["server"], "{lines:?}");
     assert!(line(&lines, "server").2.contains("refused"), "{lines:?}");
-    s.rt.block_on(s.running.shutdown()).unwrap();
+    s.shutdown().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -230,7 +197,7 @@ fn check_passes_on_the_simulated_rover_and_fails_only_the_server_with_an_unknown
 fn check_passes_on_the_simulated_px4_drone_and_names_what_is_missing_without_it() {
     const DOMAIN: u16 = 227;
     let dir = scratch("drone");
-    let s = server("sim-drone");
+    let s = TestServer::start("sim-drone").unwrap();
     let mav_port = free_udp_port();
     let sim = start_sim(
         &dir,
@@ -292,6 +259,6 @@ fn check_passes_on_the_simulated_px4_drone_and_names_what_is_missing_without_it(
         line(&lines, "server").1,
         "the server is still up: {lines:?}"
     );
-    s.rt.block_on(s.running.shutdown()).unwrap();
+    s.shutdown().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
 }

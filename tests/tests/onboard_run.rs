@@ -27,6 +27,7 @@ use gta_onboard::config::{Config, MavlinkFlavor};
 use gta_proto::wire::{
     AckReason, ActionStatus, AlertKind, ControlMode, GoTo, Scan, Vec3, downlink,
 };
+use gta_tests::link_server::TestServer;
 use gta_tests::mirror::{ack_of, position, wait_for};
 use gta_tests::workspace::{binary, root};
 
@@ -184,21 +185,13 @@ fn rig(autopilot: &str, domain: u16) -> Rig {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
 
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let creds = ServerCredentials::generate_localhost().unwrap();
-    let mut tokens = TokenStore::new();
-    let token = tokens.issue(ROBOT).unwrap();
-    let server = rt
-        .block_on(link::serve(
-            "127.0.0.1:0".parse().unwrap(),
-            &creds,
-            ServerConfig::new(tokens.clone()),
-        ))
-        .unwrap();
+    let TestServer {
+        rt,
+        creds,
+        tokens,
+        token,
+        server,
+    } = TestServer::start(ROBOT).unwrap();
 
     let mav_port = free_udp_port();
     let report = dir.join("sim-report.json");

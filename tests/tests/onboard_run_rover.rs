@@ -33,9 +33,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use gta_offboard::link::{self, Mirror, ServerConfig, ServerCredentials, TokenStore};
+use gta_offboard::link::Mirror;
 use gta_onboard::config::Config;
 use gta_proto::wire::{AckReason, ActionStatus, GoTo, Scan, Vec3, downlink};
+use gta_tests::link_server::TestServer;
 use gta_tests::mirror::{ack_of, position, wait_for};
 use gta_tests::workspace::{binary, root};
 
@@ -251,21 +252,13 @@ fn scenario(go_to: bool, pwm: bool) {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
 
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
-    let creds = ServerCredentials::generate_localhost().unwrap();
-    let mut tokens = TokenStore::new();
-    let token = tokens.issue(ROBOT).unwrap();
-    let server = rt
-        .block_on(link::serve(
-            "127.0.0.1:0".parse().unwrap(),
-            &creds,
-            ServerConfig::new(tokens.clone()),
-        ))
-        .unwrap();
+    let TestServer {
+        rt,
+        creds,
+        token,
+        server,
+        ..
+    } = TestServer::start(ROBOT).unwrap();
 
     // The simulator: its start pose (the odom frame's origin) and control port from stdout.
     let report = dir.join("sim-report.json");
@@ -281,8 +274,8 @@ fn scenario(go_to: bool, pwm: bool) {
             "--ros-domain",
         ])
         .arg(DOMAIN.to_string())
-        // 5 Hz: at 15 Hz the camera's fragmented images stopped arriving here whenever the
-        // machine was loaded (other builds on the 2 cores).
+        // 5 Hz, chosen when whole frames stopped arriving at 15 Hz on a loaded machine (which
+        // camera-rate-bench no longer shows); kept, as the scan needs no more.
         .args(["--camera", "320x240@5", "--control", "tcp:127.0.0.1:0"])
         .args(["--duration-s", "900", "--report"])
         .arg(&report)

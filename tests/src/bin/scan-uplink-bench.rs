@@ -20,9 +20,10 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
-use gta_offboard::link::{self, Hub, ServerConfig, ServerCredentials, TokenStore};
+use gta_offboard::link::{self, Hub};
 use gta_onboard::config::Config;
 use gta_proto::wire::{ActionStatus, Scan, downlink};
+use gta_tests::link_server::TestServer;
 use gta_tests::workspace::{build_release, release_path, root};
 
 const ROBOT: &str = "sim-rover";
@@ -94,16 +95,13 @@ fn main() -> anyhow::Result<()> {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir)?;
 
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?;
-    let creds = ServerCredentials::generate_localhost()?;
-    let mut tokens = TokenStore::new();
-    let token = tokens.issue(ROBOT)?;
-    let mut server_config = ServerConfig::new(tokens);
-    server_config.uplink_budget_bytes_per_s = budget;
-    let server = rt.block_on(link::serve("127.0.0.1:0".parse()?, &creds, server_config))?;
+    let TestServer {
+        rt,
+        creds,
+        token,
+        server,
+        ..
+    } = TestServer::start_with(ROBOT, |c| c.uplink_budget_bytes_per_s = budget)?;
     let hub = server.hub.clone();
 
     let mut sim = Command::new(release_path("gta-sim"))
