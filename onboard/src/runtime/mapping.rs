@@ -57,6 +57,11 @@ pub struct MappingStats {
     pub last_processed: Option<Timestamp>,
     /// The stamp of a frame waiting for a pose newer than itself.
     pub waiting_for_pose: Option<Timestamp>,
+    /// Pose (and servo angle) lookups done, each counted once it has ended (with
+    /// [`Self::waiting_for_pose`] set by then if it failed): a lockstep tick that has taken in
+    /// new poses waits for two more, so that its decision does not depend on whether the
+    /// mapping thread had looked again yet.
+    pub lookups: u64,
     /// The map version after it.
     pub map_version: u64,
     /// Frames integrated over the last second (of capture time).
@@ -180,15 +185,19 @@ fn mapping_loop(
         // still, a paused or lockstep simulator, waits with it).
         let mut looked = lookup(frame.stamp);
         let wall_bound = crate::hal::WallDeadline::after(POSE_WAIT);
-        while looked.is_err() && !stop.load(Ordering::SeqCst) {
+        loop {
+            {
+                let mut s = stats.lock().unwrap_or_else(PoisonError::into_inner);
+                s.waiting_for_pose = looked.is_err().then_some(frame.stamp);
+                s.lookups += 1;
+            }
+            if looked.is_ok() || stop.load(Ordering::SeqCst) {
+                break;
+            }
             let late = setup.clock.now().ns - frame.stamp.ns > POSE_WAIT.as_nanos() as i64;
             if late && wall_bound.passed() {
                 break;
             }
-            stats
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner)
-                .waiting_for_pose = Some(frame.stamp);
             std::thread::sleep(Duration::from_millis(1));
             looked = lookup(frame.stamp);
         }

@@ -1201,7 +1201,20 @@ impl Stepper {
             wait(1, "the camera frame", &mut || {
                 self.frames.last_queued().is_some_and(|t| t.ns >= frame_ns)
             });
-            wait(2, "the mapping", &mut || self.mapping_caught_up(frame_ns));
+        }
+        // The mapping, every tick (not only one that rendered a frame): a frame waiting for the
+        // pose or servo angle after it is integrated once this tick's states bring them, and
+        // what the control loop decides next (a scan view taken, the map a decision sees) must
+        // not depend on whether the mapping thread got there first.
+        let frame_ns = *self
+            .last_frame
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        if let Some(frame_ns) = frame_ns {
+            let since = self.mapping_lookups();
+            wait(2, "the mapping", &mut || {
+                self.mapping_caught_up(frame_ns, since)
+            });
         }
         {
             let mut t = self.timing.lock().unwrap_or_else(PoisonError::into_inner);
@@ -1249,23 +1262,25 @@ impl Stepper {
         }
     }
 
+    /// The mapping thread's pose lookups so far ([`mapping::MappingStats::lookups`]).
+    fn mapping_lookups(&self) -> u64 {
+        self.mapping.get().map_or(0, |stats| {
+            stats.lock().unwrap_or_else(PoisonError::into_inner).lookups
+        })
+    }
+
     /// Whether the mapping is done with every frame up to `frame_ns` that it can integrate: all
     /// of them, but for one still waiting for a pose (a rover: or a servo angle) newer than
-    /// itself that the simulator has not sent yet (it comes with the next tick). True before the
-    /// mapping runs.
-    fn mapping_caught_up(&self, frame_ns: i64) -> bool {
+    /// itself that the simulator has not sent yet (it comes with the next tick), known once two
+    /// lookups have ended since `since` (the count taken after the tick's poses were taken in:
+    /// the second of them began after that). True before the mapping runs.
+    fn mapping_caught_up(&self, frame_ns: i64, since: u64) -> bool {
         let Some(stats) = self.mapping.get() else {
             return true;
         };
         let s = *stats.lock().unwrap_or_else(PoisonError::into_inner);
-        let pose_ns = match (self.autopilot.get(), self.rover.get()) {
-            (Some(ap), _) => ap.pose().map(|p| i64::from(p.time_boot_ms) * 1_000_000),
-            (None, Some(rover)) => rover.state_ns(),
-            (None, None) => None,
-        }
-        .unwrap_or(i64::MIN);
         s.last_processed.is_some_and(|t| t.ns >= frame_ns)
-            || s.waiting_for_pose.is_some_and(|t| pose_ns < t.ns)
+            || (s.waiting_for_pose.is_some() && s.lookups >= since + 2)
     }
 
     /// Waits (wall time, at most [`TAKE_IN_WAIT`]) until the mapping has caught up with the
@@ -1279,7 +1294,8 @@ impl Stepper {
             return;
         };
         let until = wall_now() + TAKE_IN_WAIT;
-        while !self.mapping_caught_up(frame_ns) && wall_now() < until {
+        let since = self.mapping_lookups();
+        while !self.mapping_caught_up(frame_ns, since) && wall_now() < until {
             std::thread::sleep(Duration::from_micros(200));
         }
     }
