@@ -598,11 +598,8 @@ impl Steppable for RoverServer {
         (s.position.into(), s.yaw_rad())
     }
 
-    /// Only with the servo on the emulated PWM channel: with the key in every lockstep reply
-    /// the rover's lockstep runs stopped repeating step for step (not understood yet; the
-    /// determinism test in `tests/tests/mission.rs` showed it).
     fn servo_rad(&self) -> Option<f64> {
-        self.pwm.as_ref().map(|_| self.sim.state().servo_rad)
+        Some(self.sim.state().servo_rad)
     }
 
     fn lockstep_info(&self) -> Option<control::LockstepInfo> {
