@@ -201,8 +201,12 @@ fn metrics_scores_geodesic_episodes() {
         path(&f.gt),
     ]));
     assert_eq!(r["distance"], "geodesic");
-    assert_eq!(r["vehicle"], "rover");
+    // No --vehicle: each episode on its own vehicle's grid (these carry no info.gta and are in
+    // a one-storey house: the rover's), named per episode.
+    assert_eq!(r["vehicle"], Value::Null);
     let (perfect, idle) = (&r["episodes"][0], &r["episodes"][1]);
+    assert_eq!(perfect["vehicle"], "rover");
+    assert_eq!(idle["vehicle"], "rover");
     assert_eq!(perfect["episode_id"], "1");
     assert!(close(&perfect["distance_to_goal"], 0.0), "{perfect}");
     assert!(
