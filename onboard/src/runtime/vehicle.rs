@@ -283,18 +283,6 @@ pub struct RoverSync {
 }
 
 impl RoverSync {
-    /// Up to when (ns) both the pose and the servo angle (if used) are known: the older of the
-    /// newest odometry and the newest servo state.
-    pub fn state_ns(&self) -> Option<i64> {
-        let f = lock(&self.feed);
-        let pose = f.poses.latest().map(|s| s.stamp.ns);
-        if self.servo_enabled {
-            pose.min(f.angles.latest().map(|s| s.stamp.ns))
-        } else {
-            pose
-        }
-    }
-
     /// Whether the rover has taken in the odometry and servo state up to these stamps (a servo
     /// it does not use is not waited for).
     pub fn has_state(&self, odom_ns: Option<i64>, servo_ns: Option<i64>) -> bool {
