@@ -3,6 +3,7 @@
 //! over ros2-client (`RustDDS`) without a ROS 2 installation.
 
 pub mod camera;
+pub mod costmap;
 pub mod drone;
 pub mod msgs;
 pub mod nav2;

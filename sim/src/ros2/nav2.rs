@@ -1,7 +1,11 @@
-//! The emulated Nav2 navigator, without DDS: plans a goal on the rover's ground-truth grid
-//! (the geodesic shortest path), tracks the path with a regulated pure-pursuit controller, turns
-//! to the goal heading, and aborts like Nav2 does when the goal sits in an obstacle, cannot be
-//! reached, or the rover makes no progress after its recoveries. Stepped by simulation time.
+//! The emulated Nav2 navigator, without DDS: plans a goal on the rover's ground-truth grid with
+//! an inflation cost that keeps the path clear of obstacles where there is room ([`costmap`]),
+//! tracks the path with a regulated pure-pursuit controller whose lookahead shortens until the
+//! arc to it stays on free cells, turns to the goal heading, and aborts like Nav2 does when the
+//! goal sits in an obstacle, cannot be reached, or the rover makes no progress after its
+//! recoveries. Stepped by simulation time.
+//!
+//! [`costmap`]: super::costmap
 //!
 //! Error codes are Nav2's (Jazzy) planner and controller codes, which `bt_navigator` passes up as
 //! the `NavigateToPose` result's `error_code`: `ComputePathToPose` 204 `GOAL_OUTSIDE_MAP`,
@@ -10,7 +14,8 @@
 
 use nalgebra::Vector2;
 
-use crate::truth::{DistanceField, NavGrid};
+use super::costmap::{CostField, CostParams, Costmap};
+use crate::truth::NavGrid;
 use crate::vehicle::rover::{MAX_SPEED_MPS, Twist};
 
 /// Why a goal was aborted.
@@ -51,6 +56,12 @@ impl AbortReason {
 pub struct NavParams {
     /// Pure-pursuit lookahead distance.
     pub lookahead_m: f64,
+    /// The shortest lookahead: where the arc to the lookahead point crosses a blocked cell, the
+    /// lookahead shrinks towards this (Nav2's regulated pure pursuit checks its arc the same
+    /// way).
+    pub min_lookahead_m: f64,
+    /// The planner's inflation cost.
+    pub costs: CostParams,
     /// Cruise speed.
     pub speed_mps: f64,
     /// Largest yaw rate the controller asks for.
@@ -76,6 +87,8 @@ impl Default for NavParams {
     fn default() -> Self {
         Self {
             lookahead_m: 0.4,
+            min_lookahead_m: 0.15,
+            costs: CostParams::default(),
             speed_mps: MAX_SPEED_MPS,
             max_yaw_rate_radps: 1.0,
             rotate_first_rad: 0.8,
@@ -158,6 +171,7 @@ struct Active {
 #[derive(Debug, Clone)]
 pub struct Navigator {
     grid: NavGrid,
+    costmap: Costmap,
     params: NavParams,
     active: Option<Active>,
     last: NavStatus,
@@ -173,6 +187,7 @@ impl Navigator {
     /// A navigator planning on `grid` (the rover's ground-truth grid, in the planning frame).
     pub fn new(grid: NavGrid, params: NavParams) -> Self {
         Self {
+            costmap: Costmap::new(grid.grid().clone(), params.costs),
             grid,
             params,
             active: None,
@@ -221,7 +236,8 @@ impl Navigator {
         if !self.grid.is_navigable(goal) {
             return Err(AbortReason::GoalOccupied);
         }
-        let field = DistanceField::new(g, goal, g.cell_m()).ok_or(AbortReason::GoalOccupied)?;
+        let field =
+            CostField::new(&self.costmap, goal, g.cell_m()).ok_or(AbortReason::GoalOccupied)?;
         if g.nearest_free(from, self.grid.snap_m()).is_none() {
             return Err(AbortReason::StartOccupied);
         }
@@ -361,9 +377,8 @@ impl Navigator {
                     return (Twist::default(), NavStatus::Running);
                 }
                 a.segment = closest_segment(&a.path, a.segment, here);
-                let target = lookahead_point(&a.path, a.segment, here, p.lookahead_m);
+                let (target, alpha) = clear_lookahead(&self.grid, &a.path, a.segment, pose, &p);
                 let d = target - here;
-                let alpha = wrap(d.y.atan2(d.x) - pose.yaw);
                 if alpha.abs() > p.rotate_first_rad {
                     a.speed_mps = 0.0;
                     let w = (1.5 * alpha).clamp(-p.max_yaw_rate_radps, p.max_yaw_rate_radps);
@@ -415,7 +430,7 @@ const ESCAPE_M: f64 = 0.3;
 /// inflation margin, in a free cell cut off from the goal. Like Nav2's planners, which start
 /// from a cell in the inflation layer, plan from the nearest point around it (rings of 5 cm to
 /// [`ESCAPE_M`], 16 directions) that reaches the goal, the shortest way on at the nearest ring.
-fn escape(field: &DistanceField<'_>, from: [f64; 2]) -> Option<Vec<[f64; 2]>> {
+fn escape(field: &CostField<'_>, from: [f64; 2]) -> Option<Vec<[f64; 2]>> {
     const STEP_M: f64 = 0.05;
     let rings = (ESCAPE_M / STEP_M).round() as u32;
     (1..=rings).find_map(|ring| {
@@ -424,7 +439,7 @@ fn escape(field: &DistanceField<'_>, from: [f64; 2]) -> Option<Vec<[f64; 2]>> {
             .filter_map(|k| {
                 let a = f64::from(k) * std::f64::consts::TAU / 16.0;
                 let p = [from[0] + r * a.cos(), from[1] + r * a.sin()];
-                Some((field.distance_from(p)?, field.path_from(p)?))
+                Some((field.cost_from(p)?, field.path_from(p)?))
             })
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|(_, mut path)| {
@@ -482,6 +497,71 @@ fn lookahead_point(
         at = next;
     }
     end
+}
+
+/// The pure-pursuit target and its bearing from the rover's heading: the point `lookahead_m`
+/// along the path, brought nearer (down to `min_lookahead_m`) while the arc the controller would
+/// drive to it crosses a blocked cell of `grid`. Blocked cells the rover already stands in (it
+/// may have been pushed into the margin) do not count until the arc has left them.
+fn clear_lookahead(
+    grid: &NavGrid,
+    path: &[Vector2<f64>],
+    segment: usize,
+    pose: &Pose2,
+    p: &NavParams,
+) -> (Vector2<f64>, f64) {
+    let here = pose.xy();
+    let aim = |lookahead: f64| {
+        let target = lookahead_point(path, segment, here, lookahead);
+        let d = target - here;
+        (target, wrap(d.y.atan2(d.x) - pose.yaw))
+    };
+    let mut lookahead = p.lookahead_m;
+    loop {
+        let (target, alpha) = aim(lookahead);
+        // A turn in place comes first; the arc is checked once the rover faces the target.
+        if lookahead <= p.min_lookahead_m
+            || alpha.abs() > p.rotate_first_rad
+            || arc_free(grid, pose, target, alpha)
+        {
+            return (target, alpha);
+        }
+        lookahead = (lookahead - 0.05).max(p.min_lookahead_m);
+    }
+}
+
+/// Whether the circular arc from `pose` (tangent to its heading) to `target`, whose bearing is
+/// `alpha`, stays on free cells, sampled every 2.5 cm; samples in a blocked run starting at the
+/// rover are skipped.
+fn arc_free(grid: &NavGrid, pose: &Pose2, target: Vector2<f64>, alpha: f64) -> bool {
+    let chord = (target - pose.xy()).norm();
+    if chord < 1e-6 {
+        return true;
+    }
+    // Central angle 2α, radius chord / (2 sin α); straight when α is 0.
+    let (length, curvature) = if alpha.abs() < 1e-6 {
+        (chord, 0.0)
+    } else {
+        (chord * alpha / alpha.sin(), 2.0 * alpha.sin() / chord)
+    };
+    let n = (length / 0.025).ceil().max(1.0) as usize;
+    let g = grid.grid();
+    let mut leaving = !g.free_at([pose.x, pose.y]);
+    (1..=n).all(|k| {
+        let s = length * k as f64 / n as f64;
+        let at = if curvature == 0.0 {
+            [pose.x + s * pose.yaw.cos(), pose.y + s * pose.yaw.sin()]
+        } else {
+            let yaw = pose.yaw + curvature * s;
+            [
+                pose.x + (yaw.sin() - pose.yaw.sin()) / curvature,
+                pose.y - (yaw.cos() - pose.yaw.cos()) / curvature,
+            ]
+        };
+        let free = g.free_at(at);
+        leaving &= !free;
+        free || leaving
+    })
 }
 
 /// The path length left from the projection of `p` on `segment` to the end.
@@ -543,9 +623,11 @@ mod tests {
         };
         nav.start(goal, Some(1.0), &pose, 0.0).unwrap();
         let first = nav.progress(&pose, 0.0).unwrap();
+        // The planned path keeps clear of obstacles, so it is a little longer than the geodesic.
         assert!(
-            (first.distance_remaining_m - geodesic).abs() < 0.1,
-            "{first:?}"
+            first.distance_remaining_m > geodesic - 0.05
+                && first.distance_remaining_m < geodesic * 1.1 + 0.2,
+            "{first:?} vs {geodesic}"
         );
         let dt = 0.02;
         let mut t = 0.0;
@@ -611,7 +693,8 @@ mod tests {
         let at = [4.652_539, 1.974_749];
         let goal = [4.281_042, 3.916_201];
         let g = grid.grid();
-        let field = DistanceField::new(g, goal, g.cell_m()).unwrap();
+        let costmap = Costmap::new(g.clone(), CostParams::default());
+        let field = CostField::new(&costmap, goal, g.cell_m()).unwrap();
         assert!(field.path_from(at).is_none(), "no path starts there");
         let mut nav = Navigator::new(grid, NavParams::default());
         let pose = Pose2 {
@@ -626,6 +709,54 @@ mod tests {
             (Vector2::from(path[1]) - Vector2::from(at)).norm() <= ESCAPE_M + 1e-9,
             "{path:?}"
         );
+    }
+
+    /// Round a corner the arc to the 0.4 m lookahead point cuts through the obstacle; the
+    /// lookahead shortens until the arc stays on free cells.
+    #[test]
+    fn the_lookahead_shortens_until_its_arc_misses_the_corner() {
+        use crate::truth::Grid;
+        use crate::world::{Footprint, Rect};
+        let mut g = Grid::new(
+            Rect {
+                min: [0.0, 0.0],
+                max: [3.0, 3.0],
+            },
+            0.05,
+            true,
+        );
+        g.block(
+            &Footprint::Rect(Rect {
+                min: [1.0, 1.0],
+                max: [2.0, 2.0],
+            }),
+            0.0,
+        );
+        let grid = NavGrid::from_grid(Vehicle::Rover.profile(), g);
+        // Along the block's south side, then north past its east side.
+        let path = [
+            Vector2::new(0.5, 0.95),
+            Vector2::new(2.05, 0.95),
+            Vector2::new(2.05, 2.5),
+        ];
+        let pose = Pose2 {
+            x: 1.8,
+            y: 0.95,
+            yaw: 0.0,
+        };
+        let p = NavParams::default();
+        let far = lookahead_point(&path, 0, pose.xy(), p.lookahead_m);
+        let far_alpha = wrap((far - pose.xy()).y.atan2((far - pose.xy()).x));
+        assert!(!arc_free(&grid, &pose, far, far_alpha), "{far}");
+        let (target, alpha) = clear_lookahead(&grid, &path, 0, &pose, &p);
+        assert!(arc_free(&grid, &pose, target, alpha));
+        let along = (target - pose.xy()).norm();
+        assert!(
+            along < 0.4 && along >= p.min_lookahead_m,
+            "{target} at {along}"
+        );
+        // Still a point of the path beyond the corner's approach.
+        assert!(target.x > 1.95, "{target}");
     }
 
     #[test]

@@ -32,9 +32,9 @@ const GOAL: u32 = u32::MAX - 1;
 
 /// A heap entry; ordered so that `BinaryHeap` pops the smallest cost, ties to the lower index.
 #[derive(Debug, PartialEq)]
-struct Entry {
-    cost: f64,
-    index: usize,
+pub(crate) struct Entry {
+    pub(crate) cost: f64,
+    pub(crate) index: usize,
 }
 
 impl Eq for Entry {}
@@ -54,7 +54,7 @@ impl Ord for Entry {
     }
 }
 
-fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+pub(crate) fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
 

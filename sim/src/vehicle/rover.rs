@@ -511,6 +511,12 @@ impl RoverSim {
         self.collisions
     }
 
+    /// What the rover touches after the last step (`rover geom`, `world geom`), if anything
+    /// but the floor.
+    pub fn touching(&self) -> Option<(String, String)> {
+        self.rover.collision(&self.physics)
+    }
+
     /// The simulation clock.
     pub fn clock(&self) -> &SimClock {
         &self.clock
