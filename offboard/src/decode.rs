@@ -4,7 +4,9 @@
 //! 1. Aim: for an ego view, the pixel at `(u, v)` gives a ray from the keyframe's camera
 //!    (`world_from_camera`, intrinsics) that is cast into the map; for the BEV, `(u, v)` gives
 //!    world `(x, y)` through the [`BevTransform`] and the column's surface height.
-//! 2. Snap to the nearest cell a goal may be on within `snap_radius_m`
+//! 2. A point aimed farther than `d_max + snap_radius_m` from the robot is refused as too far
+//!    at once (no snap could bring it within reach). Snap to the nearest cell a goal may be on
+//!    within `snap_radius_m`
 //!    ([`NavGrid::nearest_goal`]: traversable floor; a drone: its flight band observed free and
 //!    clear; a rover's floor grid: a navigable surface observed under it). An ego
 //!    ray that hits a wall or an object's side first backs off along the ray by the robot's
@@ -385,6 +387,19 @@ pub fn decode_move(
             (hit.point, from)
         }
     };
+    let r = inputs.robot;
+    // Aimed so far that no point it snaps to is within reach: too far, whatever lies there (a
+    // step's grid is classified only as far as its moves reach, `nav::reach_for_moves`).
+    let snap_from_m = (snap_from[0] - r.x).hypot(snap_from[1] - r.y);
+    if snap_from_m > config.d_max_m + config.snap_radius_m {
+        return Err(DecodeError::TooFar {
+            view,
+            u,
+            v,
+            distance_m: snap_from_m,
+            d_max_m: config.d_max_m,
+        });
+    }
     let goal = inputs
         .grid
         .nearest_goal(snap_from[0], snap_from[1], config.snap_radius_m)
@@ -400,7 +415,6 @@ pub fn decode_move(
         Some(band) => [floor[0], floor[1], band.flight_height_m],
         None => [floor[0], floor[1], floor[2] + config.target_height_m],
     };
-    let r = inputs.robot;
     let distance_m = (target[0] - r.x).hypot(target[1] - r.y);
     let aimed_m = (aimed[0] - r.x).hypot(aimed[1] - r.y);
     if distance_m < config.min_move_m && aimed_m > config.min_move_m {

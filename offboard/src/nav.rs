@@ -316,6 +316,35 @@ impl NavGrid {
         start_free_radius_m: f64,
         position_xy: [f64; 2],
     ) -> Self {
+        Self::from_floor_within(
+            columns,
+            map,
+            band,
+            clearance_m,
+            robot_radius_m,
+            start_free_radius_m,
+            position_xy,
+            f64::INFINITY,
+        )
+    }
+
+    /// [`NavGrid::from_floor`] with only the columns within `reach_m` of `position_xy` along
+    /// both axes classified; the others are left unknown without sampling the map (classifying
+    /// a column costs a band scan and a ray cast down; a whole 20 m × 20 m map took about
+    /// 100 ms). A step's decoding and rollouts look no farther than twice the move limit plus
+    /// the snap radius and the clearance (see [`reach_for_moves`]), so within that the grid is
+    /// the same.
+    #[allow(clippy::too_many_arguments)] // from_floor's, and the reach
+    pub fn from_floor_within(
+        columns: ColumnGrid,
+        map: &VoxelMap,
+        band: FloorBand,
+        clearance_m: f64,
+        robot_radius_m: f64,
+        start_free_radius_m: f64,
+        position_xy: [f64; 2],
+        reach_m: f64,
+    ) -> Self {
         let start_free_radius_m = start_free_radius_m.max(clearance_m);
         let (nx, ny) = (columns.nx, columns.ny);
         let states: Vec<ColumnState> = (0..ny)
@@ -324,7 +353,12 @@ impl NavGrid {
                 let columns = &columns;
                 (0..nx).map(move |i| {
                     let [x, y] = columns.center(i, j);
-                    traverse::floor_column(map, x, y, &band)
+                    if (x - position_xy[0]).abs() > reach_m || (y - position_xy[1]).abs() > reach_m
+                    {
+                        ColumnState::Unknown
+                    } else {
+                        traverse::floor_column(map, x, y, &band)
+                    }
                 })
             })
             .collect();
@@ -872,6 +906,15 @@ fn inflate(
     inflated
 }
 
+/// How far from the robot (along either axis) a step's grid must be classified for moves of at
+/// most `d_max_m` snapped within `snap_radius_m` with `clearance_m`: a goal lies within
+/// `d_max_m` (a point aimed farther than `d_max_m + snap_radius_m` is refused as too far before
+/// it is snapped), the robot's search box is the robot and goal grown by `d_max_m` (at least
+/// 1 m), and its cells need the columns within the clearance around them; one cell's margin.
+pub fn reach_for_moves(d_max_m: f64, snap_radius_m: f64, clearance_m: f64, cell_m: f64) -> f64 {
+    d_max_m + d_max_m.max(1.0) + snap_radius_m + clearance_m + cell_m
+}
+
 /// `free` less the clearance around obstacle columns, except within the clearance of
 /// `position_xy`, where only the robot's own radius is kept (the shared rule of
 /// [`traverse`]: a robot standing in the margin may leave it); and `free` less the clearance
@@ -941,6 +984,50 @@ mod tests {
             body_height_m: 0.45,
         };
         NavGrid::from_floor(columns, &map, band, 0.28, body_m, 0.28, robot)
+    }
+
+    /// A step's floor grid classified only within the reach of its moves plans every move the
+    /// same as the whole grid, and leaves the rest unknown.
+    #[test]
+    fn a_floor_grid_classified_within_reach_plans_every_move_like_the_whole_one() {
+        let map = Room::with_table().build(default_params()).unwrap();
+        let columns = ColumnGrid::from_map(&map, ColumnParams::for_robot(0.0, 0.45));
+        let band = FloorBand {
+            floor_z_m: 0.0,
+            max_step_m: 0.1,
+            body_height_m: 0.45,
+        };
+        let robot = [0.8, 0.8];
+        let d_max = 1.0;
+        let reach = reach_for_moves(d_max, 0.2, 0.28, columns.cell_m);
+        let whole = NavGrid::from_floor(columns.clone(), &map, band, 0.28, 0.18, 0.28, robot);
+        let within =
+            NavGrid::from_floor_within(columns, &map, band, 0.28, 0.18, 0.28, robot, reach);
+        let (nx, ny) = (whole.columns().nx, whole.columns().ny);
+        let (mut moves, mut cut) = (0, 0);
+        for j in 0..ny {
+            for i in 0..nx {
+                let [x, y] = whole.columns().center(i, j);
+                if (x - robot[0]).abs() > reach || (y - robot[1]).abs() > reach {
+                    cut += usize::from(whole.traversable((i, j)));
+                    assert!(
+                        !within.traversable((i, j)),
+                        "({x}, {y}) is beyond the reach"
+                    );
+                    continue;
+                }
+                if (x - robot[0]).hypot(y - robot[1]) > d_max {
+                    continue;
+                }
+                moves += 1;
+                assert_eq!(
+                    whole.astar_from_robot(robot, (i, j), d_max),
+                    within.astar_from_robot(robot, (i, j), d_max),
+                    "to ({x}, {y})"
+                );
+            }
+        }
+        assert!(moves > 500 && cut > 500, "{moves} moves, {cut} cells cut");
     }
 
     #[test]

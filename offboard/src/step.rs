@@ -12,7 +12,7 @@ use nalgebra::{Point3, Vector3};
 use crate::answer::{ChecklistItem, Move};
 use crate::columns::{ColumnGrid, ColumnParams};
 use crate::decode::{DecodeConfig, DecodeError, DecodeInputs, EgoCamera, Waypoint, decode_move};
-use crate::nav::{NavConfig, NavGrid};
+use crate::nav::{NavConfig, NavGrid, reach_for_moves};
 use crate::prompt::{self, Alerts, HistoryEntry, ImageList, StepInputs, TopoState};
 use crate::raster::{self, Image};
 use crate::render::{BevConfig, BevOverlay, BevRender, Pose2, render_bev};
@@ -205,9 +205,9 @@ pub fn prepare_cached(
             camera: k.info.camera,
         });
     }
-    let grid = match config.decode.flight_height_m {
+    let grid = if let Some(h) = config.decode.flight_height_m {
         // A drone: the robot's own flight-band rule, with its clearance.
-        Some(h) => NavGrid::from_flight(
+        NavGrid::from_flight(
             columns,
             world.map,
             FlightBand {
@@ -216,10 +216,18 @@ pub fn prepare_cached(
             },
             config.nav.body_radius_m,
             [world.position.x, world.position.y],
-        ),
+        )
+    } else {
         // A ground robot: the robot's own floor rule, its z the floor it stands on (as its
-        // validation takes it), its body height, step and clearance.
-        None => NavGrid::from_floor(
+        // validation takes it), its body height, step and clearance; classified as far as this
+        // step's moves can reach.
+        let reach_m = reach_for_moves(
+            config.decode.d_max_m,
+            config.decode.snap_radius_m,
+            config.nav.robot_radius_m,
+            columns.cell_m,
+        );
+        NavGrid::from_floor_within(
             columns,
             world.map,
             FloorBand {
@@ -231,7 +239,8 @@ pub fn prepare_cached(
             config.nav.body_radius_m,
             config.nav.occupied_radius_m,
             [world.position.x, world.position.y],
-        ),
+            reach_m,
+        )
     };
     let empty = wire::TopoGraph::default();
     let topo = TopoState::from_graph(world.graph.unwrap_or(&empty), world.height_change_m);

@@ -85,7 +85,8 @@ fn main() -> Result<()> {
         map.block_count(),
         ms(t.elapsed())
     );
-    let robot = Point3::new(3.0, 3.0, 0.3);
+    // A ground robot: its base on the floor.
+    let robot = Point3::new(3.0, 3.0, 0.0);
     let yaw = 0.3f64;
     // Keyframes every 30° around the robot.
     let camera = PinholeCamera::d435_scaled(640, 480);
@@ -174,6 +175,40 @@ fn main() -> Result<()> {
         text: "Walk past the tables".into(),
     }];
 
+    // The move the canned answer makes: about 2 m ahead of the robot, on the first heading
+    // (ahead, then alternately left and right in 15° steps) whose point decodes to a valid
+    // waypoint on this map.
+    let target = {
+        let step = prepare(&world, &config)?;
+        let offsets = (0..24).map(|k| {
+            let side = if k % 2 == 0 { 1.0 } else { -1.0 };
+            side * f64::from((k + 1) / 2) * 15f64.to_radians()
+        });
+        let decodes = |heading: f64, distance: f64| {
+            let xy = [
+                robot.x + distance * heading.cos(),
+                robot.y + distance * heading.sin(),
+            ];
+            let [u, v] = step.bev.transform.world_to_uv(xy[0], xy[1]);
+            let mv = Move {
+                view: ViewRef::Bev,
+                u: u.round(),
+                v: v.round(),
+            };
+            step.decode(&map, robot, &mv, &config).is_ok().then_some(xy)
+        };
+        offsets
+            .flat_map(|o| [2.0, 1.5, 2.5].map(|d| (yaw + o, d)))
+            .find_map(|(heading, distance)| decodes(heading, distance))
+            .context("no point about 2 m from the robot decodes to a waypoint")?
+    };
+    println!(
+        "the canned move: to ({:.2}, {:.2}), {:.2} m from the robot",
+        target[0],
+        target[1],
+        (target[0] - robot.x).hypot(target[1] - robot.y)
+    );
+
     let mut samples: Vec<[f64; 5]> = Vec::with_capacity(iterations);
     let mut checksum = 0usize;
     let mut cache = None;
@@ -206,11 +241,7 @@ fn main() -> Result<()> {
         s[1] = ms(t.elapsed());
 
         let t = now();
-        // Aim 2 m ahead of the robot in the BEV.
-        let [u, v] = step
-            .bev
-            .transform
-            .world_to_uv(robot.x + 2.0 * yaw.cos(), robot.y + 2.0 * yaw.sin());
+        let [u, v] = step.bev.transform.world_to_uv(target[0], target[1]);
         let text = answer.replace(
             "\"u\": 0, \"v\": 0",
             &format!("\"u\": {u:.0}, \"v\": {v:.0}"),
