@@ -31,7 +31,7 @@ pub use delta::{
     dequantise_weight, quantise_tsdf, quantise_weight,
 };
 pub use mesh::{AMBIGUOUS_FACE_RULE, CaseTable, Mesh, case_table, corner_offset, edge_start};
-pub use query::{Occupancy, RayHit, SdfSample};
+pub use query::{BlockCache, Occupancy, RayHit, SdfSample};
 pub use storage::{
     BLOCK_SIDE, BLOCK_VOXELS, Block, BlockKey, MAX_BLOCK_COORD, MapEdit, MapError, MapParams,
     Voxel, VoxelMap,

@@ -401,24 +401,241 @@ impl VoxelMap {
 
     /// Height (world z, metres) of the highest upward-facing surface at `(x, y)` strictly below
     /// `z_max`: the first crossing from free above to occupied below met going down from
-    /// `z_max`, interpolated as in [`VoxelMap::ray_cast`]. If `z_max` is inside an object, the
-    /// top of that object (above `z_max`) does not count and the search goes on below it.
-    /// `None` if there is no such surface in the map, or for non-finite `x`, `y` or a NaN
-    /// `z_max` (`+∞` means the top of the map).
+    /// `z_max`. If `z_max` is inside an object, the top of that object (above `z_max`) does not
+    /// count and the search goes on below it. `None` if there is no such surface in the map, or
+    /// for non-finite `x`, `y` or a NaN `z_max` (`+∞` means the top of the map).
+    ///
+    /// The field is the one [`VoxelMap::sdf_at`] interpolates: along a vertical line it is
+    /// linear between two voxel-centre levels, so the column is walked level by level (the
+    /// bilinear mix of the four voxel columns around `(x, y)`) and the crossing found exactly
+    /// between the two levels that bracket it, where [`VoxelMap::ray_cast`] would march and
+    /// refine. A level with an unobserved voxel among its four is unknown: a crossing is never
+    /// taken across it (a positive level followed by unknown space is no surface).
     pub fn top_surface_height(&self, x: f64, y: f64, z_max: f64) -> Option<f64> {
+        BlockCache::new(self).top_surface_height(x, y, z_max)
+    }
+}
+
+/// A map's blocks looked up by key with the last few kept: for runs of nearby queries (the
+/// columns of a grid row), which then mostly skip the map's hash index. Answers exactly what
+/// the map's own queries answer.
+pub struct BlockCache<'m> {
+    map: &'m VoxelMap,
+    slots: [Option<(BlockKey, Option<&'m Block>)>; 16],
+}
+
+impl std::fmt::Debug for BlockCache<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BlockCache")
+            .field("kept", &self.slots.iter().flatten().count())
+            .finish_non_exhaustive()
+    }
+}
+
+impl<'m> BlockCache<'m> {
+    /// An empty cache over `map`.
+    pub fn new(map: &'m VoxelMap) -> Self {
+        Self {
+            map,
+            slots: [None; 16],
+        }
+    }
+
+    /// The map.
+    pub fn map(&self) -> &'m VoxelMap {
+        self.map
+    }
+
+    /// [`VoxelMap::block`].
+    #[inline]
+    pub fn block(&mut self, key: BlockKey) -> Option<&'m Block> {
+        let h = (key.x as u32)
+            .wrapping_mul(0x9e37_79b1)
+            .wrapping_add((key.y as u32).wrapping_mul(0x85eb_ca77))
+            .wrapping_add((key.z as u32).wrapping_mul(0xc2b2_ae3d));
+        let slot = &mut self.slots[(h >> 28) as usize];
+        match *slot {
+            Some((k, b)) if k == key => b,
+            _ => {
+                let b = self.map.block(key);
+                *slot = Some((key, b));
+                b
+            }
+        }
+    }
+
+    /// [`VoxelMap::top_surface_height`].
+    pub fn top_surface_height(&mut self, x: f64, y: f64, z_max: f64) -> Option<f64> {
         if !(x.is_finite() && y.is_finite()) || z_max.is_nan() {
             return None;
         }
-        let (lo, hi) = self.block_bounds()?;
-        let block_m = f64::from(self.params().block_size_m());
+        let map = self.map;
+        let (lo, hi) = map.block_bounds()?;
+        let block_m = f64::from(map.params().block_size_m());
         let top = f64::from(hi.z + 1) * block_m;
         let bottom = f64::from(lo.z) * block_m;
         let start = z_max.min(top);
         if start <= bottom {
             return None;
         }
-        let hit = self.ray_cast([x, y, start], [0.0, 0.0, -1.0], start - bottom)?;
-        Some(hit.point[2])
+        let (g, f) = cell_of(map.params().voxel_size_m, [x, y, start])?;
+        let s = f64::from(map.params().voxel_size_m);
+        let mut levels = ColumnLevels::new(self, [g[0], g[1]], [f[0], f[1]]);
+        // The start itself, inside the cell between levels g.z and g.z + 1.
+        let mut prev = match (levels.at(g[2]), levels.at(g[2] + 1)) {
+            (Some(a), Some(b)) => Some((start, a + f[2] * (b - a))),
+            _ => None,
+        };
+        let lowest = lo.z * BLOCK_SIDE as i32;
+        for k in (lowest..=g[2]).rev() {
+            let Some(d) = levels.at(k) else {
+                prev = None;
+                continue;
+            };
+            let z = (f64::from(k) + 0.5) * s;
+            if let Some((zp, dp)) = prev
+                && dp > 0.0
+                && d <= 0.0
+            {
+                return Some(zp + dp / (dp - d) * (z - zp));
+            }
+            prev = Some((z, d));
+        }
+        None
+    }
+}
+
+/// The interpolated field of one vertical line through a map, level by level: the bilinear mix
+/// of the four voxel columns around it at each voxel-centre height, with the blocks of the
+/// current block layer looked up once.
+struct ColumnLevels<'c, 'm> {
+    cache: &'c mut BlockCache<'m>,
+    /// Per corner column `c` (offset `(c & 1, c >> 1)` from the lowest): its block column and
+    /// its local `(x, y)` in it.
+    keys: [[i32; 2]; 4],
+    local: [[usize; 2]; 4],
+    /// Weights of the four columns.
+    w: [f64; 4],
+    /// The block layer (block z) `blocks` holds, and its block for each corner column.
+    layer: Option<i32>,
+    blocks: [Option<&'m Block>; 4],
+}
+
+impl<'c, 'm> ColumnLevels<'c, 'm> {
+    /// The line through the cell of voxel columns whose lowest is `g`, at fraction `f` in it.
+    fn new(cache: &'c mut BlockCache<'m>, g: [i32; 2], f: [f64; 2]) -> Self {
+        let side = BLOCK_SIDE as i32;
+        let mut keys = [[0; 2]; 4];
+        let mut local = [[0; 2]; 4];
+        for c in 0..4 {
+            let v = [g[0] + (c & 1) as i32, g[1] + (c >> 1) as i32];
+            keys[c] = v.map(|a| a.div_euclid(side));
+            local[c] = v.map(|a| a.rem_euclid(side) as usize);
+        }
+        Self {
+            cache,
+            keys,
+            local,
+            w: [
+                (1.0 - f[0]) * (1.0 - f[1]),
+                f[0] * (1.0 - f[1]),
+                (1.0 - f[0]) * f[1],
+                f[0] * f[1],
+            ],
+            layer: None,
+            blocks: [None; 4],
+        }
+    }
+
+    /// The field at voxel level `k` (height `(k + ½)·s`); `None` if any of its four voxels is
+    /// unallocated or unobserved.
+    fn at(&mut self, k: i32) -> Option<f64> {
+        let side = BLOCK_SIDE as i32;
+        let layer = k.div_euclid(side);
+        if self.layer != Some(layer) {
+            // Usually all four columns lie in one block column: each block is looked up once.
+            for c in 0..4 {
+                self.blocks[c] = if let Some(e) = (0..c).find(|&e| self.keys[e] == self.keys[c]) {
+                    self.blocks[e]
+                } else {
+                    let [x, y] = self.keys[c];
+                    self.cache.block(BlockKey::new(x, y, layer))
+                };
+            }
+            self.layer = Some(layer);
+        }
+        let lz = k.rem_euclid(side) as usize;
+        let mut v = 0.0;
+        for c in 0..4 {
+            let block = self.blocks[c]?;
+            let i = Block::index(self.local[c][0], self.local[c][1], lz);
+            if !observed(block.weight[i]) {
+                return None;
+            }
+            v += self.w[c] * f64::from(block.tsdf[i]);
+        }
+        Some(v)
+    }
+}
+
+/// [`VoxelMap::occupancy_at`] down one vertical line (a column's band), with the block layer
+/// last looked up kept.
+pub(crate) struct OccupancyColumn<'c, 'm> {
+    cache: &'c mut BlockCache<'m>,
+    /// The line's voxel column: its block column and local `(x, y)`; `None` outside the range
+    /// of voxel indices (everything there is unknown).
+    column: Option<([i32; 2], [usize; 2])>,
+    last: Option<(i32, Option<&'m Block>)>,
+}
+
+impl<'c, 'm> OccupancyColumn<'c, 'm> {
+    pub(crate) fn new(cache: &'c mut BlockCache<'m>, x: f64, y: f64) -> Self {
+        let side = BLOCK_SIDE as i32;
+        let column = cache.map().params().voxel_of([x, y, 0.0]).map(|g| {
+            (
+                [g[0].div_euclid(side), g[1].div_euclid(side)],
+                [
+                    g[0].rem_euclid(side) as usize,
+                    g[1].rem_euclid(side) as usize,
+                ],
+            )
+        });
+        Self {
+            cache,
+            column,
+            last: None,
+        }
+    }
+
+    /// Exactly [`VoxelMap::occupancy_at`]`([x, y, z])`.
+    pub(crate) fn at(&mut self, z: f64) -> Occupancy {
+        let Some(([bx, by], [lx, ly])) = self.column else {
+            return Occupancy::Unknown;
+        };
+        let Some(gz) = self.cache.map().params().voxel_index(z) else {
+            return Occupancy::Unknown;
+        };
+        let side = BLOCK_SIDE as i32;
+        let layer = gz.div_euclid(side);
+        let block = match self.last {
+            Some((l, b)) if l == layer => b,
+            _ => {
+                let b = self.cache.block(BlockKey::new(bx, by, layer));
+                self.last = Some((layer, b));
+                b
+            }
+        };
+        let i = Block::index(lx, ly, gz.rem_euclid(side) as usize);
+        match block {
+            Some(b) if observed(b.weight[i]) => {
+                if b.tsdf[i] <= 0.0 {
+                    Occupancy::Occupied
+                } else {
+                    Occupancy::Free
+                }
+            }
+            _ => Occupancy::Unknown,
+        }
     }
 }
 
@@ -656,6 +873,106 @@ mod tests {
         assert_eq!(h(0.4, 0.4, -0.1), None);
         assert_eq!(h(5.0, 0.4, 1.0), None);
         assert_eq!(h(f64::NAN, 0.4, 1.0), None);
+    }
+
+    /// The exact column walk finds the surface that sampling the interpolated field every
+    /// half millimetre down the line finds (the definition, slowly), over a scene with a thin
+    /// table top, a box and an unobserved patch, from heights above, between and inside them;
+    /// and a plane exactly. (A marching ray cast can step over a table top one voxel thick.)
+    #[test]
+    fn the_column_walk_finds_the_first_crossing_of_the_interpolated_field() {
+        let scene = |p: [f64; 3]| {
+            let slab = |lo: [f64; 3], hi: [f64; 3]| {
+                let d = [0, 1, 2].map(|a| (lo[a] - p[a]).max(p[a] - hi[a]));
+                let out = d.map(|x| x.max(0.0));
+                (out[0].powi(2) + out[1].powi(2) + out[2].powi(2)).sqrt()
+                    + d[0].max(d[1]).max(d[2]).min(0.0)
+            };
+            p[2].min(slab([0.2, 0.2, 0.7], [0.6, 0.6, 0.75]))
+                .min(slab([-0.5, -0.4, -1.0], [-0.2, 0.1, 0.33]))
+        };
+        let seen = |c: [f64; 3]| !(c[0] > 0.5 && c[1] < -0.1 && c[2] < 0.4);
+        let map = map_from_fn(params(), [-1, -1, -1], [2, 2, 2], scene, seen);
+        let (lo, _) = map.block_bounds().unwrap();
+        let bottom = f64::from(lo.z) * f64::from(map.params().block_size_m());
+        let dense = |x: f64, y: f64, z_max: f64| {
+            let step = 5e-4;
+            let mut prev: Option<(f64, f64)> = None;
+            let mut z = z_max;
+            while z > bottom {
+                match map.sdf_at([x, y, z]).map(f64::from) {
+                    Some(d) => {
+                        if let Some((zp, dp)) = prev
+                            && dp > 0.0
+                            && d <= 0.0
+                        {
+                            return Some(zp + dp / (dp - d) * (z - zp));
+                        }
+                        prev = Some((z, d));
+                    }
+                    None => prev = None,
+                }
+                z -= step;
+            }
+            None
+        };
+        let (mut hits, mut misses) = (0, 0);
+        for i in 0..23 {
+            for j in 0..23 {
+                for z in [0.05, 0.3, 0.72, 0.9, 1.4] {
+                    let (x, y) = (-0.7 + 0.0697 * f64::from(i), -0.6 + 0.0631 * f64::from(j));
+                    let walk = map.top_surface_height(x, y, z);
+                    match (walk, dense(x, y, z)) {
+                        (Some(a), Some(b)) => {
+                            assert!((a - b).abs() < 1e-3, "({x}, {y}, {z}): {a} against {b}");
+                            hits += 1;
+                        }
+                        (None, None) => misses += 1,
+                        (a, b) => panic!("({x}, {y}, {z}): {a:?} against {b:?}"),
+                    }
+                }
+            }
+        }
+        assert!(hits > 1000 && misses > 500, "{hits} hits, {misses} misses");
+        // A plane: the field is linear, the crossing exact.
+        let plane = map_from_fn(
+            params(),
+            [-1, -1, -1],
+            [0, 0, 1],
+            |p| p[2] - 0.013,
+            |_| true,
+        );
+        let h = plane.top_surface_height(0.11, -0.07, 0.8).unwrap();
+        assert!((h - 0.013).abs() < 1e-6, "{h}");
+    }
+
+    /// The column cursor answers exactly what `occupancy_at` answers, across block borders,
+    /// unobserved voxels, unallocated space and non-finite heights.
+    #[test]
+    fn the_occupancy_column_is_occupancy_at() {
+        let map = map_from_fn(
+            params(),
+            [-1, -1, -1],
+            [1, 1, 1],
+            |p| p[2] - 0.1 - 0.2 * p[0],
+            |c| c[1] < 0.3,
+        );
+        let mut checked = [0usize; 3];
+        for i in 0..41 {
+            for j in 0..41 {
+                let (x, y) = (-0.9 + 0.0451 * f64::from(i), -0.9 + 0.0449 * f64::from(j));
+                let mut cache = BlockCache::new(&map);
+                let mut column = OccupancyColumn::new(&mut cache, x, y);
+                for k in 0..61 {
+                    let z = -1.0 + 0.0333 * f64::from(k);
+                    let expected = map.occupancy_at([x, y, z]);
+                    assert_eq!(column.at(z), expected, "({x}, {y}, {z})");
+                    checked[expected as usize] += 1;
+                }
+                assert_eq!(column.at(f64::NAN), Occupancy::Unknown);
+            }
+        }
+        assert!(checked.iter().all(|&n| n > 1000), "{checked:?}");
     }
 
     #[test]

@@ -120,17 +120,23 @@ impl MapParams {
     /// Global index of the voxel containing world point `p` (metres). `None` for non-finite
     /// points or points whose block would be out of range.
     pub fn voxel_of(&self, p: [f64; 3]) -> Option<[i32; 3]> {
-        let s = f64::from(self.voxel_size_m);
-        let limit = f64::from(MAX_BLOCK_COORD) * BLOCK_SIDE as f64;
         let mut g = [0i32; 3];
         for (gi, &pi) in g.iter_mut().zip(&p) {
-            let v = (pi / s).floor();
-            if !v.is_finite() || v.abs() >= limit {
-                return None;
-            }
-            *gi = v as i32;
+            *gi = self.voxel_index(pi)?;
         }
         Some(g)
+    }
+
+    /// The voxel index along one axis of world coordinate `v` (metres): what
+    /// [`MapParams::voxel_of`] gives on each axis; `None` when not finite or out of range.
+    pub fn voxel_index(&self, v: f64) -> Option<i32> {
+        let s = f64::from(self.voxel_size_m);
+        let limit = f64::from(MAX_BLOCK_COORD) * BLOCK_SIDE as f64;
+        let u = (v / s).floor();
+        if !u.is_finite() || u.abs() >= limit {
+            return None;
+        }
+        Some(u as i32)
     }
 
     /// World position (metres) of the centre of global voxel `g`.

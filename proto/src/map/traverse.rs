@@ -23,7 +23,8 @@
 //! own radius of it: a robot that stands in the margin (the map grew around it, a controller cut
 //! a corner) may leave it, never by passing closer to an obstacle than its own body.
 
-use super::{Occupancy, VoxelMap};
+use super::query::OccupancyColumn;
+use super::{BlockCache, Occupancy, VoxelMap};
 
 /// What a column holds for a vehicle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -60,13 +61,14 @@ pub struct FloorBand {
 /// Samples the column at `(x, y)` over `[lo, hi]` every voxel (`hi` included): `(occupied,
 /// unknown)`, whether something occupied was met (the scan stops there) and whether an
 /// unobserved sample was met before it.
-fn sample_band(map: &VoxelMap, x: f64, y: f64, lo: f64, hi: f64) -> (bool, bool) {
-    let s = f64::from(map.params().voxel_size_m);
+fn sample_band(cache: &mut BlockCache<'_>, x: f64, y: f64, lo: f64, hi: f64) -> (bool, bool) {
+    let s = f64::from(cache.map().params().voxel_size_m);
     let mut unknown = false;
     let steps = ((hi - lo) / s).ceil().max(0.0) as usize;
+    let mut column = OccupancyColumn::new(cache, x, y);
     for i in 0..=steps {
         let z = (lo + i as f64 * s).min(hi);
-        match map.occupancy_at([x, y, z]) {
+        match column.at(z) {
             Occupancy::Occupied => return (true, unknown),
             Occupancy::Unknown => unknown = true,
             Occupancy::Free => {}
@@ -77,8 +79,18 @@ fn sample_band(map: &VoxelMap, x: f64, y: f64, lo: f64, hi: f64) -> (bool, bool)
 
 /// The column at `(x, y)` for a drone flying in `band` (see the module docs).
 pub fn flight_column(map: &VoxelMap, x: f64, y: f64, band: &FlightBand) -> ColumnState {
+    flight_column_with(&mut BlockCache::new(map), x, y, band)
+}
+
+/// [`flight_column`] looking blocks up through `cache` (for a run of nearby columns).
+pub fn flight_column_with(
+    cache: &mut BlockCache<'_>,
+    x: f64,
+    y: f64,
+    band: &FlightBand,
+) -> ColumnState {
     let (occupied, unknown) = sample_band(
-        map,
+        cache,
         x,
         y,
         band.flight_height_m - band.clearance_m,
@@ -86,7 +98,8 @@ pub fn flight_column(map: &VoxelMap, x: f64, y: f64, band: &FlightBand) -> Colum
     );
     if occupied {
         ColumnState::Obstacle
-    } else if !unknown || map.occupancy_at([x, y, band.flight_height_m]) == Occupancy::Free {
+    } else if !unknown || cache.map().occupancy_at([x, y, band.flight_height_m]) == Occupancy::Free
+    {
         ColumnState::Free
     } else {
         ColumnState::Unknown
@@ -95,9 +108,19 @@ pub fn flight_column(map: &VoxelMap, x: f64, y: f64, band: &FlightBand) -> Colum
 
 /// The column at `(x, y)` for a ground robot on `band` (see the module docs).
 pub fn floor_column(map: &VoxelMap, x: f64, y: f64, band: &FloorBand) -> ColumnState {
-    let s = f64::from(map.params().voxel_size_m);
+    floor_column_with(&mut BlockCache::new(map), x, y, band)
+}
+
+/// [`floor_column`] looking blocks up through `cache` (for a run of nearby columns).
+pub fn floor_column_with(
+    cache: &mut BlockCache<'_>,
+    x: f64,
+    y: f64,
+    band: &FloorBand,
+) -> ColumnState {
+    let s = f64::from(cache.map().params().voxel_size_m);
     let (occupied, unknown) = sample_band(
-        map,
+        cache,
         x,
         y,
         band.floor_z_m + band.max_step_m + 0.5 * s,
@@ -106,7 +129,7 @@ pub fn floor_column(map: &VoxelMap, x: f64, y: f64, band: &FloorBand) -> ColumnS
     if occupied {
         return ColumnState::Obstacle;
     }
-    match map.top_surface_height(x, y, band.floor_z_m + band.body_height_m) {
+    match cache.top_surface_height(x, y, band.floor_z_m + band.body_height_m) {
         Some(h) if (h - band.floor_z_m).abs() <= band.max_step_m => {}
         Some(_) => return ColumnState::Obstacle,
         None => return ColumnState::Unknown,
