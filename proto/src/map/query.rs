@@ -6,7 +6,7 @@
 //! different blocks. A query that needs a voxel that is not allocated or not observed (weight 0)
 //! has no answer rather than a made-up one.
 
-use super::storage::{BLOCK_SIDE, Block, BlockKey, MAX_BLOCK_COORD, VoxelMap};
+use super::storage::{BLOCK_SIDE, Block, BlockKey, MAX_BLOCK_COORD, VoxelMap, floor};
 
 /// What the map knows about a point (see [`VoxelMap::occupancy_at`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -73,7 +73,7 @@ fn cell_of(voxel_size_m: f32, p: [f64; 3]) -> Option<([i32; 3], [f64; 3])> {
     let mut f = [0f64; 3];
     for axis in 0..3 {
         let u = p[axis] / s - 0.5;
-        let fl = u.floor();
+        let fl = floor(u);
         if !fl.is_finite() || fl.abs() >= limit {
             return None;
         }

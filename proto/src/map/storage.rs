@@ -33,6 +33,18 @@ pub enum MapError {
     },
 }
 
+/// `v.floor()` for finite `v` of magnitude below 2⁶², NaN and infinities passed through (the
+/// callers reject them): the map's voxel lookups floor three coordinates each, and on a
+/// baseline x86-64 target `f64::floor` is a library call.
+#[inline]
+pub(crate) fn floor(v: f64) -> f64 {
+    if !v.is_finite() || v.abs() >= 4.0e18 {
+        return v.floor();
+    }
+    let t = v as i64 as f64;
+    if t > v { t - 1.0 } else { t }
+}
+
 /// Integer coordinates of a block: block `key` holds global voxels `key·8 .. key·8 + 7`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct BlockKey {
@@ -132,7 +144,7 @@ impl MapParams {
     pub fn voxel_index(&self, v: f64) -> Option<i32> {
         let s = f64::from(self.voxel_size_m);
         let limit = f64::from(MAX_BLOCK_COORD) * BLOCK_SIDE as f64;
-        let u = (v / s).floor();
+        let u = floor(v / s);
         if !u.is_finite() || u.abs() >= limit {
             return None;
         }
@@ -480,6 +492,33 @@ impl MapEdit<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_fast_floor_is_floor() {
+        for k in -2000..2000 {
+            let (big, small) = (f64::from(k) * 1500.37, f64::from(k) * 0.0137);
+            for v in [big, small, f64::from(k), f64::from(k) * 0.05 / 0.05] {
+                for x in [v, v + 0.5, v.next_up(), v.next_down()] {
+                    assert_eq!(floor(x), x.floor(), "{x}");
+                }
+            }
+        }
+        for x in [
+            0.0,
+            -0.0,
+            1e-300,
+            -1e-300,
+            0.999_999_999,
+            -0.999_999_999,
+            4.5e18,
+            -9.1e18,
+        ] {
+            assert_eq!(floor(x), x.floor(), "{x}");
+        }
+        assert!(floor(f64::NAN).is_nan());
+        assert_eq!(floor(f64::INFINITY), f64::INFINITY);
+        assert_eq!(floor(f64::NEG_INFINITY), f64::NEG_INFINITY);
+    }
 
     fn params() -> MapParams {
         MapParams::new(0.05, 0.15).unwrap()
