@@ -648,7 +648,7 @@ impl EpisodeManager {
             checklist_items: Vec::new(),
             waypoints: Vec::new(),
             start_z: None,
-            cache: None,
+            cache: step::StepCache::default(),
             unusable_streak: 0,
             sim_pause,
         };
@@ -990,7 +990,7 @@ struct Runner {
     checklist_items: Vec<ChecklistItem>,
     waypoints: Vec<[f64; 2]>,
     start_z: Option<f64>,
-    cache: Option<ColumnGrid>,
+    cache: step::StepCache,
     /// Steps in a row that ended with no usable answer.
     unusable_streak: u32,
     /// Evaluation: the simulator to hold still while thinking.
@@ -1653,7 +1653,7 @@ impl Runner {
             .collect();
         let waypoints = self.waypoints.clone();
         let config = self.config.clone();
-        let cache = self.cache.take();
+        let cache = std::mem::take(&mut self.cache);
         // From the mirror copy to the decision the world stands still in an evaluation (the
         // guard resumes it on every early return).
         let held = self.hold_world()?;

@@ -34,8 +34,8 @@
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
-use gta_proto::map::VoxelMap;
 use gta_proto::map::traverse::{self, ColumnState, FlightBand, FloorBand};
+use gta_proto::map::{BLOCK_SIDE, BlockCache, VoxelMap};
 use rayon::prelude::*;
 
 use crate::columns::{ColumnClass, ColumnGrid, ColumnParams};
@@ -106,6 +106,143 @@ struct Flight {
     band: FlightBand,
     /// The flight-band class of each cell, as the map has it (before the start disk).
     states: Vec<ColumnState>,
+}
+
+/// A ground robot's floor classes ([`traverse::floor_column`]) kept between steps, so that a
+/// step classifies again only the columns whose voxels changed since the last (a mirror
+/// applying deltas), and the columns its reach newly takes in. What it gives always equals
+/// classifying afresh: a column reads the voxel columns beside it and the map's vertical
+/// block bounds, so it is classified again when a block of its block column or of one beside
+/// it changed; everything is when the floor band or the vertical bounds change, or the map is
+/// older than what was kept.
+#[derive(Debug, Clone, Default)]
+pub struct FloorCache {
+    kept: Option<KeptFloor>,
+}
+
+#[derive(Debug, Clone)]
+struct KeptFloor {
+    band: FloorBand,
+    /// The map's block z bounds and version the classes were taken at.
+    bounds_z: [i32; 2],
+    version: u64,
+    /// The columns' first global voxel index and size.
+    origin: [i32; 2],
+    nx: usize,
+    ny: usize,
+    /// Per column: its class, if taken and still valid.
+    states: Vec<Option<ColumnState>>,
+}
+
+impl FloorCache {
+    /// The floor class of every column of `columns` within `reach_m` of `position_xy` along
+    /// both axes, on `map` with `band`; the others unknown. Exactly what classifying each
+    /// column afresh gives.
+    pub fn classify(
+        &mut self,
+        columns: &ColumnGrid,
+        map: &VoxelMap,
+        band: FloorBand,
+        position_xy: [f64; 2],
+        reach_m: f64,
+    ) -> Vec<ColumnState> {
+        let (nx, ny) = (columns.nx, columns.ny);
+        let bounds_z = map.block_bounds().map_or([0, 0], |(lo, hi)| [lo.z, hi.z]);
+        let origin = [columns.ix0, columns.iy0];
+        let mut kept = match self.kept.take() {
+            Some(k) if k.band == band && k.bounds_z == bounds_z && k.version <= map.version() => {
+                k.invalidated(map).moved_to(origin, nx, ny)
+            }
+            _ => KeptFloor {
+                band,
+                bounds_z,
+                version: map.version(),
+                origin,
+                nx,
+                ny,
+                states: vec![None; nx * ny],
+            },
+        };
+        kept.version = map.version();
+        let within = |i: usize, j: usize| {
+            let [x, y] = columns.center(i, j);
+            (x - position_xy[0]).abs() <= reach_m && (y - position_xy[1]).abs() <= reach_m
+        };
+        kept.states
+            .par_chunks_mut(nx.max(1))
+            .enumerate()
+            .for_each(|(j, row)| {
+                // Neighbouring columns of a row share their blocks.
+                let mut cache = BlockCache::new(map);
+                for (i, state) in row.iter_mut().enumerate() {
+                    if state.is_none() && within(i, j) {
+                        let [x, y] = columns.center(i, j);
+                        *state = Some(traverse::floor_column_with(&mut cache, x, y, &band));
+                    }
+                }
+            });
+        let out = (0..ny)
+            .flat_map(|j| (0..nx).map(move |i| (i, j)))
+            .map(|(i, j)| match kept.states[j * nx + i] {
+                Some(state) if within(i, j) => state,
+                _ => ColumnState::Unknown,
+            })
+            .collect();
+        self.kept = Some(kept);
+        out
+    }
+}
+
+impl KeptFloor {
+    /// Forgets the columns that read a block changed since the classes were taken: those of
+    /// its block column and one voxel column beyond each side.
+    fn invalidated(mut self, map: &VoxelMap) -> Self {
+        let side = BLOCK_SIDE as i32;
+        for slot in 0..map.block_count() {
+            if map.changed_in(slot).is_none_or(|v| v <= self.version) {
+                continue;
+            }
+            let Some(key) = map.key_at(slot) else {
+                continue;
+            };
+            let range = |b: i32, origin: i32, n: usize| {
+                let lo = (b * side - 1 - origin).max(0);
+                let hi = (b * side + side - origin).min(n as i32 - 1);
+                lo..=hi
+            };
+            for j in range(key.y, self.origin[1], self.ny) {
+                for i in range(key.x, self.origin[0], self.nx) {
+                    self.states[j as usize * self.nx + i as usize] = None;
+                }
+            }
+        }
+        self
+    }
+
+    /// The same classes over columns starting at global voxel `origin`, `nx` × `ny` (the map
+    /// grew); columns new to it are not classified.
+    fn moved_to(self, origin: [i32; 2], nx: usize, ny: usize) -> Self {
+        if origin == self.origin && nx == self.nx && ny == self.ny {
+            return self;
+        }
+        let mut states = vec![None; nx * ny];
+        for j in 0..self.ny {
+            for i in 0..self.nx {
+                let (gi, gj) = (self.origin[0] + i as i32, self.origin[1] + j as i32);
+                let (a, b) = (gi - origin[0], gj - origin[1]);
+                if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
+                    states[b as usize * nx + a as usize] = self.states[j * self.nx + i];
+                }
+            }
+        }
+        Self {
+            origin,
+            nx,
+            ny,
+            states,
+            ..self
+        }
+    }
 }
 
 /// A grid cell `(i, j)` (`i` along x).
@@ -263,9 +400,11 @@ impl NavGrid {
             .into_par_iter()
             .flat_map_iter(|j| {
                 let columns = &columns;
+                // Neighbouring columns of a row share their blocks.
+                let mut cache = BlockCache::new(map);
                 (0..nx).map(move |i| {
                     let [x, y] = columns.center(i, j);
-                    traverse::flight_column(map, x, y, &band)
+                    traverse::flight_column_with(&mut cache, x, y, &band)
                 })
             })
             .collect();
@@ -330,10 +469,10 @@ impl NavGrid {
 
     /// [`NavGrid::from_floor`] with only the columns within `reach_m` of `position_xy` along
     /// both axes classified; the others are left unknown without sampling the map (classifying
-    /// a column costs a band scan and a ray cast down; a whole 20 m × 20 m map took about
-    /// 100 ms). A step's decoding and rollouts look no farther than twice the move limit plus
-    /// the snap radius and the clearance (see [`reach_for_moves`]), so within that the grid is
-    /// the same.
+    /// a column costs a band scan and a walk down the column; a whole 20 m × 20 m map took
+    /// about 100 ms). A step's decoding and rollouts look no farther than twice the move limit
+    /// plus the snap radius and the clearance (see [`reach_for_moves`]), so within that the
+    /// grid is the same.
     #[allow(clippy::too_many_arguments)] // from_floor's, and the reach
     pub fn from_floor_within(
         columns: ColumnGrid,
@@ -345,23 +484,35 @@ impl NavGrid {
         position_xy: [f64; 2],
         reach_m: f64,
     ) -> Self {
+        let states = FloorCache::default().classify(&columns, map, band, position_xy, reach_m);
+        Self::from_floor_states(
+            columns,
+            map,
+            band,
+            states,
+            clearance_m,
+            robot_radius_m,
+            start_free_radius_m,
+            position_xy,
+        )
+    }
+
+    /// [`NavGrid::from_floor_within`] with the floor classes of `columns` already taken
+    /// ([`FloorCache::classify`]).
+    #[allow(clippy::too_many_arguments)] // from_floor's, and the classes
+    pub fn from_floor_states(
+        columns: ColumnGrid,
+        map: &VoxelMap,
+        band: FloorBand,
+        states: Vec<ColumnState>,
+        clearance_m: f64,
+        robot_radius_m: f64,
+        start_free_radius_m: f64,
+        position_xy: [f64; 2],
+    ) -> Self {
         let start_free_radius_m = start_free_radius_m.max(clearance_m);
         let (nx, ny) = (columns.nx, columns.ny);
-        let states: Vec<ColumnState> = (0..ny)
-            .into_par_iter()
-            .flat_map_iter(|j| {
-                let columns = &columns;
-                (0..nx).map(move |i| {
-                    let [x, y] = columns.center(i, j);
-                    if (x - position_xy[0]).abs() > reach_m || (y - position_xy[1]).abs() > reach_m
-                    {
-                        ColumnState::Unknown
-                    } else {
-                        traverse::floor_column(map, x, y, &band)
-                    }
-                })
-            })
-            .collect();
+        assert_eq!(states.len(), nx * ny, "one floor class per column");
         let mut free = vec![false; nx * ny];
         let mut goal_ok = vec![false; nx * ny];
         for j in 0..ny {
@@ -374,8 +525,10 @@ impl NavGrid {
                     // The robot is there; its camera does not see the ground it stands on. A
                     // goal there still needs a surface (the robot checks the target's floor).
                     ColumnState::Unknown => {
-                        let near =
-                            (x - position_xy[0]).hypot(y - position_xy[1]) <= start_free_radius_m;
+                        let (dx, dy) = (x - position_xy[0], y - position_xy[1]);
+                        let near = dx.abs() <= start_free_radius_m
+                            && dy.abs() <= start_free_radius_m
+                            && dx.hypot(dy) <= start_free_radius_m;
                         let surface = near
                             && map
                                 .top_surface_height(x, y, band.floor_z_m + band.body_height_m)
@@ -879,7 +1032,6 @@ pub fn rollout_on_map(
     rollout(&NavGrid::from_map(map, floor_z_m, config), from, to)
 }
 
-/// Drops the cells where the path goes straight on.
 /// `free` with every cell within `disk` of an obstacle column cleared (the clearance rule both
 /// robot-following grids share).
 fn inflate(
@@ -890,16 +1042,46 @@ fn inflate(
     disk: &[(isize, isize)],
 ) -> Vec<bool> {
     let mut inflated = free.to_vec();
+    // The disk row by row: each row of a disk is one run of cells.
+    let mut rows: Vec<(isize, isize, isize)> = Vec::new();
+    for &(di, dj) in disk {
+        match rows.iter_mut().find(|r| r.0 == dj) {
+            Some(r) => (r.1, r.2) = (r.1.min(di), r.2.max(di)),
+            None => rows.push((dj, di, di)),
+        }
+    }
+    let obstacle = |i: usize, j: usize| states[j * nx + i] == ColumnState::Obstacle;
     for j in 0..ny {
         for i in 0..nx {
-            if states[j * nx + i] != ColumnState::Obstacle {
+            if !obstacle(i, j) {
                 continue;
             }
-            for &(di, dj) in disk {
-                let (a, b) = (i as isize + di, j as isize + dj);
-                if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
-                    inflated[b as usize * nx + a as usize] = false;
+            // An obstacle with obstacles on all four sides keeps out nothing its neighbours do
+            // not: any cell within the clearance of it is, along a staircase towards that
+            // cell, as near to the last obstacle before the first other cell.
+            if i > 0
+                && j > 0
+                && i + 1 < nx
+                && j + 1 < ny
+                && obstacle(i - 1, j)
+                && obstacle(i + 1, j)
+                && obstacle(i, j - 1)
+                && obstacle(i, j + 1)
+            {
+                continue;
+            }
+            for &(dj, lo, hi) in &rows {
+                let b = j as isize + dj;
+                if b < 0 || b as usize >= ny {
+                    continue;
                 }
+                let lo = (i as isize + lo).max(0) as usize;
+                let hi = (i as isize + hi).min(nx as isize - 1);
+                if hi < lo as isize {
+                    continue;
+                }
+                let row = b as usize * nx;
+                inflated[row + lo..=row + hi as usize].fill(false);
             }
         }
     }
@@ -948,6 +1130,7 @@ fn inflate_escaping(
     (inflated, clear)
 }
 
+/// Drops the cells where the path goes straight on.
 fn simplify(cells: &[Cell]) -> Vec<Cell> {
     if cells.len() <= 2 {
         return cells.to_vec();
@@ -1028,6 +1211,121 @@ mod tests {
             }
         }
         assert!(moves > 500 && cut > 500, "{moves} moves, {cut} cells cut");
+    }
+
+    /// Floor classes kept between steps equal classifying every column afresh, after the map
+    /// changed near the robot, the robot moved, the map grew sideways and downwards.
+    #[test]
+    fn kept_floor_classes_equal_fresh_ones_as_the_map_changes_and_the_robot_moves() {
+        use gta_proto::map::{Block, BlockKey};
+        let mut map = Room::with_table().build(default_params()).unwrap();
+        let params = ColumnParams::for_robot(0.0, 0.45);
+        let band = FloorBand {
+            floor_z_m: 0.0,
+            max_step_m: 0.1,
+            body_height_m: 0.45,
+        };
+        let reach = 1.6;
+        let mut cache = FloorCache::default();
+        let mut check = |map: &VoxelMap, robot: [f64; 2], what: &str| {
+            let columns = ColumnGrid::from_map(map, params);
+            let kept = cache.classify(&columns, map, band, robot, reach);
+            let mut classes = [0usize; 3];
+            for j in 0..columns.ny {
+                for i in 0..columns.nx {
+                    let [x, y] = columns.center(i, j);
+                    let fresh = if (x - robot[0]).abs() <= reach && (y - robot[1]).abs() <= reach {
+                        traverse::floor_column(map, x, y, &band)
+                    } else {
+                        ColumnState::Unknown
+                    };
+                    assert_eq!(kept[j * columns.nx + i], fresh, "{what}: ({x}, {y})");
+                    classes[fresh as usize] += 1;
+                }
+            }
+            classes
+        };
+        // Voxels in a box made occupied (a new obstacle seen), observed free, or unobserved.
+        let paint = |map: &mut VoxelMap, lo: [f64; 3], hi: [f64; 3], sdf: f32, weight: f32| {
+            let p = *map.params();
+            let (g_lo, g_hi) = (p.voxel_of(lo).unwrap(), p.voxel_of(hi).unwrap());
+            let mut edit = map.edit();
+            for gz in g_lo[2]..=g_hi[2] {
+                for gy in g_lo[1]..=g_hi[1] {
+                    for gx in g_lo[0]..=g_hi[0] {
+                        let (key, i) = BlockKey::of_voxel([gx, gy, gz]);
+                        let slot = edit.allocate(key).unwrap();
+                        let block: &mut Block = edit.block_mut(slot).unwrap();
+                        block.tsdf[i] = sdf;
+                        block.weight[i] = weight;
+                    }
+                }
+            }
+        };
+        let first = check(&map, [1.0, 1.0], "first");
+        assert!(first.iter().all(|&n| n > 50), "{first:?}");
+        paint(&mut map, [1.5, 0.9, 0.0], [1.7, 1.1, 0.6], -0.02, 1.0);
+        let pillar = check(&map, [1.0, 1.0], "a pillar");
+        assert!(pillar[ColumnState::Obstacle as usize] > first[ColumnState::Obstacle as usize]);
+        check(&map, [3.0, 1.2], "moved");
+        paint(&mut map, [6.3, 1.0, -0.05], [7.5, 1.4, 0.5], 0.1, 1.0);
+        check(&map, [5.5, 1.2], "grown sideways");
+        paint(&mut map, [4.0, 1.0, -1.2], [4.1, 1.1, -1.1], 0.1, 1.0);
+        check(&map, [5.5, 1.2], "grown downwards");
+        // The first and the last voxel column of a block (x from 4.8 m to 5.2 m) unobserved: the
+        // columns beside them in the next blocks read them.
+        let before = check(&map, [5.5, 1.2], "before the edges");
+        paint(&mut map, [4.81, 1.0, -0.1], [4.84, 1.3, 0.5], 0.0, 0.0);
+        paint(&mut map, [5.16, 1.0, -0.1], [5.19, 1.3, 0.5], 0.0, 0.0);
+        let after = check(&map, [5.5, 1.2], "block edges");
+        assert!(after[ColumnState::Unknown as usize] > before[ColumnState::Unknown as usize]);
+    }
+
+    /// Inflating from the obstacles' boundaries, row by row, clears exactly what clearing the
+    /// disk around every obstacle cell does: solid blocks, scattered cells, blocks at the
+    /// grid's edges, unknown cells between.
+    #[test]
+    fn inflating_from_obstacle_boundaries_clears_what_every_obstacle_would() {
+        let (nx, ny) = (37, 29);
+        let states: Vec<ColumnState> = (0..nx * ny)
+            .map(|k| {
+                let (i, j) = (k % nx, k / nx);
+                let solid = ((5..15).contains(&i) && (3..12).contains(&j))
+                    || (i >= 30 && j < 8)
+                    || (i < 3 && j > 20)
+                    || (20..26).contains(&i) && (15..29).contains(&j);
+                if solid || (i * 7 + j * 13) % 23 == 0 {
+                    ColumnState::Obstacle
+                } else if (i + j) % 5 == 0 {
+                    ColumnState::Unknown
+                } else {
+                    ColumnState::Free
+                }
+            })
+            .collect();
+        let free: Vec<bool> = states.iter().map(|&s| s == ColumnState::Free).collect();
+        for r in [0.0, 0.05, 0.12, 0.18, 0.28, 0.5] {
+            let disk = traverse::clearance_disk(r, 0.05);
+            let mut every = free.clone();
+            for j in 0..ny {
+                for i in 0..nx {
+                    if states[j * nx + i] != ColumnState::Obstacle {
+                        continue;
+                    }
+                    for &(di, dj) in &disk {
+                        let (a, b) = (i as isize + di, j as isize + dj);
+                        if a >= 0 && b >= 0 && (a as usize) < nx && (b as usize) < ny {
+                            every[b as usize * nx + a as usize] = false;
+                        }
+                    }
+                }
+            }
+            assert_eq!(
+                inflate(&free, &states, nx, ny, &disk),
+                every,
+                "clearance {r} m"
+            );
+        }
     }
 
     #[test]

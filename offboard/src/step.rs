@@ -12,7 +12,7 @@ use nalgebra::{Point3, Vector3};
 use crate::answer::{ChecklistItem, Move};
 use crate::columns::{ColumnGrid, ColumnParams};
 use crate::decode::{DecodeConfig, DecodeError, DecodeInputs, EgoCamera, Waypoint, decode_move};
-use crate::nav::{NavConfig, NavGrid, reach_for_moves};
+use crate::nav::{FloorCache, NavConfig, NavGrid, reach_for_moves};
 use crate::prompt::{self, Alerts, HistoryEntry, ImageList, StepInputs, TopoState};
 use crate::raster::{self, Image};
 use crate::render::{BevConfig, BevOverlay, BevRender, Pose2, render_bev};
@@ -138,74 +138,16 @@ pub struct PreparedStep {
     pub images: ImageList,
 }
 
-/// Renders the images and derives the state of a step.
-pub fn prepare(world: &World<'_>, config: &StepConfig) -> Result<PreparedStep, StepError> {
-    prepare_cached(world, config, &mut None)
-}
-
-/// [`prepare`], keeping the map's columns in `cache` between steps: only the block columns
-/// changed since the last step are scanned again ([`ColumnGrid::refresh`]).
-pub fn prepare_cached(
+/// The traversability grid of a step over the map's `columns`: the robot's own rule for a
+/// drone (its flight band) or a ground robot (its floor band, classified as far as the step's
+/// moves can reach).
+pub fn step_grid(
+    columns: ColumnGrid,
     world: &World<'_>,
     config: &StepConfig,
-    cache: &mut Option<ColumnGrid>,
-) -> Result<PreparedStep, StepError> {
-    let params = ColumnParams {
-        step_m: config.nav.step_m,
-        ..ColumnParams::for_robot(world.floor_z_m, config.nav.robot_height_m)
-    };
-    let columns = if let Some(grid) = cache {
-        grid.refresh(world.map, params);
-        grid.clone()
-    } else {
-        let grid = ColumnGrid::from_map(world.map, params);
-        *cache = Some(grid.clone());
-        grid
-    };
-    let overlay = BevOverlay {
-        agent: Pose2 {
-            x_m: world.position.x,
-            y_m: world.position.y,
-            yaw_rad: world.yaw_rad,
-        },
-        trajectory: world.trajectory,
-        waypoints: world.waypoints,
-    };
-    let bev = render_bev(&columns, &overlay, &config.bev);
-    let bev_png = bev.image.to_png()?;
-    let infos: Vec<KeyframeInfo> = world.keyframes.iter().map(|k| k.info.clone()).collect();
-    let selection = match select_ego_views(
-        &infos,
-        Vector3::new(world.position.x, world.position.y, world.position.z),
-        world.yaw_rad,
-        config.delta_s_m,
-    ) {
-        Ok(s) => Some(s),
-        Err(views::Error::NoKeyframes) => None,
-        Err(e) => return Err(e.into()),
-    };
-    let mut ego_images = Vec::with_capacity(4);
-    let mut ego_pngs = Vec::with_capacity(4);
-    let mut ego_cameras = Vec::with_capacity(4);
-    for v in selection.iter().flat_map(|s| s.views.iter()) {
-        let k = &world.keyframes[v.index];
-        let image = views::ego_image(k.jpeg, &k.info.camera, v.view_id).map_err(|source| {
-            StepError::EgoImage {
-                view_id: v.view_id,
-                keyframe_id: v.keyframe_id,
-                source,
-            }
-        })?;
-        ego_pngs.push(image.to_png()?);
-        ego_images.push(image);
-        ego_cameras.push(EgoCamera {
-            view_id: v.view_id,
-            keyframe_id: v.keyframe_id,
-            world_from_camera: k.info.world_from_camera,
-            camera: k.info.camera,
-        });
-    }
-    let grid = if let Some(h) = config.decode.flight_height_m {
+    floor: &mut FloorCache,
+) -> NavGrid {
+    if let Some(h) = config.decode.flight_height_m {
         // A drone: the robot's own flight-band rule, with its clearance.
         NavGrid::from_flight(
             columns,
@@ -227,21 +169,141 @@ pub fn prepare_cached(
             config.nav.robot_radius_m,
             columns.cell_m,
         );
-        NavGrid::from_floor_within(
+        let band = FloorBand {
+            floor_z_m: world.position.z,
+            max_step_m: config.nav.step_m,
+            body_height_m: config.nav.robot_height_m,
+        };
+        let position = [world.position.x, world.position.y];
+        let states = floor.classify(&columns, world.map, band, position, reach_m);
+        NavGrid::from_floor_states(
             columns,
             world.map,
-            FloorBand {
-                floor_z_m: world.position.z,
-                max_step_m: config.nav.step_m,
-                body_height_m: config.nav.robot_height_m,
-            },
+            band,
+            states,
             config.nav.robot_radius_m,
             config.nav.body_radius_m,
             config.nav.occupied_radius_m,
-            [world.position.x, world.position.y],
-            reach_m,
+            position,
         )
+    }
+}
+
+/// The ego views of a step: the keyframes chosen, each decoded with its grid drawn, as PNG, and
+/// its camera for decoding.
+struct EgoViews {
+    selection: Option<EgoSelection>,
+    images: Vec<Image>,
+    pngs: Vec<Vec<u8>>,
+    cameras: Vec<EgoCamera>,
+}
+
+fn ego_views(world: &World<'_>, config: &StepConfig) -> Result<EgoViews, StepError> {
+    let infos: Vec<KeyframeInfo> = world.keyframes.iter().map(|k| k.info.clone()).collect();
+    let selection = match select_ego_views(
+        &infos,
+        Vector3::new(world.position.x, world.position.y, world.position.z),
+        world.yaw_rad,
+        config.delta_s_m,
+    ) {
+        Ok(s) => Some(s),
+        Err(views::Error::NoKeyframes) => None,
+        Err(e) => return Err(e.into()),
     };
+    let mut images = Vec::with_capacity(4);
+    let mut pngs = Vec::with_capacity(4);
+    let mut cameras = Vec::with_capacity(4);
+    for v in selection.iter().flat_map(|s| s.views.iter()) {
+        let k = &world.keyframes[v.index];
+        let image = views::ego_image(k.jpeg, &k.info.camera, v.view_id).map_err(|source| {
+            StepError::EgoImage {
+                view_id: v.view_id,
+                keyframe_id: v.keyframe_id,
+                source,
+            }
+        })?;
+        pngs.push(image.to_png()?);
+        images.push(image);
+        cameras.push(EgoCamera {
+            view_id: v.view_id,
+            keyframe_id: v.keyframe_id,
+            world_from_camera: k.info.world_from_camera,
+            camera: k.info.camera,
+        });
+    }
+    Ok(EgoViews {
+        selection,
+        images,
+        pngs,
+        cameras,
+    })
+}
+
+/// Renders the images and derives the state of a step.
+pub fn prepare(world: &World<'_>, config: &StepConfig) -> Result<PreparedStep, StepError> {
+    prepare_cached(world, config, &mut StepCache::default())
+}
+
+/// What [`prepare_cached`] keeps between the steps of an episode: the map's columns and a
+/// ground robot's floor classes.
+#[derive(Debug, Clone, Default)]
+pub struct StepCache {
+    columns: Option<ColumnGrid>,
+    floor: FloorCache,
+}
+
+/// [`prepare`], keeping the map's columns and floor classes in `cache` between steps: only
+/// what changed since the last step is scanned again ([`ColumnGrid::refresh`],
+/// [`FloorCache::classify`]).
+pub fn prepare_cached(
+    world: &World<'_>,
+    config: &StepConfig,
+    cache: &mut StepCache,
+) -> Result<PreparedStep, StepError> {
+    let params = ColumnParams {
+        step_m: config.nav.step_m,
+        ..ColumnParams::for_robot(world.floor_z_m, config.nav.robot_height_m)
+    };
+    let columns = if let Some(grid) = &mut cache.columns {
+        grid.refresh(world.map, params);
+        grid.clone()
+    } else {
+        let grid = ColumnGrid::from_map(world.map, params);
+        cache.columns = Some(grid.clone());
+        grid
+    };
+    let overlay = BevOverlay {
+        agent: Pose2 {
+            x_m: world.position.x,
+            y_m: world.position.y,
+            yaw_rad: world.yaw_rad,
+        },
+        trajectory: world.trajectory,
+        waypoints: world.waypoints,
+    };
+    // The BEV, the ego views and the grid are independent: made side by side (the PNG and
+    // JPEG coders run on one core each, the grid's classification on what is left).
+    let grid_columns = columns.clone();
+    let (bev, (ego, grid)) = rayon::join(
+        || -> Result<_, StepError> {
+            let bev = render_bev(&columns, &overlay, &config.bev);
+            let png = bev.image.to_png()?;
+            Ok((bev, png))
+        },
+        || {
+            rayon::join(
+                || ego_views(world, config),
+                || step_grid(grid_columns, world, config, &mut cache.floor),
+            )
+        },
+    );
+    let (bev, bev_png) = bev?;
+    let EgoViews {
+        selection,
+        images: ego_images,
+        pngs: ego_pngs,
+        cameras: ego_cameras,
+    } = ego?;
     let empty = wire::TopoGraph::default();
     let topo = TopoState::from_graph(world.graph.unwrap_or(&empty), world.height_change_m);
     let alerts = Alerts::collect(&topo, config.tau_loop, world.alerts);
@@ -350,8 +412,8 @@ mod tests {
         };
         let config = StepConfig::ground();
         let step = prepare(&world, &config).unwrap();
-        // With a column cache the same step comes out.
-        let mut cache = None;
+        // With the columns and floor classes kept the same step comes out.
+        let mut cache = StepCache::default();
         let first = prepare_cached(&world, &config, &mut cache).unwrap();
         let again = prepare_cached(&world, &config, &mut cache).unwrap();
         assert_eq!(first.bev_png, step.bev_png);

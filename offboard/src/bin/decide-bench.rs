@@ -5,7 +5,9 @@
 //! counterfactual candidates (decode, rollout, report). Prints the median and p95 of each stage
 //! and of the total, then a breakdown of the preparation.
 //!
-//! `cargo run --release -p gta-offboard --bin decide-bench -- [ITERATIONS]` (default 30).
+//! `cargo run --release -p gta-offboard --bin decide-bench -- [ITERATIONS] [X,Y]` (default 30
+//! iterations, the robot at 3,3: near a corner of the map, so the part of the map its moves can
+//! reach is cut by the map's edges; at 10,10 it is not).
 
 use std::time::{Duration, Instant};
 
@@ -13,12 +15,15 @@ use anyhow::{Context, Result};
 use gta_offboard::answer::{Action, Candidate, ChecklistItem, Move, ViewRef, parse_step_answer};
 use gta_offboard::columns::{ColumnGrid, ColumnParams};
 use gta_offboard::counterfactual::evaluate;
+use gta_offboard::nav::FloorCache;
 use gta_offboard::prompt::{HistoryEntry, propose_prompt, rollouts_prompt, step_prompt};
 use gta_offboard::render::{
     BevOverlay, ImaginedConfig, PinholeCamera, Pose2, camera_looking_along, render_bev,
     render_imagined,
 };
-use gta_offboard::step::{StepConfig, StoredKeyframe, World, prepare, prepare_cached};
+use gta_offboard::step::{
+    StepCache, StepConfig, StoredKeyframe, World, prepare, prepare_cached, step_grid,
+};
 use gta_offboard::synth::{Room, default_params};
 use gta_offboard::views::{KeyframeInfo, ego_image};
 use nalgebra::Point3;
@@ -76,17 +81,30 @@ fn main() -> Result<()> {
         Some(a) => a.parse().context("ITERATIONS must be a number")?,
         None => 30,
     };
+    let [rx, ry] = match std::env::args().nth(2) {
+        Some(a) => {
+            let xy: Vec<f64> = a
+                .split(',')
+                .map(str::parse)
+                .collect::<Result<_, _>>()
+                .ok()
+                .filter(|v: &Vec<f64>| v.len() == 2)
+                .context("X,Y must be two numbers, e.g. 10,10")?;
+            [xy[0], xy[1]]
+        }
+        None => [3.0, 3.0],
+    };
     let mut room = Room::large(20.0, 16);
     room.unobserved_xy = Some([14.0, 14.0, 21.0, 21.0]);
     let t = now();
-    let map = room.build(default_params())?;
+    let mut map = room.build(default_params())?;
     println!(
         "map: 20 m x 20 m x 2.5 m at 5 cm, {} blocks, built in {:.0} ms",
         map.block_count(),
         ms(t.elapsed())
     );
     // A ground robot: its base on the floor.
-    let robot = Point3::new(3.0, 3.0, 0.0);
+    let robot = Point3::new(rx, ry, 0.0);
     let yaw = 0.3f64;
     // Keyframes every 30° around the robot.
     let camera = PinholeCamera::d435_scaled(640, 480);
@@ -94,7 +112,7 @@ fn main() -> Result<()> {
         .map(|k| KeyframeInfo {
             keyframe_id: u64::from(k),
             world_from_camera: camera_looking_along(
-                Point3::new(3.0 + 0.05 * f64::from(k % 3), 3.0, 1.0),
+                Point3::new(rx + 0.05 * f64::from(k % 3), ry, 1.0),
                 f64::from(k) * 30f64.to_radians(),
                 0.35,
             ),
@@ -157,18 +175,23 @@ fn main() -> Result<()> {
         current_node_id: Some(4),
         vertical_status: 0,
     };
-    let world = World {
-        map: &map,
-        keyframes: &stored,
-        position: robot,
-        yaw_rad: yaw,
-        floor_z_m: 0.0,
-        height_change_m: 0.0,
-        trajectory: &trajectory,
-        waypoints: &trajectory[..5],
-        graph: Some(&graph),
-        alerts: &[],
-    };
+    // The step's world over the map as it is now (the map changes between steps below).
+    macro_rules! world_of {
+        ($map:expr) => {
+            World {
+                map: $map,
+                keyframes: &stored,
+                position: robot,
+                yaw_rad: yaw,
+                floor_z_m: 0.0,
+                height_change_m: 0.0,
+                trajectory: &trajectory,
+                waypoints: &trajectory[..5],
+                graph: Some(&graph),
+                alerts: &[],
+            }
+        };
+    }
     let config = StepConfig::ground();
     let checklist = [ChecklistItem {
         done: false,
@@ -179,7 +202,7 @@ fn main() -> Result<()> {
     // (ahead, then alternately left and right in 15° steps) whose point decodes to a valid
     // waypoint on this map.
     let target = {
-        let step = prepare(&world, &config)?;
+        let step = prepare(&world_of!(&map), &config)?;
         let offsets = (0..24).map(|k| {
             let side = if k % 2 == 0 { 1.0 } else { -1.0 };
             side * f64::from((k + 1) / 2) * 15f64.to_radians()
@@ -209,20 +232,49 @@ fn main() -> Result<()> {
         (target[0] - robot.x).hypot(target[1] - robot.y)
     );
 
+    // What the mirror changes between two steps of an episode: the blocks the camera saw on the
+    // way, here every block over a 3.5 m x 3 m patch ahead of the robot, all heights.
+    let seen: Vec<usize> = (0..map.block_count())
+        .filter(|&slot| {
+            map.key_at(slot).is_some_and(|k| {
+                let b = f64::from(map.params().block_size_m());
+                let [x, y] = [(f64::from(k.x) + 0.5) * b, (f64::from(k.y) + 0.5) * b];
+                (robot.x - 0.5..=robot.x + 3.0).contains(&x)
+                    && (robot.y - 1.5..=robot.y + 1.5).contains(&y)
+            })
+        })
+        .collect();
+
     let mut samples: Vec<[f64; 5]> = Vec::with_capacity(iterations);
     let mut checksum = 0usize;
-    let mut cache = None;
-    for iteration in 0..2 * iterations {
-        // The first half prepares from scratch, the second keeps the columns between steps
-        // (the map does not change here, so that is the best case of a refresh).
-        let cached = iteration >= iterations;
-        if iteration == iterations {
-            report("from scratch", &samples, checksum);
+    let mut cache = StepCache::default();
+    let modes = [
+        "from scratch".to_string(),
+        "columns and floor classes kept, the map unchanged (the best case)".to_string(),
+        format!(
+            "kept, {} blocks ahead of the robot changed between steps",
+            seen.len()
+        ),
+    ];
+    for iteration in 0..3 * iterations {
+        // First from scratch, then keeping the caches between steps over an unchanged map, then
+        // with the patch ahead of the robot changed before each step (outside the timing: the
+        // mirror applies deltas between decisions).
+        let mode = iteration / iterations;
+        if iteration > 0 && iteration % iterations == 0 {
+            report(&modes[mode - 1], &samples, checksum);
             samples.clear();
         }
+        if mode == 2 {
+            let mut edit = map.edit();
+            for &slot in &seen {
+                edit.block_mut(slot);
+            }
+        }
+        let world = world_of!(&map);
         let mut s = [0.0; 5];
         let t = now();
-        let step = if cached {
+        let step = if mode > 0 {
             prepare_cached(&world, &config, &mut cache)?
         } else {
             prepare(&world, &config)?
@@ -258,10 +310,10 @@ fn main() -> Result<()> {
         s[3] = ms(t.elapsed());
 
         let t = now();
-        let candidates: Vec<Candidate> = [[5.0, 3.5], [2.0, 5.5], [4.5, 4.5]]
+        let candidates: Vec<Candidate> = [[2.0, 0.5], [-1.0, 2.5], [1.5, 1.5]]
             .iter()
-            .map(|&[x, y]| {
-                let [u, v] = step.bev.transform.world_to_uv(x, y);
+            .map(|&[dx, dy]| {
+                let [u, v] = step.bev.transform.world_to_uv(robot.x + dx, robot.y + dy);
                 Candidate {
                     mv: Move {
                         view: ViewRef::Bev,
@@ -282,12 +334,13 @@ fn main() -> Result<()> {
         s[4] = ms(t.elapsed());
         samples.push(s);
     }
-    report("columns kept between steps", &samples, checksum);
+    report(&modes[2], &samples, checksum);
+    let world = world_of!(&map);
 
     // Inside prepare, for orientation.
-    let mut parts: Vec<[f64; 3]> = Vec::with_capacity(iterations);
+    let mut parts: Vec<[f64; 4]> = Vec::with_capacity(iterations);
     for _ in 0..iterations {
-        let mut s = [0.0; 3];
+        let mut s = [0.0; 4];
         let t = now();
         let columns = ColumnGrid::from_map(
             &map,
@@ -314,12 +367,17 @@ fn main() -> Result<()> {
             checksum += ego_image(jpeg, &camera, view_id)?.to_png()?.len();
         }
         s[2] = ms(t.elapsed());
+        let t = now();
+        let grid = step_grid(columns, &world, &config, &mut FloorCache::default());
+        checksum += usize::from(grid.traversable((0, 0)));
+        s[3] = ms(t.elapsed());
         parts.push(s);
     }
     for (k, name) in [
         "  columns",
         "  BEV + PNG",
         "  4 x (JPEG decode + grid + PNG)",
+        "  traversability grid (floor classified, inflated)",
     ]
     .iter()
     .enumerate()
